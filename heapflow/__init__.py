@@ -1,0 +1,33 @@
+"""heapflow: continuum models of granular heap growth in a Hele-Shaw cell.
+
+After Grasselli, Herrmann, Oron and Zapperi, "Effect of impact energy on the
+shape of granular heaps".  Data flow in one direction: a scene
+(:func:`load_scene`) -> a model -> a solver -> an xarray Dataset / netCDF file.
+"""
+
+from __future__ import annotations
+
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("heapflow")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    __version__ = "0+unknown"
+
+from .output import OutputFileError, open_output, scene_of, write_netcdf
+from .scene import Scene, SceneError, builtin_scenes, load_scene
+from .steady import SteadyModel, steady_profile
+
+__all__ = [
+    "OutputFileError",
+    "Scene",
+    "SceneError",
+    "SteadyModel",
+    "__version__",
+    "builtin_scenes",
+    "load_scene",
+    "open_output",
+    "scene_of",
+    "steady_profile",
+    "write_netcdf",
+]

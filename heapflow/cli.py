@@ -1,0 +1,156 @@
+"""The ``heapflow`` command line.
+
+``heapflow scenes`` | ``steady SCENE`` | ``run SCENE`` | ``show FILE.nc``.
+Bad input is refused with one line on stderr and exit status 2, never a
+traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+EXIT_BAD_INPUT = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _scene_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scene", metavar="SCENE", help="built-in scene name (see `heapflow scenes`) or path to a TOML file")
+    p.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+        help="override a scene key, e.g. --set material.restitution=0.6 (repeatable)",
+    )
+    p.add_argument("-o", "--output", metavar="FILE.nc", help="netCDF file to write")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
+    parser = _Parser(prog="heapflow", description="Granular heap growth in a Hele-Shaw cell.")
+    parser.add_argument("--version", action="version", version=f"heapflow {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub.add_parser("scenes", help="list the built-in scenes")
+    p = sub.add_parser("steady", help="write the analytic steady profile of a scene")
+    _scene_args(p)
+    p = sub.add_parser("run", help="run a scene (the main job)")
+    _scene_args(p)
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p = sub.add_parser("show", help="summarise a heapflow netCDF file")
+    p.add_argument("file", metavar="FILE.nc")
+    return parser
+
+
+def _load(args: argparse.Namespace) -> Any:
+    from .scene import load_scene, parse_override
+
+    overrides = dict(parse_override(text) for text in args.overrides)
+    return load_scene(args.scene, overrides=overrides)
+
+
+def _default_output(scene: Any, suffix: str) -> Path:
+    return Path(f"{Path(scene.name).stem}{suffix}.nc")
+
+
+def _cmd_scenes(args: argparse.Namespace) -> int:
+    from .scene import builtin_scenes
+
+    scenes = builtin_scenes()
+    width = max(len(name) for name in scenes)
+    for name, title in scenes.items():
+        print(f"{name:<{width}}  {title}")
+    return 0
+
+
+def _cmd_steady(args: argparse.Namespace) -> int:
+    from .output import write_netcdf
+    from .steady import steady_profile
+
+    scene = _load(args)
+    path = Path(args.output) if args.output else _default_output(scene, "-steady")
+    write_netcdf(steady_profile(scene), path)
+    print(f"wrote {path}")
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from .output import write_netcdf
+    from .steady import steady_profile
+
+    scene = _load(args)
+    path = Path(args.output) if args.output else _default_output(scene, "")
+    if not args.quiet:
+        print("note: the transient model is not implemented yet; writing the analytic steady profile", file=sys.stderr)
+    write_netcdf(steady_profile(scene), path)
+    if not args.quiet:
+        print(f"wrote {path}")
+    return 0
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    from .output import open_output, scene_of
+
+    with open_output(args.file) as ds:
+        print(summary(ds, scene_of(ds)))
+    return 0
+
+
+def summary(ds: Any, scene: Any) -> str:
+    """A short human summary of a heapflow Dataset."""
+    lines = [
+        f"{ds.attrs.get('title', '')}",
+        f"  scene      {scene.name}: {scene.title}",
+        f"  made by    {ds.attrs.get('source', '?')} ({ds.attrs.get('product', '?')}); {ds.attrs.get('history', '')}",
+        f"  material   r = {scene.material.restitution:g}, u = {scene.material.trap_energy:g} m, "
+        f"delta = {scene.material.jump_length:g} m, Gamma = {scene.material.gamma:g}",
+        f"  source     Z0 = {scene.source.drop_height:g} m, W = {scene.source.flux:g} m2/s, "
+        f"{scene.source.position}, funnel {scene.source.funnel}, radius {scene.source.radius:g} m",
+        f"  cell       width {scene.cell.width:g} m, {scene.cell.boundary}, nx = {ds.sizes.get('x', '?')}",
+    ]
+    if "t" in ds.coords and ds.sizes.get("t", 0):
+        t = ds["t"].values
+        lines.append(f"  times      {len(t)} snapshots, t = {t[0]:g} .. {t[-1]:g} s")
+    lines.append("  variables")
+    for name, var in ds.data_vars.items():
+        dims = f"({', '.join(map(str, var.dims))})" if var.dims else ""
+        value = f" = {float(var.values):.6g}" if var.ndim == 0 else ""
+        lines.append(f"    {name}{dims}{value} [{var.attrs.get('units', '?')}]  {var.attrs.get('long_name', '')}")
+    if "height" in ds and ds["height"].ndim >= 1:
+        h = ds["height"]
+        if "t" in h.dims:
+            h = h.isel(t=-1)
+        lines.append(f"  height     min {float(h.min()):.4g} m, max {float(h.max()):.4g} m, "
+                     f"relief {float(h.max() - h.min()):.4g} m")
+    if "regime" in ds.attrs:
+        lines.append(f"  regime     {ds.attrs['regime']} eigenvalues")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``heapflow`` console script."""
+    from .output import OutputFileError
+    from .scene import SceneError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    commands = {"scenes": _cmd_scenes, "steady": _cmd_steady, "run": _cmd_run, "show": _cmd_show}
+    try:
+        return commands[args.command](args)
+    except (SceneError, OutputFileError) as exc:
+        print(f"heapflow: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        print("heapflow: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,235 @@
+r"""The paper's steady model, solved in closed form.
+
+After dividing by the grains' weight ``m g`` every energy is a height.  With
+the distance from the source ``x`` and the jump length ``delta``, the paper's
+continuous model reads
+
+.. math::
+
+    \delta\,\frac{de}{dx} = (r-1)\,e + r\,\gamma, \qquad
+    \delta\,\frac{d\gamma}{dx} = \Gamma\,(u - e), \qquad
+    \gamma = -\delta\,\frac{dh}{dx},
+
+with ``e(0) = Z0`` and ``gamma(0) = 0``.  Its fixed point is ``e = u``,
+``gamma = gamma_inf = (1-r) u / r`` (the paper prints the opposite sign), so the
+angle of repose is ``theta_c = (1-r) u / (r delta)``.  In ``s = x / delta`` the
+deviations ``E = e - u``, ``G = gamma - gamma_inf`` obey ``dY/ds = L Y`` with
+
+.. math::
+
+    L = \begin{pmatrix} r-1 & r \\ -\Gamma & 0 \end{pmatrix}, \qquad
+    \lambda_\pm = m \pm q, \quad m = \frac{r-1}{2}, \quad q^2 = m^2 - r\Gamma .
+
+Since ``(L - m I)^2 = q^2 I``, any analytic function of ``L`` is
+``F(L) = a_F I + b_F (L - m I)`` with ``a_F = (F(lambda_+) + F(lambda_-))/2`` and
+``b_F = (F(lambda_+) - F(lambda_-)) / (2 q)``.  With ``F = exp(lambda s)`` this
+gives ``Y(s)``; with ``F = (exp(lambda s) - 1)/lambda`` it gives ``int_0^s Y``,
+hence the height ``h(s) = -gamma_inf s - int_0^s G`` (``h = 0`` at the source).
+Both coefficients are entire functions of ``q^2``, so one formula covers real
+eigenvalues, complex ones and the degenerate case; near ``q = 0`` the one
+difference quotient that would cancel is summed as its Taylor series.
+``docs/model.md`` has the derivation in full.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from scipy import special
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike, NDArray
+
+    from .scene import Scene
+
+__all__ = ["SteadyModel", "steady_profile"]
+
+#: Below this |q| s the difference quotient b of the integrated exponential is
+#: summed as a series; there the direct quotient would lose up to
+#: log10(1/(|q| s)) digits, and the series' first omitted term is below 1e-40.
+_SERIES_BELOW = 1e-2
+_SERIES_TERMS = 6
+
+
+@dataclass(frozen=True)
+class SteadyModel:
+    """Closed-form solution of the paper's steady model.
+
+    Parameters are the scene's names: ``restitution`` r, ``trap_energy`` u (m),
+    ``jump_length`` delta (m), ``gamma`` Gamma, ``drop_height`` Z0 (m).
+    """
+
+    restitution: float
+    trap_energy: float
+    jump_length: float
+    gamma: float
+    drop_height: float
+
+    @classmethod
+    def from_scene(cls, scene: Scene) -> SteadyModel:
+        m = scene.material
+        return cls(m.restitution, m.trap_energy, m.jump_length, m.gamma, scene.source.drop_height)
+
+    # -- constants of the solution -------------------------------------------------
+
+    @property
+    def gamma_inf(self) -> float:
+        """Asymptotic slope variable ``gamma_inf = (1 - r) u / r`` (m)."""
+        r = self.restitution
+        return (1.0 - r) * self.trap_energy / r
+
+    @property
+    def theta_c(self) -> float:
+        """Angle of repose (asymptotic slope) ``theta_c = (1 - r) u / (r delta)``."""
+        return self.gamma_inf / self.jump_length
+
+    @property
+    def _m(self) -> float:
+        return 0.5 * (self.restitution - 1.0)
+
+    @property
+    def discriminant(self) -> float:
+        """``q^2 = ((1 - r)^2 - 4 r Gamma) / 4``: > 0 real, < 0 complex eigenvalues."""
+        r = self.restitution
+        return 0.25 * ((1.0 - r) ** 2 - 4.0 * r * self.gamma)
+
+    @property
+    def regime(self) -> str:
+        """``"real"``, ``"complex"`` or ``"degenerate"`` (``q^2`` zero to rounding)."""
+        q2 = self.discriminant
+        if abs(q2) <= 8 * np.finfo(float).eps * self._m**2:
+            return "degenerate"
+        return "real" if q2 > 0 else "complex"
+
+    @property
+    def eigenvalues(self) -> tuple[complex, complex]:
+        """``(lambda_+, lambda_-)``, eigenvalues of L (per jump length, dimensionless).
+
+        In the real regime ``lambda_+`` is computed as ``r Gamma / lambda_-`` so that
+        it keeps its digits when Gamma is tiny.
+        """
+        m, q2 = self._m, self.discriminant
+        if q2 >= 0:
+            lam_minus = m - math.sqrt(q2)
+            lam_plus = self.restitution * self.gamma / lam_minus
+            return complex(lam_plus), complex(lam_minus)
+        w = math.sqrt(-q2)
+        return complex(m, w), complex(m, -w)
+
+    @property
+    def xi_plus(self) -> float:
+        """Decay length ``xi_+ = -delta / Re(lambda_+)`` (m), the slower mode."""
+        return -self.jump_length / self.eigenvalues[0].real
+
+    @property
+    def xi_minus(self) -> float:
+        """Decay length ``xi_- = -delta / Re(lambda_-)`` (m), the faster mode."""
+        return -self.jump_length / self.eigenvalues[1].real
+
+    @property
+    def wavelength(self) -> float | None:
+        """``2 pi delta / Im(lambda)`` (m) in the complex regime, else ``None``."""
+        if self.discriminant >= 0:
+            return None
+        return 2 * math.pi * self.jump_length / self.eigenvalues[0].imag
+
+    # -- the solution -----------------------------------------------------------------
+
+    def _coefficients(self, s: NDArray[np.float64]) -> tuple[NDArray[np.float64], ...]:
+        """a0, b0 (for exp(L s)) and a1, b1 (for its integral) at jump counts s >= 0."""
+        m, q2 = self._m, self.discriminant
+        lam_plus, lam_minus = self.eigenvalues
+        if q2 > 0:
+            q = math.sqrt(q2)
+            lp, lm = lam_plus.real, lam_minus.real
+            ep, em = np.exp(lp * s), np.exp(lm * s)
+            a0 = 0.5 * (ep + em)
+            b0 = ep * (-np.expm1(-2 * q * s)) / (2 * q)
+            fp, fm = np.expm1(lp * s) / lp, np.expm1(lm * s) / lm
+            a1 = 0.5 * (fp + fm)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                b1 = (fp - fm) / (2 * q)
+            qs = q * s
+        elif q2 < 0:
+            w = math.sqrt(-q2)
+            em = np.exp(m * s)
+            cos, sin = np.cos(w * s), np.sin(w * s)
+            a0 = em * cos
+            b0 = em * sin / w
+            norm = m * m + w * w
+            a1 = (em * (m * cos + w * sin) - m) / norm
+            b1 = (em * (m * sin - w * cos) + w) / (w * norm)
+            qs = w * s
+        else:
+            em = np.exp(m * s)
+            a0, b0 = em, em * s
+            a1 = np.expm1(m * s) / m
+            b1 = np.zeros_like(s)
+            qs = np.zeros_like(s)
+        near = qs < _SERIES_BELOW
+        if np.any(near):
+            b1 = np.where(near, self._b1_series(s, q2), b1)
+        return a0, b0, a1, b1
+
+    def _b1_series(self, s: NDArray[np.float64], q2: float) -> NDArray[np.float64]:
+        """``b1 = sum_k q2^k I_{2k+1} / (2k+1)!`` with ``I_n = int_0^s t^n e^{m t} dt``.
+
+        ``I_n = n! (-m)^{-(n+1)} P(n+1, -m s)`` with the regularized lower
+        incomplete gamma function P, so each term is accurate; the terms fall
+        by a factor (q s)^2 / ((2k+2)(2k+3)) at least.
+        """
+        k_m = -self._m
+        total = np.zeros_like(s)
+        for k in range(_SERIES_TERMS):
+            n = 2 * k + 1
+            # q2^k I_n / n! = q2^k P(n+1, k_m s) / k_m^(n+1)
+            total += q2**k * special.gammainc(n + 1, k_m * s) / k_m ** (n + 1)
+        return total
+
+    def solve(self, distance: ArrayLike) -> dict[str, NDArray[np.float64]]:
+        """Energy e (m), slope variable gamma (m), slope -dh/dx and height h (m).
+
+        ``distance`` is the distance from the source (m, >= 0); the height is
+        measured from its value at the source, ``h(0) = 0``.
+        """
+        x = np.asarray(distance, dtype=float)
+        if np.any(x < 0) or not np.all(np.isfinite(x)):
+            raise ValueError("distance must be finite and >= 0")
+        r, gam, delta = self.restitution, self.gamma, self.jump_length
+        s = x / delta
+        e0 = self.drop_height - self.trap_energy  # E(0)
+        g0 = -self.gamma_inf  # G(0), from gamma(0) = 0
+        m = self._m
+        a0, b0, a1, b1 = self._coefficients(s)
+        e_dev = a0 * e0 + b0 * (m * e0 + r * g0)
+        g_dev = a0 * g0 + b0 * (-gam * e0 - m * g0)
+        g_int = a1 * g0 + b1 * (-gam * e0 - m * g0)
+        gamma = self.gamma_inf + g_dev
+        return {
+            "energy": self.trap_energy + e_dev,
+            "gamma": gamma,
+            "slope": gamma / delta,
+            "height": -self.gamma_inf * s - g_int,
+        }
+
+
+def steady_profile(scene: Scene):  # -> xarray.Dataset (imported lazily by callers)
+    """The analytic steady profile of ``scene`` on its cell, as an xarray Dataset.
+
+    Variables: ``height`` (m, relative to the surface at the source),
+    ``energy`` (m) and ``slope`` (downhill slope away from the source) on ``x``,
+    with the coordinate ``distance``; scalars ``theta_c``, ``xi_plus``,
+    ``xi_minus``, the eigenvalues' real and imaginary parts, and (complex regime
+    only) ``wavelength``.  The source is treated as a point: the closed form
+    knows no funnel radius.
+    """
+    from . import output
+    from .grid import CellGrid
+
+    grid = CellGrid.from_scene(scene)
+    model = SteadyModel.from_scene(scene)
+    fields = model.solve(grid.distance)
+    return output.steady_dataset(scene, grid, model, fields)

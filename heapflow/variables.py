@@ -1,0 +1,65 @@
+"""Every variable heapflow writes, declared once with its units and meaning.
+
+Like landlab's field registry: a Dataset that heapflow writes may only hold
+variables declared here, and :func:`heapflow.output.annotate` copies their
+``units``, ``long_name`` and ``comment`` onto the Dataset.  A test checks that
+every declaration is complete and that every written variable is declared.
+Units follow UDUNITS as CF asks (``"1"`` for dimensionless numbers).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["VARIABLES", "Variable"]
+
+
+@dataclass(frozen=True)
+class Variable:
+    """Declaration of one output variable."""
+
+    units: str
+    long_name: str
+    comment: str
+
+
+VARIABLES: dict[str, Variable] = {
+    # coordinates
+    "x": Variable("m", "position across the cell", "cell centre, 0 at the left wall"),
+    "distance": Variable("m", "distance from the source", "|x - x_source|; the source is at the centre or x = 0"),
+    "t": Variable("s", "simulation time", "time since pouring started"),
+    # fields
+    "height": Variable(
+        "m", "height of the heap surface",
+        "steady profile: relative to the surface at the source, h(source) = 0",
+    ),
+    "energy": Variable(
+        "m", "kinetic energy per unit weight of the flowing grains",
+        "e / (m g); equals the drop height Z0 at the source and tends to the trap energy u",
+    ),
+    "slope": Variable(
+        "1", "downhill surface slope away from the source",
+        "-dh/d(distance) = gamma / delta; tends to theta_c",
+    ),
+    # constants of the steady model
+    "theta_c": Variable("1", "angle of repose (asymptotic slope)", "theta_c = (1 - r) u / (r delta)"),
+    "xi_plus": Variable("m", "decay length of the slow relaxation mode", "xi_+ = -delta / Re(lambda_+)"),
+    "xi_minus": Variable("m", "decay length of the fast relaxation mode", "xi_- = -delta / Re(lambda_-)"),
+    "eigenvalue_plus_real": Variable(
+        "1", "real part of the eigenvalue lambda_+ of the relaxation matrix",
+        "lambda = (r - 1 +- sqrt((1 - r)^2 - 4 r Gamma)) / 2, per jump length",
+    ),
+    "eigenvalue_plus_imag": Variable(
+        "1", "imaginary part of the eigenvalue lambda_+ of the relaxation matrix", "zero unless (1-r)^2 < 4 r Gamma"
+    ),
+    "eigenvalue_minus_real": Variable(
+        "1", "real part of the eigenvalue lambda_- of the relaxation matrix",
+        "lambda = (r - 1 +- sqrt((1 - r)^2 - 4 r Gamma)) / 2, per jump length",
+    ),
+    "eigenvalue_minus_imag": Variable(
+        "1", "imaginary part of the eigenvalue lambda_- of the relaxation matrix", "zero unless (1-r)^2 < 4 r Gamma"
+    ),
+    "wavelength": Variable(
+        "m", "wavelength of the oscillatory relaxation", "2 pi delta / Im(lambda_+); complex regime only"
+    ),
+}
