@@ -1,0 +1,225 @@
+"""Scenes: built-ins, overrides, immutability, TOML round trip and every class of bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from heapflow import SceneError, builtin_scenes, load_scene
+from heapflow.scene import SCHEMA, parse_override, scene_from_toml
+
+
+def test_builtin_scenes_load_and_match_the_paper() -> None:
+    assert set(builtin_scenes()) >= {"lead-beads", "glass-beads"}
+    for name in builtin_scenes():
+        scene = load_scene(name)
+        assert scene.name == name and scene.title
+    lead = load_scene("lead-beads")
+    m = lead.material
+    theta_c = (1 - m.restitution) * m.trap_energy / (m.restitution * m.jump_length)
+    assert theta_c == pytest.approx(0.54, abs=0.005)  # the paper's Fig. 1
+    assert lead.source.position == "center" and lead.cell.width == 0.2
+    glass = load_scene("glass-beads")
+    assert glass.source.position == "side" and glass.source.funnel == "tracking"
+    assert glass.material.jump_length == pytest.approx(0.025e-2)
+    # W = 0.32 g/s / (2500 kg/m3 * 5 mm * 0.6) as the scene file states
+    assert glass.source.flux == pytest.approx(0.32e-3 / (2500 * 5e-3 * 0.6), rel=1e-4)
+
+
+def test_overrides_give_a_new_scene() -> None:
+    base = load_scene("lead-beads")
+    other = load_scene("lead-beads", overrides={"material.restitution": 0.6, "numerics.nx": 50})
+    assert other.material.restitution == 0.6 and other.numerics.nx == 50
+    assert base.material.restitution == 0.5
+    again = base.with_overrides({"source.position": "side"})
+    assert again.source.position == "side" and base.source.position == "center"
+
+
+def test_scenes_are_immutable() -> None:
+    scene = load_scene("lead-beads")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        scene.material.restitution = 0.7  # type: ignore[misc]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        scene.name = "x"  # type: ignore[misc]
+    assert isinstance(scene.output.variables, tuple)
+
+
+def test_every_key_is_declared_with_units_and_description() -> None:
+    for section, specs in SCHEMA.items():
+        for key, spec in specs.items():
+            assert spec.description and spec.allowed, f"{section}.{key}"
+            assert spec.kind in {"float", "int", "str", "list[str]"}
+
+
+def test_toml_round_trip_of_builtins(tmp_path: Path) -> None:
+    for name in builtin_scenes():
+        scene = load_scene(name)
+        path = tmp_path / f"{name}.toml"
+        path.write_text(scene.to_toml())
+        back = load_scene(path)
+        assert dataclasses.replace(back, name=name) == scene
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    r=st.floats(1e-6, 1 - 1e-9),
+    u=st.floats(1e-9, 1.0),
+    z0=st.floats(0.0, 10.0),
+    nx=st.integers(3, 10**6),
+    title=st.text(max_size=40),
+)
+def test_toml_round_trip_property(r: float, u: float, z0: float, nx: int, title: str) -> None:
+    scene = load_scene(
+        "lead-beads",
+        {"material.restitution": r, "material.trap_energy": u, "source.drop_height": z0, "numerics.nx": nx,
+         "title": title},
+    )
+    assert scene_from_toml(scene.to_toml(), scene.name) == scene
+
+
+def test_integral_float_accepted_for_int_and_int_for_float() -> None:
+    scene = load_scene("lead-beads", {"numerics.nx": 64.0, "cell.width": 1})
+    assert scene.numerics.nx == 64 and isinstance(scene.numerics.nx, int)
+    assert scene.cell.width == 1.0 and isinstance(scene.cell.width, float)
+
+
+BAD_OVERRIDES = [
+    # wrong type
+    ("material.restitution", "high", "a number with 0 < r < 1"),
+    ("material.restitution", True, "a number"),
+    ("numerics.nx", 3.5, "an integer >= 3"),
+    ("numerics.nx", "100", "an integer >= 3"),
+    ("output.variables", "height", "a non-empty list"),
+    ("output.variables", ["height", 3], "a non-empty list"),
+    ("source.position", 1, 'one of "center", "side"'),
+    # out of range
+    ("material.restitution", 1.0, "0 < r < 1"),
+    ("material.restitution", 1.5, "0 < r < 1"),
+    ("material.restitution", 0.0, "0 < r < 1"),
+    ("material.gamma", 0.0, "> 0"),
+    ("material.gamma", -1.0, "> 0"),
+    ("material.trap_energy", -1e-3, "> 0"),
+    ("material.jump_length", -2e-3, "> 0"),
+    ("source.drop_height", -0.01, ">= 0"),
+    ("source.flux", 0.0, "> 0"),
+    ("source.radius", -0.001, ">= 0"),
+    ("cell.width", -0.2, "> 0"),
+    ("numerics.nx", 2, "an integer >= 3"),
+    ("numerics.t_end", 0.0, "> 0"),
+    ("numerics.rtol", 1.0, "0 < rtol < 1"),
+    ("output.interval", -1.0, "> 0"),
+    ("output.variables", [], "a non-empty list"),
+    ("output.variables", ["height", "height"], "without repeats"),
+    ("output.variables", ["hieght"], '"height", "energy", "slope"'),
+    # non-finite
+    ("material.gamma", math.inf, "a number"),
+    ("source.drop_height", math.nan, "a number"),
+    ("cell.width", -math.inf, "a number"),
+    # unknown choices
+    ("source.position", "middle", 'one of "center", "side"'),
+    ("source.funnel", "moving", 'one of "tracking", "fixed"'),
+    ("cell.boundary", "periodic", 'one of "walls", "open"'),
+    ("numerics.solver", "magic", 'one of "auto"'),
+    # consistency
+    ("source.radius", 0.1, "smaller than half the cell width"),
+]
+
+
+@pytest.mark.parametrize(("key", "value", "allowed"), BAD_OVERRIDES)
+def test_bad_values_refused_with_one_line_naming_the_key(key: str, value: object, allowed: str) -> None:
+    with pytest.raises(SceneError) as info:
+        load_scene("lead-beads", {key: value})
+    message = str(info.value)
+    assert message.startswith(f"{key}: ")
+    assert allowed in message
+    assert "\n" not in message
+
+
+@pytest.mark.parametrize(
+    ("key", "fragment"),
+    [("material.restitutoin", "allowed keys in [material]: restitution"),
+     ("materal.restitution", "unknown section"),
+     ("numerics", "must be dotted")],
+)
+def test_unknown_override_keys_refused(key: str, fragment: str) -> None:
+    with pytest.raises(SceneError, match=None) as info:
+        load_scene("lead-beads", {key: 1.0})
+    assert str(info.value).startswith(key) and fragment in str(info.value)
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "scene.toml"
+    path.write_text(text)
+    return path
+
+
+LEAD_TOML = (Path(__file__).parents[1] / "heapflow" / "scenes" / "lead-beads.toml").read_text()
+
+
+@pytest.mark.parametrize(
+    ("edit", "key", "fragment"),
+    [
+        (lambda t: t.replace("gamma = 0.1", "gama = 0.1"), "material.gama", "unknown key"),
+        (lambda t: t.replace("[material]", "[materials]"), "materials", "unknown key or section"),
+        (lambda t: "colour = 'red'\n" + t, "colour", "unknown key or section"),
+        (lambda t: t.replace("gamma = 0.1", "gamma = nan"), "material.gamma", "a number > 0"),
+        (lambda t: t.replace("gamma = 0.1", "gamma = inf"), "material.gamma", "a number > 0"),
+        (lambda t: t.replace("gamma = 0.1\n", ""), "material.gamma", "missing; required"),
+        (lambda t: t.replace("nx = 200", "nx = 2"), "numerics.nx", "an integer >= 3"),
+        (lambda t: t.replace("restitution = 0.5", "restitution = 1"), "material.restitution", "0 < r < 1"),
+    ],
+)
+def test_bad_files_refused(tmp_path: Path, edit, key: str, fragment: str) -> None:
+    path = _write(tmp_path, edit(LEAD_TOML))
+    with pytest.raises(SceneError) as info:
+        load_scene(path)
+    message = str(info.value)
+    assert message.startswith(f"{key}: ") and fragment in message and "\n" not in message
+
+
+def test_section_that_is_not_a_table(tmp_path: Path) -> None:
+    text = LEAD_TOML.replace("[output]\n", "").replace("interval = 10.0\n", "").replace(
+        'variables = ["height", "energy", "slope"]\n', "")
+    path = _write(tmp_path, "output = 3\n" + text)
+    with pytest.raises(SceneError, match=r"^output: got 3; must be a table"):
+        load_scene(path)
+
+
+def test_malformed_toml(tmp_path: Path) -> None:
+    path = _write(tmp_path, "[material\nrestitution = 0.5\n")
+    with pytest.raises(SceneError) as info:
+        load_scene(path)
+    assert "malformed TOML" in str(info.value) and str(path) in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+def test_unknown_scene_name_and_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(SceneError, match="no built-in scene of that name; built-in scenes: glass-beads, lead-beads"):
+        load_scene("copper-beads")
+    with pytest.raises(SceneError, match="not found"):
+        load_scene(tmp_path / "nothing.toml")
+    with pytest.raises(SceneError, match="not found"):
+        load_scene(str(tmp_path / "nothing.toml"))
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [("material.restitution=0.6", ("material.restitution", 0.6)),
+     ("numerics.nx=400", ("numerics.nx", 400)),
+     ("source.position=side", ("source.position", "side")),
+     ('source.position="side"', ("source.position", "side")),
+     ('output.variables=["height"]', ("output.variables", ["height"])),
+     (" cell.width = 0.3 ", ("cell.width", 0.3))],
+)
+def test_parse_override(text: str, expected: tuple[str, object]) -> None:
+    assert parse_override(text) == expected
+
+
+def test_parse_override_needs_an_equals_sign() -> None:
+    with pytest.raises(SceneError, match="KEY=VALUE"):
+        parse_override("material.restitution")

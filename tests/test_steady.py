@@ -1,0 +1,264 @@
+"""The closed-form steady model against independent solutions of the same ODEs.
+
+References:
+* ``solve_ivp`` (DOP853, rtol 1e-13) of the paper's ODEs in x, with dh/dx = -gamma/delta;
+* ``scipy.linalg.expm`` of the 3x3 augmented matrix (E, G, h + gamma_inf s), a
+  numerical matrix exponential that knows nothing of eigenvalue regimes;
+* fourth-order finite differences of the closed form, substituted into the ODEs.
+
+Errors are measured relative to the field's scale (max |value| over the
+profile), the natural yardstick for a profile that passes through zero.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.integrate import solve_ivp
+from scipy.linalg import expm
+
+from heapflow import SteadyModel, load_scene, steady_profile
+
+
+def degenerate_gamma(r: float) -> float:
+    return (1 - r) ** 2 / (4 * r)
+
+
+# (restitution, Gamma) covering the three regimes and the edges of each
+CASES = {
+    "real-lead": (0.5, 0.1),
+    "real-elastic": (0.9, 1e-3),
+    "real-inelastic": (0.05, 0.5),
+    "real-tiny-gamma": (0.5, 1e-7),
+    "complex-lead": (0.5, 1.0),
+    "complex-elastic": (0.95, 0.2),
+    "complex-strong": (0.2, 20.0),
+    "degenerate-0.5": (0.5, degenerate_gamma(0.5)),
+    "degenerate-0.3": (0.3, degenerate_gamma(0.3)),
+    "near-degenerate-above": (0.5, degenerate_gamma(0.5) * (1 + 1e-9)),
+    "near-degenerate-below": (0.5, degenerate_gamma(0.5) * (1 - 1e-9)),
+    "near-degenerate-1e-5": (0.7, degenerate_gamma(0.7) * (1 + 1e-5)),
+    "near-degenerate-m1e-5": (0.7, degenerate_gamma(0.7) * (1 - 1e-5)),
+}
+DELTA, U = 2e-3, 1.08e-3
+
+
+def model(r: float, gamma: float, z0: float = 0.05, u: float = U, delta: float = DELTA) -> SteadyModel:
+    return SteadyModel(restitution=r, trap_energy=u, jump_length=delta, gamma=gamma, drop_height=z0)
+
+
+def span(m: SteadyModel) -> float:
+    """Distance that covers the relaxation: eight slow decay lengths (at most 2000 jumps)."""
+    return min(8 * m.xi_plus, 2000 * m.jump_length)
+
+
+def rel_err(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+
+
+def state_err(m: SteadyModel, a: np.ndarray, b: np.ndarray) -> float:
+    """Error relative to the state's own size: expm's error is eps * |A s| * |Y0|, so a
+    field that is a small difference of large parts (gamma for tiny Gamma) is judged
+    against the parts (Z0, u, gamma_inf) and not against its own small size."""
+    scale = max(np.max(np.abs(b)), m.drop_height, m.trap_energy, m.gamma_inf)
+    return float(np.max(np.abs(a - b)) / scale)
+
+
+def ode_reference(m: SteadyModel, x: np.ndarray) -> dict[str, np.ndarray]:
+    r, g, u, d = m.restitution, m.gamma, m.trap_energy, m.jump_length
+
+    def rhs(_x, y):
+        e, gam, _h = y
+        return [((r - 1) * e + r * gam) / d, g * (u - e) / d, -gam / d]
+
+    scale = max(m.drop_height, u, m.gamma_inf)
+    sol = solve_ivp(rhs, (0, x[-1]), [m.drop_height, 0.0, 0.0], method="DOP853", rtol=1e-13,
+                    atol=1e-16 * scale, t_eval=x)
+    assert sol.success
+    return {"energy": sol.y[0], "gamma": sol.y[1], "height": sol.y[2]}
+
+
+def expm_reference(m: SteadyModel, s: np.ndarray) -> dict[str, np.ndarray]:
+    r, g, u = m.restitution, m.gamma, m.trap_energy
+    a = np.array([[r - 1, r, 0.0], [-g, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    y0 = np.array([m.drop_height - u, -m.gamma_inf, 0.0])
+    ys = np.array([expm(a * si) @ y0 for si in s])
+    return {
+        "energy": u + ys[:, 0],
+        "gamma": m.gamma_inf + ys[:, 1],
+        "height": ys[:, 2] - m.gamma_inf * s,
+    }
+
+
+@pytest.mark.parametrize("z0", [0.0, U, 0.05])
+@pytest.mark.parametrize("case", list(CASES))
+def test_against_numerical_integration(case: str, z0: float) -> None:
+    """Issue 2: analytic and numerically integrated profiles agree to 1e-8 relative.
+
+    DOP853 at rtol 1e-13 carries a global error of order 1e-11 over these
+    spans, so 1e-8 leaves three orders of margin for the reference itself.
+    """
+    r, g = CASES[case]
+    m = model(r, g, z0)
+    x = np.linspace(0, span(m), 801)
+    got = m.solve(x)
+    ref = ode_reference(m, x)
+    for name in ("energy", "gamma", "height"):
+        assert rel_err(got[name], ref[name]) < 1e-8, name
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_against_matrix_exponential(case: str) -> None:
+    """Tighter: expm is accurate to a few ulps times the matrix norm, so 1e-12 holds."""
+    r, g = CASES[case]
+    m = model(r, g)
+    s = np.linspace(0, span(m) / m.jump_length, 201)
+    got = m.solve(s * m.jump_length)
+    ref = expm_reference(m, s)
+    for name in ("energy", "gamma", "height"):
+        assert state_err(m, got[name], ref[name]) < 1e-12, name
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    r=st.floats(0.01, 0.99),
+    log_gamma=st.floats(-6, 2),
+    z0=st.floats(0.0, 0.2),
+    s_max=st.floats(1e-3, 60.0),
+)
+def test_property_against_matrix_exponential(r: float, log_gamma: float, z0: float, s_max: float) -> None:
+    m = model(r, 10.0**log_gamma, z0)
+    s = np.linspace(0, s_max, 7)
+    got = m.solve(s * m.jump_length)
+    ref = expm_reference(m, s)
+    for name in ("energy", "gamma", "height"):
+        scale = max(np.max(np.abs(ref[name])), z0, U, m.gamma_inf * s_max)
+        assert np.max(np.abs(got[name] - ref[name])) <= 1e-11 * scale, name
+
+
+@settings(max_examples=200, deadline=None)
+@given(r=st.floats(0.02, 0.98), rel=st.floats(-1e-3, 1e-3), s_max=st.floats(0.1, 80.0))
+def test_property_near_degenerate(r: float, rel: float, s_max: float) -> None:
+    """No loss of precision as the eigenvalues merge: 1e-12 against expm right at the switch."""
+    m = model(r, degenerate_gamma(r) * (1 + rel))
+    s = np.linspace(0, s_max, 9)
+    got = m.solve(s * m.jump_length)
+    ref = expm_reference(m, s)
+    for name in ("energy", "gamma", "height"):
+        assert state_err(m, got[name], ref[name]) < 1e-12, name
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_series_switch_is_seamless(sign: int) -> None:
+    """At |q| s = 1e-2 the series and the difference quotient for b1 agree.
+
+    The quotient loses log10(1/(q s)) = 2 digits there, so they agree to ~1e-14.
+    Real (sign 1) and complex (sign -1) sides of the degenerate point.
+    """
+    from heapflow import steady
+
+    r = 0.5
+    m = model(r, degenerate_gamma(r) * (1 - sign * 1e-6))  # |q| ~ 3.5e-4
+    q = math.sqrt(abs(m.discriminant))
+    s = np.array([steady._SERIES_BELOW / q])
+    lam_p, lam_m = m.eigenvalues
+    if sign > 0:
+        fp, fm = np.expm1(lam_p.real * s) / lam_p.real, np.expm1(lam_m.real * s) / lam_m.real
+        direct = (fp - fm) / (2 * q)
+    else:
+        mm, w = lam_p.real, lam_p.imag
+        direct = (np.exp(mm * s) * (mm * np.sin(w * s) - w * np.cos(w * s)) + w) / (w * (mm * mm + w * w))
+    series = m._b1_series(s, m.discriminant)
+    assert series[0] == pytest.approx(direct[0], rel=1e-12)
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_substitution_into_odes(case: str) -> None:
+    """Fourth-order central differences of the formula satisfy the ODEs.
+
+    With step k (in jumps) the truncation error is k^4/30 |Y^(5)| <= k^4 rho^5 |Y|
+    and rounding adds eps |Y| / k; k = 1e-2 keeps both below 1e-9 |Y| for rho <= 5.
+    """
+    r, g = CASES[case]
+    m = model(r, g)
+    d = m.jump_length
+    k = 1e-2 * d / max(1.0, math.sqrt(r * g))  # keep k * rho small for strong Gamma
+    x = np.linspace(2 * k, span(m), 301)
+
+    def deriv(name: str) -> np.ndarray:
+        f = {o: m.solve(x + o * k)[name] for o in (-2, -1, 1, 2)}
+        return (f[-2] - 8 * f[-1] + 8 * f[1] - f[2]) / (12 * k)
+
+    sol = m.solve(x)
+    res_e = d * deriv("energy") - ((r - 1) * sol["energy"] + r * sol["gamma"])
+    res_g = d * deriv("gamma") - g * (m.trap_energy - sol["energy"])
+    res_h = d * deriv("height") + sol["gamma"]
+    scale = max(np.max(np.abs(sol["energy"])), np.max(np.abs(sol["gamma"])))
+    for res in (res_e, res_g, res_h):
+        assert np.max(np.abs(res)) < 1e-8 * scale
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_boundary_values_and_far_field(case: str) -> None:
+    r, g = CASES[case]
+    m = model(r, g)
+    out = m.solve(np.array([0.0, 40 * m.xi_plus]))
+    assert out["energy"][0] == pytest.approx(m.drop_height, rel=1e-15)
+    assert out["gamma"][0] == pytest.approx(0.0, abs=1e-18)
+    assert out["height"][0] == 0.0
+    # forty decay lengths: deviations have fallen by e^-40 of their start
+    assert out["slope"][1] == pytest.approx(m.theta_c, rel=1e-12, abs=1e-12 * m.drop_height / m.jump_length)
+    assert out["energy"][1] == pytest.approx(m.trap_energy, rel=1e-12, abs=1e-14)
+
+
+def test_constants_of_the_lead_scene() -> None:
+    """theta_c = (1-r)u/(r delta) = 0.54, and the eigenvalues solve lambda^2 - (r-1) lambda + r Gamma = 0."""
+    m = SteadyModel.from_scene(load_scene("lead-beads"))
+    assert m.theta_c == pytest.approx(0.54, rel=1e-12)
+    assert m.regime == "real"
+    for lam in m.eigenvalues:
+        assert abs(lam**2 - (m.restitution - 1) * lam + m.restitution * m.gamma) < 1e-15
+    assert m.xi_plus > m.xi_minus > 0
+    assert m.xi_plus == pytest.approx(-m.jump_length / m.eigenvalues[0].real)
+
+
+def test_lead_scene_rim() -> None:
+    """Z0 > u makes the slope start negative: the lead heap's rim stands about 7.7 cm above the centre."""
+    ds = steady_profile(load_scene("lead-beads", {"numerics.nx": 4000}))
+    assert float(ds["height"].max()) == pytest.approx(0.0767, abs=5e-4)
+    assert float(ds["slope"].isel(x=ds.sizes["x"] // 2)) < 0
+
+
+def test_regimes_and_reported_lengths() -> None:
+    complex_model = model(0.5, 1.0)
+    assert complex_model.regime == "complex"
+    lp, lm = complex_model.eigenvalues
+    assert lp == pytest.approx(lm.conjugate())
+    assert complex_model.xi_plus == pytest.approx(complex_model.xi_minus)
+    assert complex_model.wavelength == pytest.approx(2 * math.pi * DELTA / lp.imag)
+    assert model(0.5, degenerate_gamma(0.5)).regime == "degenerate"
+    assert model(0.5, 0.1).wavelength is None
+
+
+def test_tiny_gamma_keeps_slow_eigenvalue() -> None:
+    """lambda_+ ~ -r Gamma / (1 - r) for tiny Gamma, computed without cancellation."""
+    r, g = 0.5, 1e-12
+    lam_plus = model(r, g).eigenvalues[0].real
+    assert lam_plus == pytest.approx(-r * g / (1 - r), rel=1e-9)
+
+
+def test_negative_distance_refused() -> None:
+    with pytest.raises(ValueError, match="distance"):
+        model(0.5, 0.1).solve([-1.0])
+
+
+def test_profile_on_cell_is_symmetric_for_centre_pour() -> None:
+    ds = steady_profile(load_scene("lead-beads"))
+    h = ds["height"].values
+    np.testing.assert_allclose(h, h[::-1], rtol=0, atol=1e-15)
+    side = steady_profile(load_scene("glass-beads"))
+    np.testing.assert_allclose(side["distance"].values, side["x"].values)
