@@ -26,7 +26,11 @@ class _Parser(argparse.ArgumentParser):
 def _scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scene", metavar="SCENE", help="built-in scene name (see `heapflow scenes`) or path to a TOML file")
     p.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
         help="override a scene key, e.g. --set material.restitution=0.6 (repeatable)",
     )
     p.add_argument("-o", "--output", metavar="FILE.nc", help="netCDF file to write")
@@ -70,13 +74,21 @@ def _cmd_scenes(args: argparse.Namespace) -> int:
     return 0
 
 
+def _stamp(ds: Any, args: argparse.Namespace) -> Any:
+    """Record the command as typed in the file's history."""
+    from .output import history_line
+
+    ds.attrs["history"] = history_line(" ".join(["heapflow", *args.argv]))
+    return ds
+
+
 def _cmd_steady(args: argparse.Namespace) -> int:
     from .output import write_netcdf
     from .steady import steady_profile
 
     scene = _load(args)
     path = Path(args.output) if args.output else _default_output(scene, "-steady")
-    write_netcdf(steady_profile(scene), path)
+    write_netcdf(_stamp(steady_profile(scene), args), path)
     print(f"wrote {path}")
     return 0
 
@@ -89,7 +101,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     path = Path(args.output) if args.output else _default_output(scene, "")
     if not args.quiet:
         print("note: the transient model is not implemented yet; writing the analytic steady profile", file=sys.stderr)
-    write_netcdf(steady_profile(scene), path)
+    write_netcdf(_stamp(steady_profile(scene), args), path)
     if not args.quiet:
         print(f"wrote {path}")
     return 0
@@ -127,8 +139,10 @@ def summary(ds: Any, scene: Any) -> str:
         h = ds["height"]
         if "t" in h.dims:
             h = h.isel(t=-1)
-        lines.append(f"  height     min {float(h.min()):.4g} m, max {float(h.max()):.4g} m, "
-                     f"relief {float(h.max() - h.min()):.4g} m")
+        lines.append(
+            f"  height     min {float(h.min()):.4g} m, max {float(h.max()):.4g} m, "
+            f"relief {float(h.max() - h.min()):.4g} m"
+        )
     if "regime" in ds.attrs:
         lines.append(f"  regime     {ds.attrs['regime']} eigenvalues")
     return "\n".join(lines)
@@ -140,7 +154,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .scene import SceneError
 
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
+    args.argv = argv
     commands = {"scenes": _cmd_scenes, "steady": _cmd_steady, "run": _cmd_run, "show": _cmd_show}
     try:
         return commands[args.command](args)

@@ -43,9 +43,9 @@ class CellGrid:
     @property
     def x(self) -> NDArray[np.float64]:
         """Cell centres (m), 0 at the left wall."""
-        return (np.arange(self.nx) + 0.5) * self.dx
+        return (np.arange(self.nx, dtype=np.float64) + 0.5) * self.dx
 
     @property
     def distance(self) -> NDArray[np.float64]:
         """Distance of each cell centre from the source (m)."""
-        return np.abs(self.x - self.source_x)
+        return np.asarray(np.abs(self.x - self.source_x), dtype=np.float64)

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
-import sys
 import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -53,20 +52,21 @@ def _version() -> str:
     return __version__
 
 
-def _command_line() -> str:
-    argv = [Path(sys.argv[0]).name, *sys.argv[1:]] if sys.argv and sys.argv[0] else ["python"]
-    return " ".join(argv)
+def history_line(command: str) -> str:
+    """One CF history entry: UTC time stamp and the command that made the data."""
+    now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+    return f"{now} {command}"
 
 
 def global_attributes(scene: Scene, title: str, product: str) -> dict[str, str]:
-    """CF global attributes for a file made from ``scene``."""
-    now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+    """CF global attributes for a file made from ``scene`` (history names the Python call;
+    the command line replaces it with the command as typed)."""
     return {
         "Conventions": CONVENTIONS,
         "title": title,
         "institution": "heapflow",
         "source": f"heapflow {_version()}",
-        "history": f"{now} {_command_line()}",
+        "history": history_line(f"heapflow.{product}(load_scene({scene.name!r}))"),
         "references": REFERENCE,
         "product": product,
         "scene_name": scene.name,
@@ -94,9 +94,7 @@ def _select_fields(scene: Scene, fields: dict[str, Any]) -> dict[str, Any]:
     return {name: fields[name] for name in scene.output.variables if name in fields}
 
 
-def steady_dataset(
-    scene: Scene, grid: CellGrid, model: SteadyModel, fields: dict[str, np.ndarray]
-) -> xr.Dataset:
+def steady_dataset(scene: Scene, grid: CellGrid, model: SteadyModel, fields: dict[str, np.ndarray]) -> xr.Dataset:
     """Dataset of the analytic steady profile (see :func:`heapflow.steady_profile`)."""
     coords = {"x": ("x", grid.x), "distance": ("x", grid.distance)}
     data: dict[str, Any] = {name: ("x", values) for name, values in _select_fields(scene, fields).items()}

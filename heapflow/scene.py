@@ -106,48 +106,68 @@ def _str(description: str, *choices: str, default: str) -> KeySpec:
 
 SCHEMA: dict[str, dict[str, KeySpec]] = {
     "material": {
-        "restitution": _num("1", "with 0 < r < 1", lambda v: 0 < v < 1,
-                            "effective restitution coefficient r of a jump"),
-        "trap_energy": _num("m", "> 0 (m)", lambda v: v > 0,
-                            "trapping energy per unit weight u below which a grain stops"),
+        "restitution": _num(
+            "1", "with 0 < r < 1", lambda v: 0 < v < 1, "effective restitution coefficient r of a jump"
+        ),
+        "trap_energy": _num(
+            "m", "> 0 (m)", lambda v: v > 0, "trapping energy per unit weight u below which a grain stops"
+        ),
         "jump_length": _num("m", "> 0 (m)", lambda v: v > 0, "characteristic jump length delta of a flowing grain"),
-        "gamma": _num("1", "> 0", lambda v: v > 0, "phenomenological slope-relaxation coefficient Gamma of the closure"),
+        "gamma": _num(
+            "1", "> 0", lambda v: v > 0, "phenomenological slope-relaxation coefficient Gamma of the closure"
+        ),
     },
     "source": {
-        "drop_height": _num("m", ">= 0 (m)", lambda v: v >= 0,
-                            "fall height Z0 from the funnel to the heap top; impact energy per unit weight e0 = Z0"),
-        "flux": _num("m2 s-1", "> 0 (m2 s-1)", lambda v: v > 0,
-                     "area flux W into the cell's cross-section: volume flux / (thickness * packing fraction)"),
+        "drop_height": _num(
+            "m",
+            ">= 0 (m)",
+            lambda v: v >= 0,
+            "fall height Z0 from the funnel to the heap top; impact energy per unit weight e0 = Z0",
+        ),
+        "flux": _num(
+            "m2 s-1",
+            "> 0 (m2 s-1)",
+            lambda v: v > 0,
+            "area flux W into the cell's cross-section: volume flux / (thickness * packing fraction)",
+        ),
         "position": _str("where grains are poured", "center", "side", default="center"),
-        "funnel": _str("tracking: Z0 stays constant; fixed: Z0 falls as the heap rises", "tracking", "fixed",
-                       default="tracking"),
-        "radius": _num("m", ">= 0 (m)", lambda v: v >= 0,
-                       "funnel radius over which the source is spread (0: a point)", default=0.0),
+        "funnel": _str(
+            "tracking: Z0 stays constant; fixed: Z0 falls as the heap rises", "tracking", "fixed", default="tracking"
+        ),
+        "radius": _num(
+            "m", ">= 0 (m)", lambda v: v >= 0, "funnel radius over which the source is spread (0: a point)", default=0.0
+        ),
     },
     "cell": {
         "width": _num("m", "> 0 (m)", lambda v: v > 0, "width of the Hele-Shaw cell"),
         "boundary": _str("walls: closed cell; open: grains leave at the edges", "walls", "open", default="walls"),
     },
     "numerics": {
-        "nx": KeySpec("int", "1", "number of grid cells across the cell", "an integer >= 3", lambda v: v >= 3,
-                      default=200),
+        "nx": KeySpec(
+            "int", "1", "number of grid cells across the cell", "an integer >= 3", lambda v: v >= 3, default=200
+        ),
         "solver": _str("time stepper", *SOLVERS, default="auto"),
-        "t_end": _num("s", "> 0 (s)", lambda v: v > 0, "simulated time at which a run stops at the latest",
-                      default=2000.0),
-        "rtol": _num("1", "with 0 < rtol < 1", lambda v: 0 < v < 1, "relative tolerance of adaptive steppers",
-                     default=1e-6),
+        "t_end": _num(
+            "s", "> 0 (s)", lambda v: v > 0, "simulated time at which a run stops at the latest", default=2000.0
+        ),
+        "rtol": _num(
+            "1", "with 0 < rtol < 1", lambda v: 0 < v < 1, "relative tolerance of adaptive steppers", default=1e-6
+        ),
         "atol": _num("m", "> 0 (m)", lambda v: v > 0, "absolute tolerance of adaptive steppers", default=1e-9),
     },
     "output": {
         "interval": _num("s", "> 0 (s)", lambda v: v > 0, "simulated time between two snapshots", default=10.0),
         "variables": KeySpec(
-            "list[str]", "", "fields written to the output file",
+            "list[str]",
+            "",
+            "fields written to the output file",
             "a non-empty list without repeats drawn from " + ", ".join(f'"{c}"' for c in OUTPUT_FIELDS),
             lambda v: bool(v) and len(set(v)) == len(v) and all(n in OUTPUT_FIELDS for n in v),
             default=list(OUTPUT_FIELDS),
         ),
     },
 }
+
 
 def _any(value: Any) -> bool:
     return True
@@ -156,8 +176,9 @@ def _any(value: Any) -> bool:
 #: Top-level keys: free text that travels with the scene.
 TOP_LEVEL: dict[str, KeySpec] = {
     "title": KeySpec("str", "", "one-line title of the scene", "a string", _any, default=""),
-    "description": KeySpec("str", "", "what the scene is and where its numbers come from", "a string", _any,
-                           default=""),
+    "description": KeySpec(
+        "str", "", "what the scene is and where its numbers come from", "a string", _any, default=""
+    ),
 }
 
 
@@ -304,9 +325,7 @@ def _build(data: Mapping[str, Any], name: str) -> Scene:
             raise SceneError(section, f"got {raw!r}; must be a table [{section}]")
         for key in raw:
             if key not in specs:
-                raise SceneError(
-                    f"{section}.{key}", f"unknown key; allowed keys in [{section}]: " + ", ".join(specs)
-                )
+                raise SceneError(f"{section}.{key}", f"unknown key; allowed keys in [{section}]: " + ", ".join(specs))
         values = {}
         for key, spec in specs.items():
             dotted = f"{section}.{key}"
@@ -330,7 +349,8 @@ def _check_consistency(scene: Scene) -> None:
         where = "half the cell width" if scene.source.position == "center" else "the cell width"
         raise SceneError(
             "source.radius",
-            f"got {scene.source.radius!r}; must be smaller than {where} ({reach!r} m) for a {scene.source.position} pour",
+            f"got {scene.source.radius!r}; must be smaller than {where} "
+            f"({reach!r} m) for a {scene.source.position} pour",
         )
 
 
@@ -387,7 +407,8 @@ def _read_source(name_or_path: str | Path) -> tuple[str, str, str]:
             return text_name, f"built-in scene {text_name}", builtin.read_text(encoding="utf-8")
         raise SceneError(
             f"scene {text_name!r}",
-            "no built-in scene of that name; built-in scenes: " + ", ".join(builtin_scenes())
+            "no built-in scene of that name; built-in scenes: "
+            + ", ".join(builtin_scenes())
             + " (or give the path to a .toml file)",
         )
     path = Path(name_or_path)
@@ -408,7 +429,9 @@ def scene_from_toml(text: str, name: str = "<string>") -> Scene:
     return _build(data, name)
 
 
-def load_scene(name_or_path: str | Path, overrides: Mapping[str, Any] | Iterable[tuple[str, Any]] | None = None) -> Scene:
+def load_scene(
+    name_or_path: str | Path, overrides: Mapping[str, Any] | Iterable[tuple[str, Any]] | None = None
+) -> Scene:
     """Load and validate a scene.
 
     Parameters

@@ -30,15 +30,18 @@ VARIABLES: dict[str, Variable] = {
     "t": Variable("s", "simulation time", "time since pouring started"),
     # fields
     "height": Variable(
-        "m", "height of the heap surface",
+        "m",
+        "height of the heap surface",
         "steady profile: relative to the surface at the source, h(source) = 0",
     ),
     "energy": Variable(
-        "m", "kinetic energy per unit weight of the flowing grains",
+        "m",
+        "kinetic energy per unit weight of the flowing grains",
         "e / (m g); equals the drop height Z0 at the source and tends to the trap energy u",
     ),
     "slope": Variable(
-        "1", "downhill surface slope away from the source",
+        "1",
+        "downhill surface slope away from the source",
         "-dh/d(distance) = gamma / delta; tends to theta_c",
     ),
     # constants of the steady model
@@ -46,14 +49,16 @@ VARIABLES: dict[str, Variable] = {
     "xi_plus": Variable("m", "decay length of the slow relaxation mode", "xi_+ = -delta / Re(lambda_+)"),
     "xi_minus": Variable("m", "decay length of the fast relaxation mode", "xi_- = -delta / Re(lambda_-)"),
     "eigenvalue_plus_real": Variable(
-        "1", "real part of the eigenvalue lambda_+ of the relaxation matrix",
+        "1",
+        "real part of the eigenvalue lambda_+ of the relaxation matrix",
         "lambda = (r - 1 +- sqrt((1 - r)^2 - 4 r Gamma)) / 2, per jump length",
     ),
     "eigenvalue_plus_imag": Variable(
         "1", "imaginary part of the eigenvalue lambda_+ of the relaxation matrix", "zero unless (1-r)^2 < 4 r Gamma"
     ),
     "eigenvalue_minus_real": Variable(
-        "1", "real part of the eigenvalue lambda_- of the relaxation matrix",
+        "1",
+        "real part of the eigenvalue lambda_- of the relaxation matrix",
         "lambda = (r - 1 +- sqrt((1 - r)^2 - 4 r Gamma)) / 2, per jump length",
     ),
     "eigenvalue_minus_imag": Variable(

@@ -76,8 +76,13 @@ def test_toml_round_trip_of_builtins(tmp_path: Path) -> None:
 def test_toml_round_trip_property(r: float, u: float, z0: float, nx: int, title: str) -> None:
     scene = load_scene(
         "lead-beads",
-        {"material.restitution": r, "material.trap_energy": u, "source.drop_height": z0, "numerics.nx": nx,
-         "title": title},
+        {
+            "material.restitution": r,
+            "material.trap_energy": u,
+            "source.drop_height": z0,
+            "numerics.nx": nx,
+            "title": title,
+        },
     )
     assert scene_from_toml(scene.to_toml(), scene.name) == scene
 
@@ -142,9 +147,11 @@ def test_bad_values_refused_with_one_line_naming_the_key(key: str, value: object
 
 @pytest.mark.parametrize(
     ("key", "fragment"),
-    [("material.restitutoin", "allowed keys in [material]: restitution"),
-     ("materal.restitution", "unknown section"),
-     ("numerics", "must be dotted")],
+    [
+        ("material.restitutoin", "allowed keys in [material]: restitution"),
+        ("materal.restitution", "unknown section"),
+        ("numerics", "must be dotted"),
+    ],
 )
 def test_unknown_override_keys_refused(key: str, fragment: str) -> None:
     with pytest.raises(SceneError, match=None) as info:
@@ -183,8 +190,11 @@ def test_bad_files_refused(tmp_path: Path, edit, key: str, fragment: str) -> Non
 
 
 def test_section_that_is_not_a_table(tmp_path: Path) -> None:
-    text = LEAD_TOML.replace("[output]\n", "").replace("interval = 10.0\n", "").replace(
-        'variables = ["height", "energy", "slope"]\n', "")
+    text = (
+        LEAD_TOML.replace("[output]\n", "")
+        .replace("interval = 10.0\n", "")
+        .replace('variables = ["height", "energy", "slope"]\n', "")
+    )
     path = _write(tmp_path, "output = 3\n" + text)
     with pytest.raises(SceneError, match=r"^output: got 3; must be a table"):
         load_scene(path)
@@ -209,12 +219,14 @@ def test_unknown_scene_name_and_missing_file(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     ("text", "expected"),
-    [("material.restitution=0.6", ("material.restitution", 0.6)),
-     ("numerics.nx=400", ("numerics.nx", 400)),
-     ("source.position=side", ("source.position", "side")),
-     ('source.position="side"', ("source.position", "side")),
-     ('output.variables=["height"]', ("output.variables", ["height"])),
-     (" cell.width = 0.3 ", ("cell.width", 0.3))],
+    [
+        ("material.restitution=0.6", ("material.restitution", 0.6)),
+        ("numerics.nx=400", ("numerics.nx", 400)),
+        ("source.position=side", ("source.position", "side")),
+        ('source.position="side"', ("source.position", "side")),
+        ('output.variables=["height"]', ("output.variables", ["height"])),
+        (" cell.width = 0.3 ", ("cell.width", 0.3)),
+    ],
 )
 def test_parse_override(text: str, expected: tuple[str, object]) -> None:
     assert parse_override(text) == expected

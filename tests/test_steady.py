@@ -76,8 +76,9 @@ def ode_reference(m: SteadyModel, x: np.ndarray) -> dict[str, np.ndarray]:
         return [((r - 1) * e + r * gam) / d, g * (u - e) / d, -gam / d]
 
     scale = max(m.drop_height, u, m.gamma_inf)
-    sol = solve_ivp(rhs, (0, x[-1]), [m.drop_height, 0.0, 0.0], method="DOP853", rtol=1e-13,
-                    atol=1e-16 * scale, t_eval=x)
+    sol = solve_ivp(
+        rhs, (0, x[-1]), [m.drop_height, 0.0, 0.0], method="DOP853", rtol=1e-13, atol=1e-16 * scale, t_eval=x
+    )
     assert sol.success
     return {"energy": sol.y[0], "gamma": sol.y[1], "height": sol.y[2]}
 

@@ -1,0 +1,120 @@
+"""Output layer: variable declarations, netCDF round trip, file errors, CF compliance."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from heapflow import OutputFileError, load_scene, open_output, scene_of, steady_profile, write_netcdf
+from heapflow.output import annotate
+from heapflow.variables import VARIABLES
+
+SCENE_CASES = {
+    "lead": ("lead-beads", {}),
+    "glass": ("glass-beads", {}),
+    "complex": ("lead-beads", {"material.gamma": 1.0}),
+    "height-only": ("lead-beads", {"output.variables": ["height"]}),
+}
+
+
+def test_every_declared_variable_has_units_long_name_and_comment() -> None:
+    for name, decl in VARIABLES.items():
+        assert decl.units, name
+        assert decl.long_name, name
+        assert decl.comment, name
+
+
+def test_undeclared_variable_is_refused() -> None:
+    ds = xr.Dataset({"mystery": ("x", np.zeros(3))}, coords={"x": ("x", np.arange(3.0))})
+    with pytest.raises(KeyError, match="mystery"):
+        annotate(ds)
+
+
+@pytest.mark.parametrize("case", list(SCENE_CASES))
+def test_written_variables_are_declared_and_annotated(case: str) -> None:
+    name, overrides = SCENE_CASES[case]
+    ds = steady_profile(load_scene(name, overrides))
+    for var in ds.variables:
+        assert var in VARIABLES
+        assert ds[var].attrs["units"] == VARIABLES[str(var)].units
+        assert ds[var].attrs["long_name"]
+    for key in ("Conventions", "title", "history", "source", "scene"):
+        assert ds.attrs[key]
+    assert ds.attrs["source"].startswith("heapflow ")
+
+
+def test_output_variables_select_fields() -> None:
+    ds = steady_profile(load_scene("lead-beads", {"output.variables": ["height"]}))
+    assert "height" in ds and "energy" not in ds and "slope" not in ds
+
+
+@pytest.mark.parametrize("case", list(SCENE_CASES))
+def test_netcdf_round_trip_keeps_values_and_attributes(tmp_path: Path, case: str) -> None:
+    name, overrides = SCENE_CASES[case]
+    scene = load_scene(name, overrides)
+    ds = steady_profile(scene)
+    path = write_netcdf(ds, tmp_path / "out.nc")
+    with open_output(path) as back:
+        xr.testing.assert_identical(back.load(), ds)
+        assert scene_of(back) == scene
+    assert not list(tmp_path.glob("*.part"))
+
+
+def test_coordinates_have_no_fill_value(tmp_path: Path) -> None:
+    import netCDF4
+
+    path = write_netcdf(steady_profile(load_scene("lead-beads")), tmp_path / "s.nc")
+    with netCDF4.Dataset(path) as nc:
+        for name in ("x", "distance"):
+            assert "_FillValue" not in nc.variables[name].ncattrs()
+
+
+def test_failed_write_leaves_no_file(tmp_path: Path) -> None:
+    ds = steady_profile(load_scene("lead-beads"))
+    ds["height"].attrs["bad"] = object()  # netCDF cannot store this attribute
+    with pytest.raises(TypeError):
+        write_netcdf(ds, tmp_path / "s.nc")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_write_into_missing_folder_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(OutputFileError, match="does not exist"):
+        write_netcdf(steady_profile(load_scene("lead-beads")), tmp_path / "no" / "s.nc")
+
+
+def test_open_refuses_missing_corrupt_and_foreign_files(tmp_path: Path) -> None:
+    with pytest.raises(OutputFileError, match="not found"):
+        open_output(tmp_path / "missing.nc")
+    junk = tmp_path / "junk.nc"
+    junk.write_bytes(b"this is not netCDF")
+    with pytest.raises(OutputFileError, match="not a readable netCDF file"):
+        open_output(junk)
+    good = write_netcdf(steady_profile(load_scene("lead-beads")), tmp_path / "good.nc")
+    truncated = tmp_path / "truncated.nc"
+    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    with pytest.raises(OutputFileError):
+        open_output(truncated)
+    foreign = tmp_path / "foreign.nc"
+    xr.Dataset({"a": ("x", [1.0, 2.0])}).to_netcdf(foreign)
+    with pytest.raises(OutputFileError, match="not a heapflow file"):
+        open_output(foreign)
+
+
+@pytest.mark.parametrize("case", list(SCENE_CASES))
+def test_cf_compliance(tmp_path: Path, case: str) -> None:
+    """cf:1.11 at strict criteria: every check passes, warnings included (exit status 0)."""
+    pytest.importorskip("compliance_checker", reason="compliance-checker runs in `tox -e cf`")
+    beside = Path(sys.executable).parent / "cchecker.py"
+    checker = str(beside) if beside.is_file() else shutil.which("cchecker.py")
+    assert checker, "compliance-checker is installed but cchecker.py is not on PATH"
+    name, overrides = SCENE_CASES[case]
+    path = write_netcdf(steady_profile(load_scene(name, overrides)), tmp_path / "s.nc")
+    proc = subprocess.run([checker, "-t", "cf:1.11", "-c", "strict", str(path)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout
+    assert "All tests passed!" in proc.stdout
