@@ -171,7 +171,8 @@ class SteadyModel:
             qs = np.zeros_like(s)
         near = qs < _SERIES_BELOW
         if np.any(near):
-            b1 = np.where(near, self._b1_series(s, q2), b1)
+            b1 = np.array(b1, copy=True)
+            b1[near] = self._b1_series(s[near], q2)
         return a0, b0, a1, b1
 
     def _b1_series(self, s: NDArray[np.float64], q2: float) -> NDArray[np.float64]:
@@ -199,7 +200,7 @@ class SteadyModel:
         if np.any(x < 0) or not np.all(np.isfinite(x)):
             raise ValueError("distance must be finite and >= 0")
         r, gam, delta = self.restitution, self.gamma, self.jump_length
-        s = x / delta
+        s = x.reshape(-1) / delta
         e0 = self.drop_height - self.trap_energy  # E(0)
         g0 = -self.gamma_inf  # G(0), from gamma(0) = 0
         m = self._m
@@ -208,12 +209,13 @@ class SteadyModel:
         g_dev = a0 * g0 + b0 * (-gam * e0 - m * g0)
         g_int = a1 * g0 + b1 * (-gam * e0 - m * g0)
         gamma = self.gamma_inf + g_dev
-        return {
+        out = {
             "energy": self.trap_energy + e_dev,
             "gamma": gamma,
             "slope": gamma / delta,
             "height": -self.gamma_inf * s - g_int,
         }
+        return {name: values.reshape(x.shape) for name, values in out.items()}
 
 
 def steady_profile(scene: Scene):  # -> xarray.Dataset (imported lazily by callers)

@@ -263,3 +263,49 @@ def test_profile_on_cell_is_symmetric_for_centre_pour() -> None:
     np.testing.assert_allclose(h, h[::-1], rtol=0, atol=1e-15)
     side = steady_profile(load_scene("glass-beads"))
     np.testing.assert_allclose(side["distance"].values, side["x"].values)
+
+
+@pytest.mark.parametrize("case", ["real-lead", "real-elastic", "real-inelastic"])
+def test_modal_form_matches(case: str) -> None:
+    """The modal sum of docs/model.md (the paper's form, corrected) equals the code's a/b form."""
+    r, g = CASES[case]
+    m = model(r, g)
+    lp, lm = (lam.real for lam in m.eigenvalues)
+    e0 = m.drop_height - m.trap_energy
+    e_plus = ((1 - r) * m.trap_energy - lp * e0) / (lm - lp)
+    e_minus = (lm * e0 - (1 - r) * m.trap_energy) / (lm - lp)
+    g_plus, g_minus = -g * e_plus / lp, -g * e_minus / lm
+    x = np.linspace(0, span(m), 101)
+    s = x / m.jump_length
+    h = -m.theta_c * x - (g_plus / lp * np.expm1(lp * s) + g_minus / lm * np.expm1(lm * s))
+    energy = m.trap_energy + e_plus * np.exp(lp * s) + e_minus * np.exp(lm * s)
+    got = m.solve(x)
+    assert rel_err(got["height"], h) < 1e-12
+    assert rel_err(got["energy"], energy) < 1e-12
+
+
+@pytest.mark.parametrize(
+    ("r", "g"),
+    [(1e-6, 0.1), (1 - 1e-9, 0.1), (0.5, 1e-12), (0.5, 1e6), (1e-6, 1e6), (1 - 1e-9, 1e-12)],
+)
+def test_extreme_parameters_stay_finite(r: float, g: float) -> None:
+    """No overflow, underflow to NaN or division by zero at the edges of the parameter space,
+    out to a million jumps; far away the slope is theta_c and the energy u."""
+    m = model(r, g)
+    x = m.jump_length * np.array([0.0, 1e-6, 1.0, 1e3, 1e6])
+    out = m.solve(x)
+    for name, values in out.items():
+        assert np.all(np.isfinite(values)), name
+    if m.xi_plus < 1e3 * m.jump_length:  # relaxed by a million jumps
+        assert out["slope"][-1] == pytest.approx(m.theta_c, rel=1e-9)
+        assert out["energy"][-1] == pytest.approx(m.trap_energy, rel=1e-9)
+
+
+def test_scalar_and_shaped_distances() -> None:
+    m = model(0.5, degenerate_gamma(0.5))  # the series branch runs at every point
+    grid = np.array([[0.0, 1e-3], [2e-3, 5e-2]])
+    out = m.solve(grid)
+    assert out["height"].shape == (2, 2)
+    scalar = m.solve(5e-2)
+    assert scalar["height"].shape == ()
+    assert float(scalar["height"]) == out["height"][1, 1]
