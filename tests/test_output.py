@@ -118,3 +118,12 @@ def test_cf_compliance(tmp_path: Path, case: str) -> None:
     proc = subprocess.run([checker, "-t", "cf:1.11", "-c", "strict", str(path)], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout
     assert "All tests passed!" in proc.stdout
+
+
+def test_written_file_has_ordinary_permissions(tmp_path: Path) -> None:
+    import os
+
+    path = write_netcdf(steady_profile(load_scene("lead-beads")), tmp_path / "s.nc")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask
