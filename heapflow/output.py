@@ -172,3 +172,104 @@ def scene_of(ds: xr.Dataset) -> Scene:
     from .scene import scene_from_toml
 
     return scene_from_toml(str(ds.attrs["scene"]), name=str(ds.attrs.get("scene_name", "<file>")))
+
+
+# --------------------------------------------------------------------------
+# time series: snapshots streamed during a run
+# --------------------------------------------------------------------------
+
+#: Output variables that are time series of one value (the rest are fields on x).
+TIME_SERIES = ("drop_height",)
+
+
+class SnapshotFile:
+    """A netCDF4 file that grows along ``t`` as snapshots arrive.
+
+    Created with its coordinates, empty variables and the global attributes
+    (``stop_reason = "running"``); every :meth:`append` writes one time and
+    syncs to disk, so an interrupted run keeps all snapshots written so far;
+    :meth:`finish` adds the derived results and the final attributes.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], attrs: dict[str, str], grid: CellGrid,
+                 names: tuple[str, ...]) -> None:
+        import netCDF4
+
+        self.path = Path(path)
+        folder = self.path.parent if str(self.path.parent) else Path(".")
+        if not folder.is_dir():
+            raise OutputFileError(f"output {str(self.path)!r}: folder {str(folder)!r} does not exist")
+        try:
+            self.nc = netCDF4.Dataset(self.path, "w", format="NETCDF4")
+        except OSError as exc:
+            raise OutputFileError(f"output {str(self.path)!r}: cannot be written ({exc})") from None
+        nc = self.nc
+        nc.createDimension("t", None)
+        nc.createDimension("x", grid.nx)
+        self._var("x", ("x",))[:] = grid.x
+        self._var("distance", ("x",))[:] = grid.distance
+        self._var("t", ("t",))
+        for name in names:
+            dims = ("t",) if name in TIME_SERIES else ("t", "x")
+            var = self._var(name, dims)
+            if "x" in dims:
+                var.coordinates = "distance"
+        nc.setncatts({**attrs, "stop_reason": "running"})
+        nc.sync()
+        self.names = names
+        self.count = 0
+
+    def _var(self, name: str, dims: tuple[str, ...]) -> Any:
+        decl = VARIABLES[name]
+        var = self.nc.createVariable(name, "f8", dims, fill_value=False)
+        var.setncatts({"units": decl.units, "long_name": decl.long_name, "comment": decl.comment})
+        if name == "t":
+            var.axis = "T"
+        return var
+
+    def append(self, t: float, fields: dict[str, np.ndarray]) -> None:
+        k = self.count
+        self.nc["t"][k] = t
+        for name in self.names:
+            self.nc[name][k, ...] = fields[name]
+        self.count += 1
+        self.nc.sync()
+
+    def finish(self, derived: dict[str, tuple[tuple[str, ...], Any]], attrs: dict[str, str]) -> None:
+        """Add derived variables ``name -> (dims, values)`` and attributes, and close."""
+        for name, (dims, values) in derived.items():
+            var = self._var(name, dims)
+            var[...] = values
+            if "x" in dims:
+                var.coordinates = "distance"
+        self.nc.setncatts(attrs)
+        self.close()
+
+    def close(self) -> None:
+        if self.nc.isopen():
+            self.nc.close()
+
+
+class SnapshotMemory:
+    """The same sink as :class:`SnapshotFile`, kept in memory."""
+
+    def __init__(self, names: tuple[str, ...]) -> None:
+        self.names = names
+        self.times: list[float] = []
+        self.values: dict[str, list[np.ndarray]] = {name: [] for name in names}
+        self.count = 0
+
+    def append(self, t: float, fields: dict[str, np.ndarray]) -> None:
+        self.times.append(float(t))
+        for name in self.names:
+            self.values[name].append(np.array(fields[name], dtype=float))
+        self.count += 1
+
+    def to_dataset(self, grid: CellGrid) -> xr.Dataset:
+        coords = {"x": ("x", grid.x), "distance": ("x", grid.distance), "t": ("t", np.array(self.times, dtype=float))}
+        data = {}
+        for name in self.names:
+            dims = ("t",) if name in TIME_SERIES else ("t", "x")
+            stacked = np.array(self.values[name], dtype=float).reshape((len(self.times),) + ((grid.nx,) if "x" in dims else ()))
+            data[name] = (dims, stacked)
+        return xr.Dataset(data, coords=coords)

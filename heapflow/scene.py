@@ -76,7 +76,7 @@ class KeySpec:
 
 
 #: Fields that an output file can hold; ``output.variables`` selects among them.
-OUTPUT_FIELDS = ("height", "energy", "slope")
+OUTPUT_FIELDS = ("height", "energy", "slope", "critical_slope")
 
 #: Time steppers ``numerics.solver`` may name: ``"auto"`` lets heapflow choose,
 #: the others are py-pde's registered solver names.
@@ -142,6 +142,14 @@ SCHEMA: dict[str, dict[str, KeySpec]] = {
         "width": _num("m", "> 0 (m)", lambda v: v > 0, "width of the Hele-Shaw cell"),
         "boundary": _str("walls: closed cell; open: grains leave at the edges", "walls", "open", default="walls"),
     },
+    "dynamics": {
+        "mobility": _num("m2 s-1", "> 0 (m2 s-1)", lambda v: v > 0,
+                         "surface mobility D: flux per unit excess slope where the surface is supercritical",
+                         default=1e-2),
+        "grain_speed": _num("m s-1", "> 0 (m s-1)", lambda v: v > 0,
+                            "speed v of the flowing grains; energy and critical slope relax at the rate v / delta",
+                            default=0.5),
+    },
     "numerics": {
         "nx": KeySpec(
             "int", "1", "number of grid cells across the cell", "an integer >= 3", lambda v: v >= 3, default=200
@@ -154,6 +162,11 @@ SCHEMA: dict[str, dict[str, KeySpec]] = {
             "1", "with 0 < rtol < 1", lambda v: 0 < v < 1, "relative tolerance of adaptive steppers", default=1e-6
         ),
         "atol": _num("m", "> 0 (m)", lambda v: v > 0, "absolute tolerance of adaptive steppers", default=1e-9),
+        "flux_smoothing": _num("1", ">= 0", lambda v: v >= 0,
+                               "width of the C1 rounding of max(0, excess slope) in the flow law (0: plain max)",
+                               default=1e-4),
+        "steady_tol": _num("1", "with 0 < steady_tol < 1", lambda v: 0 < v < 1,
+                           "steady when dh/dt is uniform to this fraction of W / width", default=1e-6),
     },
     "output": {
         "interval": _num("s", "> 0 (s)", lambda v: v > 0, "simulated time between two snapshots", default=10.0),
@@ -163,7 +176,7 @@ SCHEMA: dict[str, dict[str, KeySpec]] = {
             "fields written to the output file",
             "a non-empty list without repeats drawn from " + ", ".join(f'"{c}"' for c in OUTPUT_FIELDS),
             lambda v: bool(v) and len(set(v)) == len(v) and all(n in OUTPUT_FIELDS for n in v),
-            default=list(OUTPUT_FIELDS),
+            default=["height", "energy", "slope"],
         ),
     },
 }
@@ -215,6 +228,7 @@ class Scene:
     material: Any
     source: Any
     cell: Any
+    dynamics: Any
     numerics: Any
     output: Any = field(repr=False)
 
@@ -344,6 +358,11 @@ def _build(data: Mapping[str, Any], name: str) -> Scene:
 
 def _check_consistency(scene: Scene) -> None:
     """Checks that involve more than one key."""
+    if scene.source.position == "center" and scene.numerics.nx % 2:
+        raise SceneError(
+            "numerics.nx",
+            f"got {scene.numerics.nx}; must be even for a centre pour (the run computes one mirrored half)",
+        )
     reach = scene.cell.width / 2 if scene.source.position == "center" else scene.cell.width
     if scene.source.radius >= reach:
         where = "half the cell width" if scene.source.position == "center" else "the cell width"

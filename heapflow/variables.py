@@ -32,7 +32,7 @@ VARIABLES: dict[str, Variable] = {
     "height": Variable(
         "m",
         "height of the heap surface",
-        "steady profile: relative to the surface at the source, h(source) = 0",
+        "transient run: above the floor of the cell; analytic steady profile: relative to the surface at the source",
     ),
     "energy": Variable(
         "m",
@@ -43,6 +43,34 @@ VARIABLES: dict[str, Variable] = {
         "1",
         "downhill surface slope away from the source",
         "-dh/d(distance) = gamma / delta; tends to theta_c",
+    ),
+    "critical_slope": Variable(
+        "1", "critical slope set by the energy field",
+        "g / delta; the surface flows where it is steeper than this (transient model)",
+    ),
+    "drop_height": Variable(
+        "m", "fall height of the grains onto the heap top",
+        "Z0(t) = Z0 - h(source, t) for a fixed funnel",
+    ),
+    # derived results of a run
+    "translation_speed": Variable(
+        "m s-1", "speed at which the steady profile rises",
+        "least-squares c of h(x, t) = H(x) + c t over the steady window; W / width in a closed cell",
+    ),
+    "steady_shape": Variable(
+        "m", "co-moving steady shape of the heap", "H(x) - mean(H) of the least-squares rigid translation"
+    ),
+    "steady_time": Variable("s", "time at which the state became steady", "first of the steady checks in a row"),
+    "translation_residual": Variable(
+        "1", "misfit of the rigid translation",
+        "max |h - H - c t| over the steady window, relative to the relief of the steady shape",
+    ),
+    "mass_balance_error": Variable(
+        "1", "relative error of the mass balance", "max over t of |integral of h dx - W t| / (W t_end); closed cells"
+    ),
+    "deviation_from_analytic": Variable(
+        "1", "deviation of the steady shape from the analytic profile",
+        "max |steady_shape - analytic shape| / analytic relief, both means removed; finite mobility and grid",
     ),
     # constants of the steady model
     "theta_c": Variable("1", "angle of repose (asymptotic slope)", "theta_c = (1 - r) u / (r delta)"),

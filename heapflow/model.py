@@ -1,0 +1,319 @@
+"""The transient heap model, assembled from a scene's processes.
+
+:meth:`HeapModel.from_scene` picks only what the scene needs: a centre pour
+computes on the mirrored half cell, a side pour on the whole cell; a point
+source is a boundary flux and a funnel radius a distributed source; a tracking
+funnel is a constant inflow energy and a fixed funnel one that falls as the
+heap rises; a wall is a zero flux and an open edge an outflow.  The state is
+three arrays of ``N`` values: the height on the cells, the energy and the
+critical slope variable on the faces downstream of them (see
+:mod:`heapflow.processes`).
+
+Two implementations of the same right-hand side: :meth:`HeapModel.evolution_rate`
+in numpy, readable, and :meth:`HeapModel.make_evolution_rate`, a numba function
+composed from the processes' compiled kernels; a test checks that they agree.
+:class:`HeapPDE` hands either to py-pde.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numba as nb
+import numpy as np
+
+from .grid import CellGrid
+from .processes import (
+    CriticalStateFlow,
+    DistributedSource,
+    EnergyRelaxation,
+    FixedFunnel,
+    OpenEdge,
+    PointSource,
+    SlopeClosure,
+    TrackingFunnel,
+    Wall,
+    _closure_kernel,
+    _energy_kernel,
+    _flow_kernel,
+)
+
+if TYPE_CHECKING:
+    from numpy.typing import NDArray
+
+    from .scene import Scene
+
+__all__ = ["Domain", "HeapModel", "HeapPDE"]
+
+FIELDS = ("height", "energy", "critical_slope")
+
+
+@dataclass(frozen=True)
+class Domain:
+    """The line the model computes on: ``n`` cells over ``[0, length]`` downhill from the source.
+
+    ``mirrored``: a centre pour; the computed half is mirrored onto the left half of the cell.
+    """
+
+    length: float
+    n: int
+    mirrored: bool
+    grid: CellGrid
+
+    @classmethod
+    def from_scene(cls, scene: Scene) -> Domain:
+        grid = CellGrid.from_scene(scene)
+        if scene.source.position == "center":
+            return cls(length=scene.cell.width / 2, n=scene.numerics.nx // 2, mirrored=True, grid=grid)
+        return cls(length=scene.cell.width, n=scene.numerics.nx, mirrored=False, grid=grid)
+
+    @property
+    def dx(self) -> float:
+        return self.length / self.n
+
+    @property
+    def centres(self) -> NDArray[np.float64]:
+        """Distance of the cell centres from the source."""
+        return (np.arange(self.n, dtype=np.float64) + 0.5) * self.dx
+
+    def to_cell(self, half: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Values on the computed cells -> values on the whole cell's grid (left to right)."""
+        if self.mirrored:
+            return np.concatenate((half[..., ::-1], half), axis=-1)
+        return half
+
+    def from_cell(self, full: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Values on the whole cell -> values on the computed cells (right half for a centre pour)."""
+        return full[..., self.n :] if self.mirrored else full
+
+
+@dataclass(frozen=True)
+class HeapModel:
+    """A transient heap model: a domain and one process of each kind."""
+
+    domain: Domain
+    energy: EnergyRelaxation
+    closure: SlopeClosure
+    flow: CriticalStateFlow
+    source: PointSource | DistributedSource
+    inflow: TrackingFunnel | FixedFunnel
+    edge: Wall | OpenEdge
+
+    @classmethod
+    def from_scene(cls, scene: Scene) -> HeapModel:
+        m, src, dyn = scene.material, scene.source, scene.dynamics
+        domain = Domain.from_scene(scene)
+        side_flux = src.flux / 2 if domain.mirrored else src.flux
+        flow = CriticalStateFlow(
+            mobility=dyn.mobility,
+            jump_length=m.jump_length,
+            smoothing=scene.numerics.flux_smoothing,
+            floor_layer=m.jump_length,
+        )
+        source: PointSource | DistributedSource
+        source = DistributedSource(side_flux, src.radius) if src.radius > 0 else PointSource(side_flux)
+        inflow: TrackingFunnel | FixedFunnel
+        inflow = TrackingFunnel(src.drop_height) if src.funnel == "tracking" else FixedFunnel(src.drop_height)
+        return cls(
+            domain=domain,
+            energy=EnergyRelaxation(m.restitution, m.jump_length, dyn.grain_speed),
+            closure=SlopeClosure(m.gamma, m.trap_energy, m.jump_length, dyn.grain_speed),
+            flow=flow,
+            source=source,
+            inflow=inflow,
+            edge=Wall() if scene.cell.boundary == "walls" else OpenEdge(flow),
+        )
+
+    @property
+    def processes(self) -> tuple[Any, ...]:
+        return (self.energy, self.closure, self.flow, self.source, self.inflow, self.edge)
+
+    @property
+    def process_names(self) -> tuple[str, ...]:
+        return tuple(p.name for p in self.processes)
+
+    @property
+    def source_flux(self) -> float:
+        """Area flux into the computed domain (m2/s): W, or W/2 for the mirrored half."""
+        return self.source.flux
+
+    # -- numpy ---------------------------------------------------------------------
+
+    def face_slopes(self, h: NDArray[np.float64], g: NDArray[np.float64]) -> tuple[NDArray[np.float64], float]:
+        """Surface slope on faces 0..N (``s_0 = 0``, the edge value from the edge process) and the edge flux."""
+        dx = self.domain.dx
+        inner = np.concatenate(([0.0], (h[:-1] - h[1:]) / dx))
+        slope_edge, flux_edge = self.edge.edge(h, g, inner, dx)
+        return np.concatenate((inner, [slope_edge])), flux_edge
+
+    def evolution_rate(self, state: NDArray[np.float64], t: float = 0.0) -> NDArray[np.float64]:
+        """Right-hand side in numpy: ``state = (h, e, g)``, each of N values."""
+        h, e, g = state
+        n, dx = self.domain.n, self.domain.dx
+        s, q_edge = self.face_slopes(h, g)
+        e_in = self.inflow.inflow(h, t)
+        q = np.concatenate(([self.source.face_flux], self.flow.interior_fluxes(h, g, s), [q_edge]))
+        dh = -(q[1:] - q[:-1]) / dx + self.source.cell_rate(n, dx)
+        de = self.energy.rate(e, s, e_in, dx)
+        dg = self.closure.rate(e, g, e_in, dx)
+        return np.stack((dh, de, dg))
+
+    # -- numba ---------------------------------------------------------------------
+
+    def make_evolution_rate(self) -> Any:
+        """A numba-compiled ``rhs(state, t)`` equal to :meth:`evolution_rate`.
+
+        The composition is compiled once per combination of inflow, edge and
+        source kernels in a process (the kernels themselves are cached on disk);
+        the parameters are bound in a thin wrapper.
+        """
+        impl = _compose(type(self.inflow).kernel, type(self.edge).kernel, type(self.source).cell_kernel)
+        dx = self.domain.dx
+        pe, pc, pf = self.energy.params, self.closure.params, self.flow.params
+        pin, psrc, pedge = self.inflow.params, self.source.params, self.edge.params
+        weights = self.source.weights(self.domain.n, dx)
+        q0 = float(self.source.face_flux)
+
+        @nb.njit
+        def rhs(state, t):  # pragma: no cover - compiled
+            return impl(state, t, dx, pe, pc, pf, pin, psrc, weights, pedge, q0)
+
+        return rhs
+
+    # -- state and output ----------------------------------------------------------
+
+    def steady_faces(
+        self, s: NDArray[np.float64], e_in: float
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Energy and critical slope on faces 1..N in steady balance with face slopes s (faces 0..N).
+
+        Marches the discrete steady equations of the two processes (the
+        trapezoidal rule for the paper's ODEs) downstream from the source.
+        """
+        r, delta = self.energy.restitution, self.energy.jump_length
+        gam, u = self.closure.gamma, self.closure.trap_energy
+        dx = self.domain.dx
+        n = self.domain.n
+        e = np.empty(n)
+        g = np.empty(n)
+        e_prev, g_prev = e_in, 0.0
+        a = delta / dx
+        for j in range(n):
+            # a (e - e_prev) = ((r - 1)(e + e_prev) + r delta (s_{j+1} + s_j)) / 2
+            e_cur = ((a + 0.5 * (r - 1)) * e_prev + 0.5 * r * delta * (s[j + 1] + s[j])) / (a - 0.5 * (r - 1))
+            g_cur = g_prev + gam * (2 * u - e_cur - e_prev) / (2 * a)
+            e[j], g[j] = e_cur, g_cur
+            e_prev, g_prev = e_cur, g_cur
+        return e, g
+
+    def initial_state(self) -> NDArray[np.float64]:
+        """An empty cell (h = 0) with the energy and critical slope in balance with the flat floor."""
+        h = np.zeros(self.domain.n)
+        s, _ = self.face_slopes(h, np.zeros(self.domain.n))
+        e, g = self.steady_faces(s, self.inflow.inflow(h, 0.0))
+        return np.stack((h, e, g))
+
+    def cell_fields(self, state: NDArray[np.float64], t: float, names: tuple[str, ...]) -> dict[str, NDArray[np.float64]]:
+        """Requested output fields on the whole cell's grid: only those named are computed.
+
+        height on the cells; energy, critical_slope (g/delta) and slope
+        (downhill, away from the source) averaged from the two faces of each cell.
+        """
+        h, e, g = state
+        out: dict[str, NDArray[np.float64]] = {}
+        delta = self.energy.jump_length
+        if "height" in names:
+            out["height"] = self.domain.to_cell(h)
+        if "energy" in names:
+            faces = np.concatenate(([self.inflow.inflow(h, t)], e))
+            out["energy"] = self.domain.to_cell(0.5 * (faces[1:] + faces[:-1]))
+        if "critical_slope" in names:
+            faces = np.concatenate(([0.0], g)) / delta
+            out["critical_slope"] = self.domain.to_cell(0.5 * (faces[1:] + faces[:-1]))
+        if "slope" in names:
+            s, _ = self.face_slopes(h, g)
+            out["slope"] = self.domain.to_cell(0.5 * (s[1:] + s[:-1]))
+        return out
+
+
+@functools.cache
+def _compose(inflow_kernel: Any, edge_kernel: Any, cell_kernel: Any) -> Any:
+    """Compile the right-hand side for one combination of process kernels."""
+    energy_kernel, closure_kernel, flow_kernel = _energy_kernel, _closure_kernel, _flow_kernel
+
+    @nb.njit
+    def impl(state, t, dx, pe, pc, pf, pin, psrc, weights, pedge, q0):  # pragma: no cover - compiled
+        h = state[0]
+        e = state[1]
+        g = state[2]
+        n = h.size
+        out = np.empty_like(state)
+        s = np.empty(n + 1)
+        q = np.empty(n + 1)
+        s[0] = 0.0
+        for f in range(1, n):
+            s[f] = (h[f - 1] - h[f]) / dx
+        q[0] = q0
+        q[n] = edge_kernel(h, g, s, dx, pedge)  # also sets s[n]
+        e_in = inflow_kernel(h, t, pin)
+        energy_kernel(e, s, e_in, dx, pe, out[1])
+        closure_kernel(e, g, e_in, dx, pc, out[2])
+        flow_kernel(h, g, s, pf, q)
+        dh = out[0]
+        for c in range(n):
+            dh[c] = (q[c] - q[c + 1]) / dx
+        cell_kernel(dh, psrc, weights)
+        return out
+
+    return impl
+
+
+# --------------------------------------------------------------------------
+# py-pde
+# --------------------------------------------------------------------------
+
+
+def _pde_base() -> type:
+    from pde.pdes.base import PDEBase
+
+    return PDEBase
+
+
+class HeapPDE(_pde_base()):  # type: ignore[misc]
+    """py-pde face of a :class:`HeapModel`: a PDE over a FieldCollection (height, energy, critical_slope).
+
+    py-pde's numpy backend calls :meth:`evolution_rate`; its numba backend
+    compiles :meth:`make_evolution_rate`.
+    """
+
+    explicit_time_dependence = True
+    complex_valued = False
+
+    def __init__(self, model: HeapModel) -> None:
+        super().__init__()
+        self.model = model
+
+    def make_state(self, data: NDArray[np.float64] | None = None) -> Any:
+        """A py-pde FieldCollection holding the model state (the initial state by default)."""
+        from pde import CartesianGrid, FieldCollection, ScalarField
+
+        grid = CartesianGrid([[0.0, self.model.domain.length]], self.model.domain.n)
+        values = self.model.initial_state() if data is None else data
+        return FieldCollection([ScalarField(grid, values[i], label=name) for i, name in enumerate(FIELDS)])
+
+    def evolution_rate(self, state: Any, t: float = 0.0) -> Any:
+        rate = state.copy()
+        rate.data[:] = self.model.evolution_rate(state.data, t)
+        return rate
+
+    def make_evolution_rate(self, state: Any, backend: Any) -> Any:
+        if getattr(backend, "name", str(backend)) == "numba":
+            return self.model.make_evolution_rate()
+        model = self.model
+
+        def rhs(state_data: NDArray[np.float64], t: float) -> NDArray[np.float64]:
+            return model.evolution_rate(state_data, t)
+
+        return rhs

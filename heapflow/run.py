@@ -1,0 +1,151 @@
+"""A transient run: scene -> assembled model -> py-pde solver and trackers -> Dataset / netCDF.
+
+:func:`run` streams snapshots every ``output.interval`` of simulated time (to
+the netCDF file when a path is given), stops when the profile translates
+rigidly (or at ``numerics.t_end``, or when a fixed funnel is buried), and then
+adds the derived results: ``translation_speed``, ``steady_shape``,
+``steady_time``, the fit residual, the mass balance (closed cells) and the
+deviation from the analytic profile, with ``stop_reason`` as an attribute.
+"""
+
+from __future__ import annotations
+
+import collections
+import os
+import time
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import xarray as xr
+from pde.trackers.base import TrackerBase
+
+from .analysis import fit_translation, mass_balance_error, shape_deviation
+from .model import HeapModel, HeapPDE
+from .output import SnapshotFile, SnapshotMemory, annotate, global_attributes
+from .solvers import make_solver
+from .steady import steady_profile
+from .trackers import FunnelTracker, ProgressTracker, SnapshotTracker, SteadyTranslationTracker
+
+if TYPE_CHECKING:
+    from .scene import Scene
+
+__all__ = ["RunError", "run"]
+
+
+class RunError(RuntimeError):
+    """A run that failed; the snapshots computed before the failure are kept."""
+
+
+class _History:
+    """What the derived results need, whatever output.variables says: the area under the
+    height at every snapshot, and the last few full heights (the steady window)."""
+
+    def __init__(self, model: HeapModel, keep: int) -> None:
+        self.model = model
+        self.times: list[float] = []
+        self.area: list[float] = []
+        self.window: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=keep)
+
+    def add(self, t: float, data: np.ndarray) -> None:
+        h = self.model.domain.to_cell(data[0])
+        self.times.append(float(t))
+        self.area.append(float(h.sum() * self.model.domain.grid.dx))
+        self.window.append((float(t), h.copy()))
+
+    def heights(self) -> xr.DataArray:
+        grid = self.model.domain.grid
+        t = np.array([w[0] for w in self.window])
+        return xr.DataArray(np.array([w[1] for w in self.window]), dims=("t", "x"),
+                            coords={"t": t, "x": grid.x})
+
+
+def _output_names(scene: Scene) -> tuple[str, ...]:
+    names = tuple(scene.output.variables)
+    if scene.source.funnel == "fixed":
+        names += ("drop_height",)
+    return names
+
+
+def run(scene: Scene, path: str | os.PathLike[str] | None = None, *, progress: bool = False) -> xr.Dataset:
+    """Run the transient model of ``scene`` and return its Dataset (written to ``path`` if given).
+
+    Raises :class:`RunError` when the solver fails or the state turns
+    non-finite; the file then holds every snapshot written before, and says why.
+    """
+    from pde.solvers import Controller
+
+    model = HeapModel.from_scene(scene)
+    pde = HeapPDE(model)
+    state = pde.make_state()
+    grid = model.domain.grid
+    names = _output_names(scene)
+    attrs = global_attributes(scene, f"heapflow run: {scene.name}", "run")
+    sink: SnapshotFile | SnapshotMemory = SnapshotFile(path, attrs, grid, names) if path else SnapshotMemory(names)
+    interval, t_end = scene.output.interval, scene.numerics.t_end
+    steady = SteadyTranslationTracker(model, interval, scene.numerics.steady_tol)
+    history = _History(model, keep=steady.confirm + 1)
+
+    snapshots = SnapshotTracker(model, names, sink.append, interval)
+    trackers: list[Any] = [snapshots, _HistoryTracker(history, interval)]
+    if progress:
+        trackers.append(ProgressTracker(t_end, interval))
+    if scene.source.funnel == "fixed":
+        trackers.append(FunnelTracker(model, interval))
+    trackers.append(steady)
+    solver, dt = make_solver(pde, model, scene)
+    controller = Controller(solver, t_range=t_end, tracker=trackers)
+    started = time.perf_counter()
+    try:
+        controller.run(state, dt=dt)
+    except Exception as exc:
+        reason = f"failed at t = {controller.diagnostics.get('last_tracker_time', float('nan')):g} s: {exc}"
+        if isinstance(sink, SnapshotFile):
+            sink.finish({}, {"stop_reason": reason})
+        kept = f"; {sink.count} snapshots kept in {path}" if path else ""
+        raise RunError(reason + kept) from exc
+    wall = time.perf_counter() - started
+    reason = str(controller.info.get("stop_reason", "unknown"))
+    derived = _derived(scene, model, history, steady)
+    run_attrs = {
+        "stop_reason": reason,
+        "steady_state_reached": "yes" if "steady_time" in derived else "no",
+        "solver": scene.numerics.solver if scene.numerics.solver != "auto" else "auto (scipy BDF with Jacobian sparsity)",
+        "wall_time_seconds": f"{wall:.3f}",
+        "rhs_evaluations": str(solver.info.get("steps", "")),
+        "model_processes": ", ".join(model.process_names),
+    }
+    if isinstance(sink, SnapshotFile):
+        sink.finish(derived, run_attrs)
+        return xr.load_dataset(sink.path, engine="netcdf4")
+    ds = sink.to_dataset(grid)
+    for name, (dims, values) in derived.items():
+        ds[name] = (dims, values)
+    ds.attrs.update({**attrs, **run_attrs})
+    return annotate(ds)
+
+
+def _derived(scene: Scene, model: HeapModel, history: _History, steady: SteadyTranslationTracker
+             ) -> dict[str, tuple[tuple[str, ...], Any]]:
+    out: dict[str, tuple[tuple[str, ...], Any]] = {}
+    if scene.cell.boundary == "walls" and history.times:
+        out["mass_balance_error"] = ((), mass_balance_error(history.times, history.area, scene.source.flux))
+    if steady.steady_time is not None and len(history.window) >= 2:
+        fit = fit_translation(history.heights(), t_from=steady.steady_time)
+        out["translation_speed"] = ((), fit.speed)
+        out["steady_shape"] = (("x",), fit.shape.values)
+        out["steady_time"] = ((), steady.steady_time)
+        out["translation_residual"] = ((), fit.residual)
+        analytic = steady_profile(scene)["height"]
+        out["deviation_from_analytic"] = ((), shape_deviation(fit.shape, analytic.drop_vars("distance")))
+    return out
+
+
+class _HistoryTracker(TrackerBase):  # type: ignore[misc]
+    """Feeds :class:`_History` at the snapshot interrupts."""
+
+    def __init__(self, history: _History, interrupts: float) -> None:
+        super().__init__(interrupts=interrupts)
+        self.history = history
+
+    def handle(self, field: Any, t: float) -> None:
+        self.history.add(t, field.data)

@@ -1,0 +1,66 @@
+"""Time steppers for the heap model, by the name ``numerics.solver`` gives.
+
+``"auto"`` is scipy's BDF, an implicit multistep method for stiff problems,
+through py-pde's ScipySolver, with the sparsity pattern of the model's
+Jacobian so that it is built by coloured finite differences from about twenty
+right-hand-side calls instead of one per unknown.  ``"scipy"`` is the same BDF
+without the pattern (py-pde's stock use).  The other names are py-pde's own
+solvers; the explicit ones start from a step inside their stability limit.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import scipy.sparse as sp
+
+if TYPE_CHECKING:
+    from .model import HeapModel, HeapPDE
+    from .scene import Scene
+
+__all__ = ["explicit_step_limit", "jacobian_sparsity", "make_solver"]
+
+
+def jacobian_sparsity(model: HeapModel) -> sp.csr_matrix:
+    """Structural nonzeros of d(rate)/d(state): every block couples cells at most three apart.
+
+    (Face slopes reach one cell each way, the energy and closure one face
+    upstream, and the wall's linear extrapolation two cells back.)
+    """
+    n = model.domain.n
+    offsets = [k for k in range(-3, 4) if abs(k) < n]
+    band = sp.diags([np.ones(n - abs(k)) for k in offsets], offsets)
+    return sp.bmat([[band] * 3] * 3).tocsr()
+
+
+def explicit_step_limit(model: HeapModel) -> float:
+    """Largest stable step of forward Euler, estimated from the stiffest terms (s).
+
+    Surface flow: ``dt <= dx^2 / (2 D)``; upwind advection with relaxation at
+    the grains' rate: ``dt <= 1 / (v / dx + v (1 - r + Gamma) / delta)``.
+    """
+    dx = model.domain.dx
+    flow = dx * dx / (2 * model.flow.mobility)
+    v, delta = model.energy.grain_speed, model.energy.jump_length
+    grains = 1.0 / (v / dx + v * (1 - model.energy.restitution + model.closure.gamma) / delta)
+    return min(flow, grains)
+
+
+def make_solver(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, float | None]:
+    """The py-pde solver for the scene, and the initial step to hand to the controller."""
+    from pde.solvers import ScipySolver
+    from pde.solvers.base import SolverBase
+
+    name = scene.numerics.solver
+    rtol, atol = scene.numerics.rtol, scene.numerics.atol
+    if name == "auto":
+        return ScipySolver(pde, backend="numba", method="BDF", rtol=rtol, atol=atol,
+                           jac_sparsity=jacobian_sparsity(model)), None
+    if name == "scipy":
+        return ScipySolver(pde, backend="numba", method="BDF", rtol=rtol, atol=atol), None
+    dt = 0.5 * explicit_step_limit(model)
+    kwargs: dict[str, Any] = {"backend": "numba"}
+    if name in ("explicit", "runge-kutta"):
+        kwargs.update(adaptive=True, tolerance=rtol)
+    return SolverBase.from_name(name, pde, **kwargs), dt

@@ -1,0 +1,120 @@
+"""py-pde trackers that control a heap run on simulation-time interrupts.
+
+* :class:`SnapshotTracker` hands every snapshot (the fields a scene asks for, on
+  the whole cell) to a sink, after checking that the state is finite;
+* :class:`SteadyTranslationTracker` stops the run once the profile translates
+  rigidly: py-pde's SteadyStateTracker waits for a zero rate, which a closed
+  cell never reaches (it rises at c = W / width everywhere);
+* :class:`FunnelTracker` (fixed funnel only) stops the run when the heap reaches the funnel;
+* :class:`ProgressTracker` draws a progress bar over simulated time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from pde.trackers.base import FinishedSimulation, TrackerBase
+
+if TYPE_CHECKING:
+    from .model import HeapModel
+
+__all__ = ["FunnelTracker", "NonFiniteStateError", "ProgressTracker", "SnapshotTracker", "SteadyTranslationTracker"]
+
+
+class NonFiniteStateError(FloatingPointError):
+    """The state holds NaN or Inf."""
+
+
+class SnapshotTracker(TrackerBase):
+    """Pass ``(t, fields)`` to ``sink`` at every interrupt; refuse a non-finite state."""
+
+    def __init__(self, model: HeapModel, names: tuple[str, ...], sink: Callable[[float, dict], None],
+                 interrupts: float) -> None:
+        super().__init__(interrupts=interrupts)
+        self.model = model
+        self.names = names
+        self.sink = sink
+        self.last_time: float | None = None
+
+    def handle(self, field: Any, t: float) -> None:
+        data = field.data
+        if not np.all(np.isfinite(data)):
+            raise NonFiniteStateError(f"the state became non-finite (NaN or Inf) at t = {t:g} s")
+        fields = self.model.cell_fields(data, t, self.names)
+        if "drop_height" in self.names:
+            fields["drop_height"] = np.asarray(self.model.inflow.inflow(data[0], t))
+        self.sink(t, fields)
+        self.last_time = t
+
+
+class SteadyTranslationTracker(TrackerBase):
+    """Stop when the height rises at the same rate everywhere, ``confirm`` checks in a row.
+
+    At each interrupt ``rate(x) = (h - h_prev) / (t - t_prev)`` on the computed
+    cells; the state counts as steady when ``max |rate - mean(rate)|`` is below
+    ``tol * W_side / L`` (the closed cell's speed, also the scale for an open
+    one).  ``steady_time`` is the first check of the run of steady ones.
+    """
+
+    def __init__(self, model: HeapModel, interrupts: float, tol: float, confirm: int = 3) -> None:
+        super().__init__(interrupts=interrupts)
+        self.scale = model.source_flux / model.domain.length
+        self.tol = tol
+        self.confirm = confirm
+        self._prev: tuple[float, np.ndarray] | None = None
+        self._streak = 0
+        self.steady_time: float | None = None
+        self.spread: float = np.inf
+        self.history: list[tuple[float, float]] = []
+
+    def handle(self, field: Any, t: float) -> None:
+        h = field.data[0].copy()
+        if self._prev is not None and t > self._prev[0]:
+            rate = (h - self._prev[1]) / (t - self._prev[0])
+            self.spread = float(np.max(np.abs(rate - rate.mean())) / self.scale)
+            self.history.append((t, self.spread))
+            if self.spread < self.tol:
+                self._streak += 1
+                if self._streak == 1:
+                    self.steady_time = self._prev[0]
+                if self._streak >= self.confirm:
+                    self._prev = (t, h)
+                    raise FinishedSimulation(
+                        f"steady: the profile translated rigidly (dh/dt uniform to {self.spread:.1e} of W/width, "
+                        f"tolerance {self.tol:g}) for {self.confirm} intervals since t = {self.steady_time:g} s"
+                    )
+            else:
+                self._streak = 0
+                self.steady_time = None
+        self._prev = (t, h)
+
+
+class FunnelTracker(TrackerBase):
+    """Fixed funnel: stop once the heap top has reached it (``Z0(t) = 0``)."""
+
+    def __init__(self, model: HeapModel, interrupts: float) -> None:
+        super().__init__(interrupts=interrupts)
+        self.model = model
+
+    def handle(self, field: Any, t: float) -> None:
+        if self.model.inflow.inflow(field.data[0], t) <= 0.0:
+            raise FinishedSimulation(f"funnel: the heap reached the fixed funnel at t = {t:g} s")
+
+
+class ProgressTracker(TrackerBase):
+    """A tqdm bar over simulated time (stderr)."""
+
+    def __init__(self, t_end: float, interrupts: float) -> None:
+        super().__init__(interrupts=interrupts)
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(total=t_end, unit="s", desc="heapflow run", leave=True)
+
+    def handle(self, field: Any, t: float) -> None:
+        self.bar.update(t - self.bar.n)
+
+    def finalize(self, info: Any = None) -> None:
+        self.bar.close()
+        super().finalize(info)
