@@ -15,11 +15,13 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0+unknown"
 
 from .output import OutputFileError, open_output, scene_of, write_netcdf
+from .runner import RunError, run
 from .scene import Scene, SceneError, builtin_scenes, load_scene
 from .steady import SteadyModel, steady_profile
 
 __all__ = [
     "OutputFileError",
+    "RunError",
     "Scene",
     "SceneError",
     "SteadyModel",
@@ -27,6 +29,7 @@ __all__ = [
     "builtin_scenes",
     "load_scene",
     "open_output",
+    "run",
     "scene_of",
     "steady_profile",
     "write_netcdf",

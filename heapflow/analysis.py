@@ -6,8 +6,10 @@ Engine-independent: these functions take an ``xarray.DataArray`` ``height(t, x)`
 A profile translating rigidly is ``h(x, t) = H(x) + c t``.  Least squares over
 a window of snapshots, with a free ``H(x)`` at every point, gives
 
-.. math::  c = \frac{\sum_k (t_k - \bar t)(\langle h \rangle_k - \overline{\langle h \rangle})}{\sum_k (t_k - \bar t)^2},
-           \qquad H(x) = \overline{h(x)} - c\,\bar t,
+.. math::
+
+    c = \frac{\sum_k (t_k - \bar t)(\langle h \rangle_k - \overline{\langle h \rangle})}{\sum_k (t_k - \bar t)^2},
+    \qquad H(x) = \overline{h(x)} - c\,\bar t,
 
 where ``<h>_k`` is the mean over x of snapshot k: the least-squares speed is
 the rate of the mean height.  The co-moving (steady) shape is ``H`` minus its

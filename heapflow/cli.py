@@ -94,16 +94,14 @@ def _cmd_steady(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .output import write_netcdf
-    from .steady import steady_profile
+    from .output import history_line
+    from .runner import run
 
     scene = _load(args)
     path = Path(args.output) if args.output else _default_output(scene, "")
+    ds = run(scene, path, progress=not args.quiet, history=history_line(" ".join(["heapflow", *args.argv])))
     if not args.quiet:
-        print("note: the transient model is not implemented yet; writing the analytic steady profile", file=sys.stderr)
-    write_netcdf(_stamp(steady_profile(scene), args), path)
-    if not args.quiet:
-        print(f"wrote {path}")
+        print(f"wrote {path}: {ds.sizes['t']} snapshots to t = {float(ds['t'][-1]):g} s; {ds.attrs['stop_reason']}")
     return 0
 
 
@@ -143,6 +141,13 @@ def summary(ds: Any, scene: Any) -> str:
             f"  height     min {float(h.min()):.4g} m, max {float(h.max()):.4g} m, "
             f"relief {float(h.max() - h.min()):.4g} m"
         )
+    if "stop_reason" in ds.attrs:
+        lines.append(f"  stopped    {ds.attrs['stop_reason']}")
+        if "wall_time_seconds" in ds.attrs:
+            lines.append(
+                f"  solver     {ds.attrs.get('solver', '?')}, {ds.attrs['wall_time_seconds']} s wall time, "
+                f"{ds.attrs.get('rhs_evaluations', '?')} right-hand-side evaluations"
+            )
     if "regime" in ds.attrs:
         lines.append(f"  regime     {ds.attrs['regime']} eigenvalues")
     return "\n".join(lines)
@@ -151,6 +156,7 @@ def summary(ds: Any, scene: Any) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``heapflow`` console script."""
     from .output import OutputFileError
+    from .runner import RunError
     from .scene import SceneError
 
     parser = build_parser()
@@ -163,6 +169,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (SceneError, OutputFileError) as exc:
         print(f"heapflow: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except RunError as exc:
+        print(f"heapflow: run failed: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("heapflow: interrupted", file=sys.stderr)
         return 130

@@ -184,9 +184,7 @@ class HeapModel:
 
     # -- state and output ----------------------------------------------------------
 
-    def steady_faces(
-        self, s: NDArray[np.float64], e_in: float
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    def steady_faces(self, s: NDArray[np.float64], e_in: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Energy and critical slope on faces 1..N in steady balance with face slopes s (faces 0..N).
 
         Marches the discrete steady equations of the two processes (the
@@ -215,7 +213,9 @@ class HeapModel:
         e, g = self.steady_faces(s, self.inflow.inflow(h, 0.0))
         return np.stack((h, e, g))
 
-    def cell_fields(self, state: NDArray[np.float64], t: float, names: tuple[str, ...]) -> dict[str, NDArray[np.float64]]:
+    def cell_fields(
+        self, state: NDArray[np.float64], t: float, names: tuple[str, ...]
+    ) -> dict[str, NDArray[np.float64]]:
         """Requested output fields on the whole cell's grid: only those named are computed.
 
         height on the cells; energy, critical_slope (g/delta) and slope
@@ -299,7 +299,7 @@ class HeapPDE(_pde_base()):  # type: ignore[misc]
         """A py-pde FieldCollection holding the model state (the initial state by default)."""
         from pde import CartesianGrid, FieldCollection, ScalarField
 
-        grid = CartesianGrid([[0.0, self.model.domain.length]], self.model.domain.n)
+        grid = CartesianGrid([(0.0, self.model.domain.length)], self.model.domain.n)
         values = self.model.initial_state() if data is None else data
         return FieldCollection([ScalarField(grid, values[i], label=name) for i, name in enumerate(FIELDS)])
 

@@ -85,8 +85,6 @@ def annotate(ds: xr.Dataset) -> xr.Dataset:
         except KeyError:
             raise KeyError(f"variable {name!r} is not declared in heapflow.variables.VARIABLES") from None
         ds[name].attrs.update(units=decl.units, long_name=decl.long_name, comment=decl.comment)
-    if "t" in ds.coords:
-        ds["t"].attrs["axis"] = "T"
     return ds
 
 
@@ -191,8 +189,9 @@ class SnapshotFile:
     :meth:`finish` adds the derived results and the final attributes.
     """
 
-    def __init__(self, path: str | os.PathLike[str], attrs: dict[str, str], grid: CellGrid,
-                 names: tuple[str, ...]) -> None:
+    def __init__(
+        self, path: str | os.PathLike[str], attrs: dict[str, str], grid: CellGrid, names: tuple[str, ...]
+    ) -> None:
         import netCDF4
 
         self.path = Path(path)
@@ -223,8 +222,6 @@ class SnapshotFile:
         decl = VARIABLES[name]
         var = self.nc.createVariable(name, "f8", dims, fill_value=False)
         var.setncatts({"units": decl.units, "long_name": decl.long_name, "comment": decl.comment})
-        if name == "t":
-            var.axis = "T"
         return var
 
     def append(self, t: float, fields: dict[str, np.ndarray]) -> None:
@@ -270,6 +267,8 @@ class SnapshotMemory:
         data = {}
         for name in self.names:
             dims = ("t",) if name in TIME_SERIES else ("t", "x")
-            stacked = np.array(self.values[name], dtype=float).reshape((len(self.times),) + ((grid.nx,) if "x" in dims else ()))
+            stacked = np.array(self.values[name], dtype=float).reshape(
+                (len(self.times),) + ((grid.nx,) if "x" in dims else ())
+            )
             data[name] = (dims, stacked)
         return xr.Dataset(data, coords=coords)

@@ -143,12 +143,20 @@ SCHEMA: dict[str, dict[str, KeySpec]] = {
         "boundary": _str("walls: closed cell; open: grains leave at the edges", "walls", "open", default="walls"),
     },
     "dynamics": {
-        "mobility": _num("m2 s-1", "> 0 (m2 s-1)", lambda v: v > 0,
-                         "surface mobility D: flux per unit excess slope where the surface is supercritical",
-                         default=1e-2),
-        "grain_speed": _num("m s-1", "> 0 (m s-1)", lambda v: v > 0,
-                            "speed v of the flowing grains; energy and critical slope relax at the rate v / delta",
-                            default=0.5),
+        "mobility": _num(
+            "m2 s-1",
+            "> 0 (m2 s-1)",
+            lambda v: v > 0,
+            "surface mobility D: flux per unit excess slope where the surface is supercritical",
+            default=1e-2,
+        ),
+        "grain_speed": _num(
+            "m s-1",
+            "> 0 (m s-1)",
+            lambda v: v > 0,
+            "speed v of the flowing grains; energy and critical slope relax at the rate v / delta",
+            default=0.5,
+        ),
     },
     "numerics": {
         "nx": KeySpec(
@@ -162,11 +170,20 @@ SCHEMA: dict[str, dict[str, KeySpec]] = {
             "1", "with 0 < rtol < 1", lambda v: 0 < v < 1, "relative tolerance of adaptive steppers", default=1e-6
         ),
         "atol": _num("m", "> 0 (m)", lambda v: v > 0, "absolute tolerance of adaptive steppers", default=1e-9),
-        "flux_smoothing": _num("1", ">= 0", lambda v: v >= 0,
-                               "width of the C1 rounding of max(0, excess slope) in the flow law (0: plain max)",
-                               default=1e-4),
-        "steady_tol": _num("1", "with 0 < steady_tol < 1", lambda v: 0 < v < 1,
-                           "steady when dh/dt is uniform to this fraction of W / width", default=1e-6),
+        "flux_smoothing": _num(
+            "1",
+            ">= 0",
+            lambda v: v >= 0,
+            "width of the C1 rounding of max(0, excess slope) in the flow law (0: plain max)",
+            default=1e-4,
+        ),
+        "steady_tol": _num(
+            "1",
+            "with 0 < steady_tol < 1",
+            lambda v: 0 < v < 1,
+            "steady when dh/dt is uniform to this fraction of W / width",
+            default=1e-6,
+        ),
     },
     "output": {
         "interval": _num("s", "> 0 (s)", lambda v: v > 0, "simulated time between two snapshots", default=10.0),

@@ -55,8 +55,9 @@ def make_solver(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, floa
     name = scene.numerics.solver
     rtol, atol = scene.numerics.rtol, scene.numerics.atol
     if name == "auto":
-        return ScipySolver(pde, backend="numba", method="BDF", rtol=rtol, atol=atol,
-                           jac_sparsity=jacobian_sparsity(model)), None
+        return ScipySolver(
+            pde, backend="numba", method="BDF", rtol=rtol, atol=atol, jac_sparsity=jacobian_sparsity(model)
+        ), None
     if name == "scipy":
         return ScipySolver(pde, backend="numba", method="BDF", rtol=rtol, atol=atol), None
     dt = 0.5 * explicit_step_limit(model)

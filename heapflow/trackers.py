@@ -30,8 +30,9 @@ class NonFiniteStateError(FloatingPointError):
 class SnapshotTracker(TrackerBase):
     """Pass ``(t, fields)`` to ``sink`` at every interrupt; refuse a non-finite state."""
 
-    def __init__(self, model: HeapModel, names: tuple[str, ...], sink: Callable[[float, dict], None],
-                 interrupts: float) -> None:
+    def __init__(
+        self, model: HeapModel, names: tuple[str, ...], sink: Callable[[float, dict], None], interrupts: float
+    ) -> None:
         super().__init__(interrupts=interrupts)
         self.model = model
         self.names = names
@@ -110,7 +111,8 @@ class ProgressTracker(TrackerBase):
         super().__init__(interrupts=interrupts)
         from tqdm.auto import tqdm
 
-        self.bar = tqdm(total=t_end, unit="s", desc="heapflow run", leave=True)
+        # disable=None: silent when stderr is not a terminal (logs, CI)
+        self.bar = tqdm(total=t_end, unit="s", desc="heapflow run", leave=True, mininterval=0.5, disable=None)
 
     def handle(self, field: Any, t: float) -> None:
         self.bar.update(t - self.bar.n)

@@ -45,16 +45,19 @@ VARIABLES: dict[str, Variable] = {
         "-dh/d(distance) = gamma / delta; tends to theta_c",
     ),
     "critical_slope": Variable(
-        "1", "critical slope set by the energy field",
+        "1",
+        "critical slope set by the energy field",
         "g / delta; the surface flows where it is steeper than this (transient model)",
     ),
     "drop_height": Variable(
-        "m", "fall height of the grains onto the heap top",
+        "m",
+        "fall height of the grains onto the heap top",
         "Z0(t) = Z0 - h(source, t) for a fixed funnel",
     ),
     # derived results of a run
     "translation_speed": Variable(
-        "m s-1", "speed at which the steady profile rises",
+        "m s-1",
+        "speed at which the steady profile rises",
         "least-squares c of h(x, t) = H(x) + c t over the steady window; W / width in a closed cell",
     ),
     "steady_shape": Variable(
@@ -62,14 +65,16 @@ VARIABLES: dict[str, Variable] = {
     ),
     "steady_time": Variable("s", "time at which the state became steady", "first of the steady checks in a row"),
     "translation_residual": Variable(
-        "1", "misfit of the rigid translation",
+        "1",
+        "misfit of the rigid translation",
         "max |h - H - c t| over the steady window, relative to the relief of the steady shape",
     ),
     "mass_balance_error": Variable(
         "1", "relative error of the mass balance", "max over t of |integral of h dx - W t| / (W t_end); closed cells"
     ),
     "deviation_from_analytic": Variable(
-        "1", "deviation of the steady shape from the analytic profile",
+        "1",
+        "deviation of the steady shape from the analytic profile",
         "max |steady_shape - analytic shape| / analytic relief, both means removed; finite mobility and grid",
     ),
     # constants of the steady model

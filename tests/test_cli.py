@@ -75,11 +75,15 @@ def test_set_overrides_reach_the_file(tmp_path: Path) -> None:
         assert 'position = "side"' in ds.attrs["scene"]
 
 
-def test_run_writes_default_file(tmp_path: Path) -> None:
-    proc = heapflow("run", "lead-beads", "--quiet", cwd=tmp_path)
+def test_run_quiet_writes_default_file(tmp_path: Path) -> None:
+    proc = heapflow(
+        "run", "lead-beads", "--quiet", "--set", "numerics.nx=20", "--set", "numerics.t_end=50", cwd=tmp_path
+    )
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == "" and proc.stderr == ""
-    assert (tmp_path / "lead-beads.nc").is_file()
+    with xr.open_dataset(tmp_path / "lead-beads.nc") as ds:
+        assert ds.sizes["t"] == 6 and ds.attrs["stop_reason"] == "Reached final time"
+        assert "heapflow run lead-beads --quiet" in ds.attrs["history"]
 
 
 def test_scene_file_path(tmp_path: Path) -> None:

@@ -70,7 +70,7 @@ def test_toml_round_trip_of_builtins(tmp_path: Path) -> None:
     r=st.floats(1e-6, 1 - 1e-9),
     u=st.floats(1e-9, 1.0),
     z0=st.floats(0.0, 10.0),
-    nx=st.integers(3, 10**6),
+    nx=st.integers(2, 10**6).map(lambda n: 2 * n),  # a centre pour needs an even nx
     title=st.text(max_size=40),
 )
 def test_toml_round_trip_property(r: float, u: float, z0: float, nx: int, title: str) -> None:

@@ -55,8 +55,7 @@ class _History:
     def heights(self) -> xr.DataArray:
         grid = self.model.domain.grid
         t = np.array([w[0] for w in self.window])
-        return xr.DataArray(np.array([w[1] for w in self.window]), dims=("t", "x"),
-                            coords={"t": t, "x": grid.x})
+        return xr.DataArray(np.array([w[1] for w in self.window]), dims=("t", "x"), coords={"t": t, "x": grid.x})
 
 
 def _output_names(scene: Scene) -> tuple[str, ...]:
@@ -66,9 +65,13 @@ def _output_names(scene: Scene) -> tuple[str, ...]:
     return names
 
 
-def run(scene: Scene, path: str | os.PathLike[str] | None = None, *, progress: bool = False) -> xr.Dataset:
+def run(
+    scene: Scene, path: str | os.PathLike[str] | None = None, *, progress: bool = False, history: str | None = None
+) -> xr.Dataset:
     """Run the transient model of ``scene`` and return its Dataset (written to ``path`` if given).
 
+    ``progress`` draws a progress bar; ``history`` replaces the file's history entry
+    (the command line passes the command as typed).
     Raises :class:`RunError` when the solver fails or the state turns
     non-finite; the file then holds every snapshot written before, and says why.
     """
@@ -80,13 +83,15 @@ def run(scene: Scene, path: str | os.PathLike[str] | None = None, *, progress: b
     grid = model.domain.grid
     names = _output_names(scene)
     attrs = global_attributes(scene, f"heapflow run: {scene.name}", "run")
+    if history:
+        attrs["history"] = history
     sink: SnapshotFile | SnapshotMemory = SnapshotFile(path, attrs, grid, names) if path else SnapshotMemory(names)
     interval, t_end = scene.output.interval, scene.numerics.t_end
     steady = SteadyTranslationTracker(model, interval, scene.numerics.steady_tol)
-    history = _History(model, keep=steady.confirm + 1)
+    recorded = _History(model, keep=steady.confirm + 1)
 
     snapshots = SnapshotTracker(model, names, sink.append, interval)
-    trackers: list[Any] = [snapshots, _HistoryTracker(history, interval)]
+    trackers: list[Any] = [snapshots, _HistoryTracker(recorded, interval)]
     if progress:
         trackers.append(ProgressTracker(t_end, interval))
     if scene.source.funnel == "fixed":
@@ -105,11 +110,13 @@ def run(scene: Scene, path: str | os.PathLike[str] | None = None, *, progress: b
         raise RunError(reason + kept) from exc
     wall = time.perf_counter() - started
     reason = str(controller.info.get("stop_reason", "unknown"))
-    derived = _derived(scene, model, history, steady)
+    derived = _derived(scene, model, recorded, steady)
     run_attrs = {
         "stop_reason": reason,
         "steady_state_reached": "yes" if "steady_time" in derived else "no",
-        "solver": scene.numerics.solver if scene.numerics.solver != "auto" else "auto (scipy BDF with Jacobian sparsity)",
+        "solver": scene.numerics.solver
+        if scene.numerics.solver != "auto"
+        else "auto (scipy BDF with Jacobian sparsity)",
         "wall_time_seconds": f"{wall:.3f}",
         "rhs_evaluations": str(solver.info.get("steps", "")),
         "model_processes": ", ".join(model.process_names),
@@ -124,8 +131,9 @@ def run(scene: Scene, path: str | os.PathLike[str] | None = None, *, progress: b
     return annotate(ds)
 
 
-def _derived(scene: Scene, model: HeapModel, history: _History, steady: SteadyTranslationTracker
-             ) -> dict[str, tuple[tuple[str, ...], Any]]:
+def _derived(
+    scene: Scene, model: HeapModel, history: _History, steady: SteadyTranslationTracker
+) -> dict[str, tuple[tuple[str, ...], Any]]:
     out: dict[str, tuple[tuple[str, ...], Any]] = {}
     if scene.cell.boundary == "walls" and history.times:
         out["mass_balance_error"] = ((), mass_balance_error(history.times, history.area, scene.source.flux))
@@ -140,7 +148,7 @@ def _derived(scene: Scene, model: HeapModel, history: _History, steady: SteadyTr
     return out
 
 
-class _HistoryTracker(TrackerBase):  # type: ignore[misc]
+class _HistoryTracker(TrackerBase):
     """Feeds :class:`_History` at the snapshot interrupts."""
 
     def __init__(self, history: _History, interrupts: float) -> None:
