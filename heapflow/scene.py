@@ -82,7 +82,6 @@ OUTPUT_FIELDS = ("height", "energy", "slope", "critical_slope")
 #: the others are py-pde's registered solver names.
 SOLVERS = (
     "auto",
-    "explicit",
     "euler",
     "runge-kutta",
     "adams-bashforth",

@@ -62,6 +62,6 @@ def make_solver(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, floa
         return ScipySolver(pde, backend="numba", method="BDF", rtol=rtol, atol=atol), None
     dt = 0.5 * explicit_step_limit(model)
     kwargs: dict[str, Any] = {"backend": "numba"}
-    if name in ("explicit", "runge-kutta"):
+    if name == "runge-kutta":
         kwargs.update(adaptive=True, tolerance=rtol)
     return SolverBase.from_name(name, pde, **kwargs), dt

@@ -1,0 +1,282 @@
+"""Transient runs end to end: translation, mass, the quasi-static limit, variants, streaming, steppers."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from heapflow import RunError, load_scene, run
+from heapflow.variables import VARIABLES
+
+
+@pytest.fixture(scope="module")
+def lead_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`heapflow run lead-beads -o run.nc` at the default scene, as a user types it."""
+    path = tmp_path_factory.mktemp("lead") / "run.nc"
+    proc = subprocess.run(
+        [sys.executable, "-m", "heapflow", "run", "lead-beads", "-o", str(path), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr
+    return path
+
+
+def test_default_run_file(lead_run: Path) -> None:
+    with xr.open_dataset(lead_run) as ds:
+        for name in ("height", "energy", "slope", "translation_speed", "steady_shape", "steady_time"):
+            assert name in ds
+        assert ds["height"].dims == ("t", "x") and ds["energy"].dims == ("t", "x")
+        assert ds.sizes["x"] == 200 and ds["x"].values[0] > 0 and ds["x"].values[-1] < 0.2  # the whole cell
+        assert ds.attrs["stop_reason"].startswith("steady")
+        for var in ds.variables:
+            assert ds[var].attrs["units"] == VARIABLES[str(var)].units
+
+
+def test_translation_speed_and_mass(lead_run: Path) -> None:
+    """Issue 3: speed = W / width to 1e-6, and the mass balances to 1e-9 (it is exact to round-off)."""
+    with xr.open_dataset(lead_run) as ds:
+        scene = load_scene("lead-beads")
+        c = scene.source.flux / scene.cell.width
+        assert abs(float(ds["translation_speed"]) / c - 1) < 1e-6
+        assert float(ds["mass_balance_error"]) < 1e-9
+        area = ds["height"].sum("x").values * scene.cell.width / ds.sizes["x"]
+        np.testing.assert_allclose(area, scene.source.flux * ds["t"].values, rtol=1e-9, atol=1e-15)
+        # and the profile really translates: pointwise rates in the steady window all equal c
+        window = ds["height"].sel(t=slice(float(ds["steady_time"]), None))
+        rates = window.diff("t") / window["t"].diff("t")
+        assert float(np.abs(rates / c - 1).max()) < 1e-6
+
+
+def test_quasi_static_limit_at_default_resolution(lead_run: Path) -> None:
+    """Within 1 % of the analytic relief at nx = 200 (measured 0.19 %, second order in dx)."""
+    from heapflow import steady_profile
+    from heapflow.analysis import shape_deviation
+
+    with xr.open_dataset(lead_run) as ds:
+        analytic = steady_profile(load_scene("lead-beads"))["height"]
+        deviation = shape_deviation(ds["steady_shape"], analytic)
+        assert deviation < 0.01
+        assert deviation == pytest.approx(float(ds["deviation_from_analytic"]), rel=1e-9)
+
+
+def test_show_summarises_a_run(lead_run: Path) -> None:
+    proc = subprocess.run([sys.executable, "-m", "heapflow", "show", str(lead_run)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    for fragment in (
+        "heapflow run: lead-beads",
+        "height(t, x)",
+        "translation_speed = 5e-05",
+        "stopped    steady",
+        "snapshots, t = 0 ..",
+    ):
+        assert fragment in proc.stdout
+
+
+def test_run_file_is_cf_clean(lead_run: Path) -> None:
+    pytest.importorskip("compliance_checker", reason="compliance-checker runs in `tox -e cf`")
+    checker = Path(sys.executable).parent / "cchecker.py"
+    proc = subprocess.run(
+        [str(checker), "-t", "cf:1.11", "-c", "strict", str(lead_run)], capture_output=True, text=True
+    )
+    assert proc.returncode == 0 and "All tests passed!" in proc.stdout, proc.stdout
+
+
+def test_quasi_static_convergence_is_second_order() -> None:
+    """With D large enough that W L/(4D) is 3e-6 of the relief, the deviation is the grid's: order 2."""
+    deviations = []
+    for nx in (50, 100):
+        ds = run(load_scene("lead-beads", {"numerics.nx": nx, "dynamics.mobility": 1.0}))
+        deviations.append(float(ds["deviation_from_analytic"]))
+    order = np.log2(deviations[0] / deviations[1])
+    assert 1.8 < order < 2.2, (deviations, order)
+
+
+def finite_mobility_profile(scene, distance: np.ndarray) -> np.ndarray:
+    """Steady translating state at finite D, integrated independently (solve_ivp).
+
+    With h = c t + H, the flux is q = W_side (1 - xi / L) and the slope exceeds the
+    critical one by q / D: gamma = g + delta q / D feeds the energy law, and
+    dH/dxi = -(g / delta + q / D).
+    """
+    from scipy.integrate import solve_ivp
+
+    m, d = scene.material, scene.dynamics.mobility
+    w_side, length = scene.source.flux / 2, scene.cell.width / 2
+    r, gam, u, delta = m.restitution, m.gamma, m.trap_energy, m.jump_length
+
+    def rhs(xi, y):
+        e, g, _ = y
+        q = w_side * (1 - xi / length)
+        return [((r - 1) * e + r * (g + delta * q / d)) / delta, gam * (u - e) / delta, -(g / delta + q / d)]
+
+    order = np.argsort(distance)
+    sol = solve_ivp(
+        rhs,
+        (0, length),
+        [scene.source.drop_height, 0.0, 0.0],
+        rtol=1e-11,
+        atol=1e-14,
+        dense_output=True,
+        method="DOP853",
+    )
+    return sol.sol(distance)[2]
+
+
+def test_finite_mobility_shape_is_the_flux_corrected_profile() -> None:
+    """At finite D the shape depends on the flux; the run must find exactly that physics.
+
+    At D = 1e-5 m2/s the flux-corrected profile stands 5.6 % of the relief away from the
+    quasi-static one; the run matches the corrected profile to the grid error (0.74 % of the
+    relief at nx = 100 in the quasi-static case; 0.3 % measured here), so the difference the
+    run reports is the physics.
+    """
+    from heapflow import steady_profile
+    from heapflow.analysis import shape_deviation
+
+    scene = load_scene("lead-beads", {"numerics.nx": 100, "dynamics.mobility": 1e-5})
+    ds = run(scene)
+    predicted = xr.DataArray(finite_mobility_profile(scene, ds["distance"].values), dims="x")
+    analytic = steady_profile(scene)["height"].drop_vars("distance")
+    physics = shape_deviation(predicted, analytic)
+    assert physics > 0.05
+    assert shape_deviation(ds["steady_shape"], predicted) < 0.0074
+    assert float(ds["deviation_from_analytic"]) == pytest.approx(physics, abs=0.0074)
+
+
+def test_fixed_funnel_shape_changes_as_z0_falls() -> None:
+    """A funnel fixed 10 cm above the floor: once the crater starts to fill, Z0 falls and the dip
+    shrinks with it, until the heap reaches the funnel and the run stops, saying so."""
+    scene = load_scene(
+        "lead-beads",
+        {
+            "numerics.nx": 40,
+            "source.funnel": "fixed",
+            "source.drop_height": 0.1,
+            "numerics.t_end": 8000.0,
+            "output.interval": 10.0,
+        },
+    )
+    ds = run(scene)
+    assert ds.attrs["stop_reason"].startswith("funnel: the heap reached the fixed funnel")
+    assert "steady_shape" not in ds and ds.attrs["steady_state_reached"] == "no"
+    z0 = ds["drop_height"].values
+    assert z0[0] == pytest.approx(0.1) and np.all(np.diff(z0) <= 1e-12) and z0[-1] == 0.0
+    shape = ds["height"] - ds["height"].mean("x")
+    relief = (shape.max("x") - shape.min("x")).values
+    falling = z0 < 0.09
+    assert falling.sum() >= 5
+    assert np.all(np.diff(relief[falling]) < 0)  # the shape changes with Z0, every snapshot
+    assert relief[-1] < 0.5 * relief.max()
+
+
+def test_side_pour_runs_on_the_full_cell() -> None:
+    scene = load_scene("glass-beads", {"numerics.nx": 100})
+    ds = run(scene)
+    assert ds.attrs["stop_reason"].startswith("steady")
+    np.testing.assert_allclose(ds["distance"].values, ds["x"].values)
+    assert ds["x"].values[-1] == pytest.approx(0.2 - 0.001)
+    assert abs(float(ds["translation_speed"]) / (scene.source.flux / scene.cell.width) - 1) < 1e-6
+    assert float(ds["mass_balance_error"]) < 1e-9
+    assert float(ds["deviation_from_analytic"]) < 0.05  # 100 cells for a 1 cm decay length, and a 5 mm funnel
+
+
+def test_open_edges_reach_a_standing_steady_state() -> None:
+    scene = load_scene("lead-beads", {"numerics.nx": 40, "cell.boundary": "open"})
+    ds = run(scene)
+    assert ds.attrs["stop_reason"].startswith("steady")
+    assert abs(float(ds["translation_speed"])) < 1e-6 * scene.source.flux / scene.cell.width
+    assert "mass_balance_error" not in ds  # grains leave: no closed-cell balance to report
+    assert float(ds["height"].isel(t=-1).min()) >= 0.0
+
+
+def test_file_holds_only_requested_variables(tmp_path: Path) -> None:
+    """Two scenes: each file has what its scene asks for and nothing else."""
+    a = run(
+        load_scene("lead-beads", {"numerics.nx": 20, "numerics.t_end": 30.0, "output.variables": ["height"]}),
+        tmp_path / "a.nc",
+    )
+    b = run(
+        load_scene(
+            "glass-beads",
+            {
+                "numerics.nx": 20,
+                "numerics.t_end": 30.0,
+                "source.funnel": "fixed",
+                "output.variables": ["height", "critical_slope"],
+            },
+        ),
+        tmp_path / "b.nc",
+    )
+    assert {"height"} <= set(a.data_vars) and not {"energy", "slope", "critical_slope", "drop_height"} & set(a)
+    assert {"height", "critical_slope", "drop_height"} <= set(b.data_vars) and not {"energy", "slope"} & set(b)
+    assert "point_source" in a.attrs["model_processes"] and "distributed_source" in b.attrs["model_processes"]
+    assert "fixed_funnel" in b.attrs["model_processes"] and "fixed_funnel" not in a.attrs["model_processes"]
+
+
+def test_interrupted_run_keeps_its_snapshots(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from heapflow import trackers
+
+    original = trackers.SnapshotTracker.handle
+    calls = {"n": 0}
+
+    def interrupt_after_four(self, field, t):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] > 4:
+            raise KeyboardInterrupt
+        original(self, field, t)
+
+    monkeypatch.setattr(trackers.SnapshotTracker, "handle", interrupt_after_four)
+    path = tmp_path / "cut.nc"
+    ds = run(load_scene("lead-beads", {"numerics.nx": 20}), path)
+    assert ds.sizes["t"] == 4
+    with xr.open_dataset(path) as back:
+        assert back.sizes["t"] == 4 and back.attrs["stop_reason"] == "User interrupted simulation"
+
+
+def test_failed_run_keeps_its_snapshots_and_says_why(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from heapflow import trackers
+
+    original = trackers.SnapshotTracker.handle
+    calls = {"n": 0}
+
+    def poison_third(self, field, t):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 3:
+            field.data[0, 0] = np.nan
+        original(self, field, t)
+
+    monkeypatch.setattr(trackers.SnapshotTracker, "handle", poison_third)
+    path = tmp_path / "bad.nc"
+    with pytest.raises(RunError, match=r"non-finite .* at t = 20 s; 2 snapshots kept"):
+        run(load_scene("lead-beads", {"numerics.nx": 20}), path)
+    with xr.open_dataset(path) as back:
+        assert back.sizes["t"] == 2 and back.attrs["stop_reason"].startswith("failed")
+
+
+STEPPERS = ["auto", "scipy", "euler", "runge-kutta", "implicit", "crank-nicolson", "adams-bashforth"]
+
+
+@pytest.fixture(scope="module")
+def stepper_reference() -> xr.Dataset:
+    return run(load_scene("lead-beads", {**STEPPER_CASE, "numerics.rtol": 1e-10, "numerics.atol": 1e-13}))
+
+
+STEPPER_CASE = {"numerics.nx": 20, "numerics.t_end": 10.0, "output.interval": 5.0, "dynamics.mobility": 1e-4}
+
+
+@pytest.mark.parametrize("solver", STEPPERS)
+def test_every_time_stepper(solver: str, stepper_reference: xr.Dataset) -> None:
+    """Every stepper conserves mass to round-off (a linear invariant of the flux form) and agrees
+    with a BDF reference at rtol 1e-10.  The steppers run at rtol 1e-6 or, fixed-step, at half their
+    stability limit, which gave errors up to 3e-7 of the relief here; 1e-5 leaves a factor 30."""
+    ds = run(load_scene("lead-beads", {**STEPPER_CASE, "numerics.solver": solver}))
+    assert float(ds["mass_balance_error"]) < 1e-12
+    h, ref = ds["height"].isel(t=-1).values, stepper_reference["height"].isel(t=-1).values
+    assert np.max(np.abs(h - ref)) < 1e-5 * np.ptp(ref)
