@@ -116,7 +116,6 @@ def finite_mobility_profile(scene, distance: np.ndarray) -> np.ndarray:
         q = w_side * (1 - xi / length)
         return [((r - 1) * e + r * (g + delta * q / d)) / delta, gam * (u - e) / delta, -(g / delta + q / d)]
 
-    order = np.argsort(distance)
     sol = solve_ivp(
         rhs,
         (0, length),
