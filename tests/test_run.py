@@ -279,3 +279,14 @@ def test_every_time_stepper(solver: str, stepper_reference: xr.Dataset) -> None:
     assert float(ds["mass_balance_error"]) < 1e-12
     h, ref = ds["height"].isel(t=-1).values, stepper_reference["height"].isel(t=-1).values
     assert np.max(np.abs(h - ref)) < 1e-5 * np.ptp(ref)
+
+
+@pytest.mark.slow
+def test_quasi_static_convergence_at_fine_grids() -> None:
+    """The same order between nx = 200 and 400 (about two minutes; `tox -e slow`)."""
+    deviations = []
+    for nx in (200, 400):
+        ds = run(load_scene("lead-beads", {"numerics.nx": nx, "dynamics.mobility": 1.0}))
+        deviations.append(float(ds["deviation_from_analytic"]))
+    order = np.log2(deviations[0] / deviations[1])
+    assert 1.9 < order < 2.1, (deviations, order)
