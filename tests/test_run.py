@@ -88,14 +88,21 @@ def test_run_file_is_cf_clean(lead_run: Path) -> None:
     assert proc.returncode == 0 and "All tests passed!" in proc.stdout, proc.stdout
 
 
+def observed_order(coarse: int, fine: int) -> float:
+    """Order of the steady shape's deviation from the closed form between two resolutions.
+
+    D = 1 m2/s makes the flux term W L / (4 D) 3e-6 of the relief: the deviation is the grid's.
+    """
+    deviations = [
+        float(run(load_scene("lead-beads", {"numerics.nx": nx, "dynamics.mobility": 1.0}))["deviation_from_analytic"])
+        for nx in (coarse, fine)
+    ]
+    return float(np.log(deviations[0] / deviations[1]) / np.log(fine / coarse))
+
+
 def test_quasi_static_convergence_is_second_order() -> None:
-    """With D large enough that W L/(4D) is 3e-6 of the relief, the deviation is the grid's: order 2."""
-    deviations = []
-    for nx in (50, 100):
-        ds = run(load_scene("lead-beads", {"numerics.nx": nx, "dynamics.mobility": 1.0}))
-        deviations.append(float(ds["deviation_from_analytic"]))
-    order = np.log2(deviations[0] / deviations[1])
-    assert 1.8 < order < 2.2, (deviations, order)
+    """Measured 1.91 between 50 and 100 cells (docs/model.md)."""
+    assert 1.8 < observed_order(50, 100) < 2.2
 
 
 def finite_mobility_profile(scene, distance: np.ndarray) -> np.ndarray:
@@ -283,10 +290,5 @@ def test_every_time_stepper(solver: str, stepper_reference: xr.Dataset) -> None:
 
 @pytest.mark.slow
 def test_quasi_static_convergence_at_fine_grids() -> None:
-    """The same order between nx = 200 and 400 (about two minutes; `tox -e slow`)."""
-    deviations = []
-    for nx in (200, 400):
-        ds = run(load_scene("lead-beads", {"numerics.nx": nx, "dynamics.mobility": 1.0}))
-        deviations.append(float(ds["deviation_from_analytic"]))
-    order = np.log2(deviations[0] / deviations[1])
-    assert 1.9 < order < 2.1, (deviations, order)
+    """Measured 1.98 between 200 and 400 cells (about two minutes; `tox -e slow`)."""
+    assert 1.9 < observed_order(200, 400) < 2.1
