@@ -108,6 +108,10 @@ def run(
             sink.finish({}, {"stop_reason": reason})
         kept = f"; {sink.count} snapshots kept in {path}" if path else ""
         raise RunError(reason + kept) from exc
+    except BaseException:  # interrupted outside py-pde's stepping loop (e.g. while compiling)
+        if isinstance(sink, SnapshotFile):
+            sink.finish({}, {"stop_reason": "interrupted"})
+        raise
     wall = time.perf_counter() - started
     reason = str(controller.info.get("stop_reason", "unknown"))
     derived = _derived(scene, model, recorded, steady)
@@ -137,7 +141,7 @@ def _derived(
     out: dict[str, tuple[tuple[str, ...], Any]] = {}
     if scene.cell.boundary == "walls" and history.times:
         out["mass_balance_error"] = ((), mass_balance_error(history.times, history.area, scene.source.flux))
-    if steady.steady_time is not None and len(history.window) >= 2:
+    if steady.reached and steady.steady_time is not None and len(history.window) >= 2:
         fit = fit_translation(history.heights(), t_from=steady.steady_time)
         out["translation_speed"] = ((), fit.speed)
         out["steady_shape"] = (("x",), fit.shape.values)

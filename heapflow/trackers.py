@@ -67,6 +67,7 @@ class SteadyTranslationTracker(TrackerBase):
         self._prev: tuple[float, np.ndarray] | None = None
         self._streak = 0
         self.steady_time: float | None = None
+        self.reached = False
         self.spread: float = np.inf
         self.history: list[tuple[float, float]] = []
 
@@ -82,6 +83,7 @@ class SteadyTranslationTracker(TrackerBase):
                     self.steady_time = self._prev[0]
                 if self._streak >= self.confirm:
                     self._prev = (t, h)
+                    self.reached = True
                     raise FinishedSimulation(
                         f"steady: the profile translated rigidly (dh/dt uniform to {self.spread:.1e} of W/width, "
                         f"tolerance {self.tol:g}) for {self.confirm} intervals since t = {self.steady_time:g} s"

@@ -292,3 +292,11 @@ def test_every_time_stepper(solver: str, stepper_reference: xr.Dataset) -> None:
 def test_quasi_static_convergence_at_fine_grids() -> None:
     """Measured 1.98 between 200 and 400 cells (about two minutes; `tox -e slow`)."""
     assert 1.9 < observed_order(200, 400) < 2.1
+
+
+def test_a_run_cut_short_while_steadying_claims_no_steady_state() -> None:
+    """Stopping at t_end between the first steady check and the confirming ones is not steady."""
+    scene = load_scene("lead-beads", {"numerics.nx": 40, "numerics.t_end": 1270.0})
+    ds = run(scene)
+    assert ds.attrs["stop_reason"] == "Reached final time"
+    assert ds.attrs["steady_state_reached"] == "no" and "steady_shape" not in ds
