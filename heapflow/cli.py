@@ -143,7 +143,13 @@ def summary(ds: Any, scene: Any) -> str:
         )
     if "stop_reason" in ds.attrs:
         lines.append(f"  stopped    {ds.attrs['stop_reason']}")
-        if "wall_time_seconds" in ds.attrs:
+        if ds.attrs.get("engine") == "automaton":
+            lines.append(
+                f"  automaton  {ds.attrs['grains_poured']} grains, {ds.attrs['grain_jumps']} jumps, "
+                f"{ds.attrs['grains_out']} out, {ds.attrs['wall_time_seconds']} s wall time; "
+                f"steady window {ds.attrs['steady_window']}"
+            )
+        elif "wall_time_seconds" in ds.attrs:
             lines.append(
                 f"  solver     {ds.attrs.get('solver', '?')}, {ds.attrs['wall_time_seconds']} s wall time, "
                 f"{ds.attrs.get('rhs_evaluations', '?')} right-hand-side evaluations"

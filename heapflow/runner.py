@@ -68,13 +68,20 @@ def _output_names(scene: Scene) -> tuple[str, ...]:
 def run(
     scene: Scene, path: str | os.PathLike[str] | None = None, *, progress: bool = False, history: str | None = None
 ) -> xr.Dataset:
-    """Run the transient model of ``scene`` and return its Dataset (written to ``path`` if given).
+    """Run ``scene`` and return its Dataset (written to ``path`` if given).
+
+    The engine is the scene's: the transient PDE model (default) or, with
+    ``engine = "automaton"``, the lattice automaton (:mod:`heapflow.automaton`).
 
     ``progress`` draws a progress bar; ``history`` replaces the file's history entry
     (the command line passes the command as typed).
     Raises :class:`RunError` when the solver fails or the state turns
     non-finite; the file then holds every snapshot written before, and says why.
     """
+    if scene.engine == "automaton":
+        from .automaton import run_automaton
+
+        return run_automaton(scene, path, progress=progress, history=history)
     from pde.solvers import Controller
 
     model = HeapModel.from_scene(scene)

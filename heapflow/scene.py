@@ -184,6 +184,41 @@ SCHEMA: dict[str, dict[str, KeySpec]] = {
             default=1e-6,
         ),
     },
+    "automaton": {
+        "grains": KeySpec(
+            "int", "1", "grains poured in an automaton run", "an integer >= 1", lambda v: v >= 1, default=100_000
+        ),
+        "snapshot_every": KeySpec(
+            "int",
+            "1",
+            "grains between two snapshots of an automaton run",
+            "an integer >= 1",
+            lambda v: v >= 1,
+            default=1000,
+        ),
+        "seed": KeySpec(
+            "int",
+            "1",
+            "seed of the automaton's random generator (left/right choice, noise)",
+            "an integer >= 0",
+            lambda v: v >= 0,
+            default=0,
+        ),
+        "noise": _str(
+            "randomness in the rules: none, a random trap threshold, or a random jump of 1 or 2 columns",
+            "none",
+            "threshold",
+            "jump",
+            default="none",
+        ),
+        "noise_amplitude": _num(
+            "1",
+            "with 0 <= amplitude < 1",
+            lambda v: 0 <= v < 1,
+            "threshold: u varies uniformly by +- amplitude * u; jump: probability of a double jump",
+            default=0.0,
+        ),
+    },
     "output": {
         "interval": _num("s", "> 0 (s)", lambda v: v > 0, "simulated time between two snapshots", default=10.0),
         "variables": KeySpec(
@@ -202,9 +237,20 @@ def _any(value: Any) -> bool:
     return True
 
 
+ENGINES = ("pde", "automaton")
+
+
 #: Top-level keys: free text that travels with the scene.
 TOP_LEVEL: dict[str, KeySpec] = {
     "title": KeySpec("str", "", "one-line title of the scene", "a string", _any, default=""),
+    "engine": KeySpec(
+        "str",
+        "",
+        "what computes a run: the continuum model (pde) or the lattice automaton",
+        _choices(*ENGINES),
+        lambda v: v in ENGINES,
+        default="pde",
+    ),
     "description": KeySpec(
         "str", "", "what the scene is and where its numbers come from", "a string", _any, default=""
     ),
@@ -240,12 +286,14 @@ class Scene:
 
     name: str
     title: str
+    engine: str
     description: str
     material: Any
     source: Any
     cell: Any
     dynamics: Any
     numerics: Any
+    automaton: Any
     output: Any = field(repr=False)
 
     def get(self, dotted: str) -> Any:
@@ -257,7 +305,7 @@ class Scene:
 
     def to_dict(self) -> dict[str, Any]:
         """The scene as nested plain data (what a TOML file would hold)."""
-        out: dict[str, Any] = {"title": self.title, "description": self.description}
+        out: dict[str, Any] = {key: getattr(self, key) for key in TOP_LEVEL}
         for section in SCHEMA:
             values = dataclasses.asdict(getattr(self, section))
             out[section] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in values.items()}
@@ -265,7 +313,7 @@ class Scene:
 
     def to_toml(self) -> str:
         """The complete scene as TOML text; ``load_scene`` of it gives this scene back."""
-        lines = [f"title = {_toml_value(self.title)}", f"description = {_toml_value(self.description)}"]
+        lines = [f"{key} = {_toml_value(getattr(self, key))}" for key in TOP_LEVEL]
         for section in SCHEMA:
             lines.append("")
             lines.append(f"[{section}]")
@@ -379,6 +427,14 @@ def _check_consistency(scene: Scene) -> None:
             "numerics.nx",
             f"got {scene.numerics.nx}; must be even for a centre pour (the run computes one mirrored half)",
         )
+    if scene.engine == "automaton":
+        columns = scene.cell.width / scene.material.jump_length
+        if abs(columns - round(columns)) > 1e-9 * columns or round(columns) < 2:
+            raise SceneError(
+                "cell.width",
+                f"got {scene.cell.width!r}; the automaton needs a whole number (>= 2) of columns of width "
+                f"material.jump_length = {scene.material.jump_length!r} m",
+            )
     reach = scene.cell.width / 2 if scene.source.position == "center" else scene.cell.width
     if scene.source.radius >= reach:
         where = "half the cell width" if scene.source.position == "center" else "the cell width"
