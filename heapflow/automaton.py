@@ -11,9 +11,16 @@ per grain is ``delta^2 / W``).  Grains are poured one at a time with energy
 
 The rules the paper leaves open, as heapflow fixes them (docs/model.md):
 
-1. Landing: a centre pour picks left or right at random (fair, seeded); the grain
-   lands on the central column on that side (for odd N, the central column) with
-   ``e = e0``; a side pour lands on column 0 and moves right.
+1. Landing: a centre pour drops the grain, with ``e = e0``, on one of the two
+   central columns at random (for odd N, on the central one), and it sets off
+   towards the lower of that column's two neighbours, left or right at random
+   (fair, seeded) when they are level.  A side pour lands on column 0 and moves
+   right.  Two literal readings of "left or right at random" fail: sending the
+   grains from the left central column always left and from the right one always
+   right decouples the halves, whose masses then drift apart like a random walk
+   (by about sqrt(grains) grains); choosing the direction at random on either
+   column sends half of the grains across a level top, where a slow grain
+   (``r e0 < u``) is trapped, and the two central columns grow into a tower.
 2. Trapping: a grain on ``c`` makes the jump to ``c'`` only if it arrives there with
    ``e' >= u``; otherwise it stops on ``c``, which grows by one grain.  This one rule
    also decides a grain facing a higher column: it climbs only if it arrives with
@@ -80,12 +87,15 @@ def pour(heights, grains, rng, params, counts):  # pragma: no cover - compiled
     n = heights.size
     for _ in range(grains):
         if centre:
-            if _next_random(rng) < 0.5:
+            c = (n - 1) // 2 if _next_random(rng) < 0.5 else n // 2
+            left = heights[c - 1] if c > 0 else heights[c]
+            right = heights[c + 1] if c < n - 1 else heights[c]
+            if left < right:
                 direction = -1
-                c = (n - 1) // 2
-            else:
+            elif right < left:
                 direction = 1
-                c = n // 2
+            else:
+                direction = -1 if _next_random(rng) < 0.5 else 1
         else:
             direction = 1
             c = 0

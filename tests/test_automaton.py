@@ -149,3 +149,22 @@ def test_run_writes_the_common_schema(tmp_path) -> None:
     assert ds.attrs["unavailable_variables"] == "energy"
     with xr.open_dataset(tmp_path / "auto.nc") as back:
         assert int(back.attrs["grains_poured"]) == 100_000
+
+
+def test_centre_pour_keeps_the_halves_together() -> None:
+    """Landing on either central column and going either way couples the halves: the heights either
+    side of the source differ by a few grains, not by the sqrt(grains) ~ 450 of two independent piles."""
+    auto = Automaton.from_scene(load_scene("lead-beads", {"engine": "automaton", "source.drop_height": 1.08e-3}))
+    auto.pour(200_000)
+    half = auto.columns // 2
+    assert abs(int(auto.heights[half - 1]) - int(auto.heights[half])) <= 5
+
+
+def test_slow_grains_at_the_centre_build_a_heap_not_a_tower() -> None:
+    """Z0 = u: grains go downhill from the top, so the centre stays within a step or two of its
+    neighbours instead of rising as a two-column tower (docs/model.md, automaton rule 1)."""
+    auto = Automaton.from_scene(load_scene("lead-beads", {"engine": "automaton", "source.drop_height": 1.08e-3}))
+    auto.pour(100_000)
+    half = auto.columns // 2
+    assert int(auto.heights[half]) - int(auto.heights[half + 2]) <= 4
+    assert int(auto.heights[half - 1]) - int(auto.heights[half - 3]) <= 4

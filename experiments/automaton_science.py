@@ -1,0 +1,170 @@
+"""The automaton beside the continuum: the angle of repose against r, and the steady shape.
+
+1. Angle of repose against r at fixed u and delta (side pour, open edge, Z0 = u, so
+   that the grains arrive at the top of the heap): the stationary slope of the
+   automaton, measured by least squares over the middle 80 % of the columns and
+   averaged over the last snapshots, beside the continuum theta_c = (1-r)u/(r delta).
+   On the lattice the slope locks to rational values (a devil's staircase).
+2. The automaton's co-moving steady shape (closed cell, centre pour) beside the
+   continuum's analytic steady profile for the same r, u, delta and Z0.
+
+Writes automaton_staircase.nc / .png and automaton_shape.nc / .png next to this
+script (or into --out), and prints the plateaus it finds.
+
+    python experiments/automaton_science.py [--points 361] [--out experiments]
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from heapflow import load_scene, run, steady_profile
+from heapflow.automaton import Automaton
+
+
+def stationary_slope(r: float, u: float, delta: float, columns: int, grains: int) -> float:
+    scene = load_scene(
+        "lead-beads",
+        {
+            "engine": "automaton",
+            "material.restitution": r,
+            "material.trap_energy": u,
+            "material.jump_length": delta,
+            "cell.width": columns * delta,
+            "source.position": "side",
+            "cell.boundary": "open",
+            "source.drop_height": u,
+        },
+    )
+    auto = Automaton.from_scene(scene)
+    auto.pour(grains)  # reach the stationary open heap
+    profiles = []
+    for _ in range(20):
+        auto.pour(grains // 20)
+        profiles.append(auto.height())
+    h = np.mean(profiles, axis=0)
+    x = (np.arange(columns) + 0.5) * delta
+    inner = slice(columns // 10, columns - columns // 10)
+    return float(-np.polyfit(x[inner], h[inner], 1)[0])
+
+
+def staircase(points: int, out: Path) -> xr.Dataset:
+    u, delta, columns = 1.08e-3, 2e-3, 120
+    rs = np.linspace(0.1, 0.9, points)
+    slopes = np.array([stationary_slope(r, u, delta, columns, grains=60 * columns * columns) for r in rs])
+    ds = xr.Dataset(
+        {
+            "automaton_slope": (
+                "restitution",
+                slopes,
+                {"units": "1", "long_name": "stationary slope of the automaton"},
+            ),
+            "theta_c": (
+                "restitution",
+                (1 - rs) * u / (rs * delta),
+                {"units": "1", "long_name": "continuum angle of repose (1-r)u/(r delta)"},
+            ),
+        },
+        coords={"restitution": ("restitution", rs, {"units": "1", "long_name": "restitution coefficient r"})},
+        attrs={
+            "trap_energy_m": u,
+            "jump_length_m": delta,
+            "columns": columns,
+            "setup": "side pour at Z0 = u, open edge; slope fitted over the middle 80 % of the columns",
+        },
+    )
+    ds.to_netcdf(out / "automaton_staircase.nc")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(rs, slopes, ".", ms=3, label="automaton (stationary slope)")
+    ax.plot(rs, ds["theta_c"], "-", label=r"continuum $\theta_c=(1-r)u/(r\delta)$")
+    ax.set_xlabel("restitution r")
+    ax.set_ylabel("angle of repose (slope)")
+    ax.set_yscale("log")
+    ax.set_title(f"u = {u * 1e3:g} mm, delta = {delta * 1e3:g} mm")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "automaton_staircase.png", dpi=120)
+    plt.close(fig)
+    return ds
+
+
+def shape(out: Path, z0: float) -> xr.Dataset:
+    scene = load_scene(
+        "lead-beads",
+        {
+            "engine": "automaton",
+            "source.drop_height": z0,
+            "automaton.grains": 400_000,
+            "automaton.snapshot_every": 4000,
+        },
+    )
+    ds = run(scene)
+    analytic = steady_profile(load_scene("lead-beads", {"numerics.nx": 100, "source.drop_height": z0}))
+    comparison = xr.Dataset(
+        {
+            "automaton_shape": ("x", ds["steady_shape"].values, {"units": "m", "long_name": "automaton steady shape"}),
+            "continuum_shape": (
+                "x",
+                (analytic["height"] - analytic["height"].mean()).values,
+                {"units": "m", "long_name": "continuum analytic steady shape"},
+            ),
+        },
+        coords={"x": ("x", ds["x"].values, {"units": "m", "long_name": "position across the cell"})},
+        attrs={"drop_height_m": z0, "scene": scene.to_toml()},
+    )
+    comparison.to_netcdf(out / f"automaton_shape_z0_{z0 * 100:g}cm.nc")
+    return comparison
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--points", type=int, default=161)
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent)
+    args = parser.parse_args()
+    ds = staircase(args.points, args.out)
+    slopes = np.round(ds["automaton_slope"].values, 3)
+    print("plateaus (r range: stationary slope; theta_c over that range)")
+    start = 0
+    for i in range(1, len(slopes) + 1):
+        if i == len(slopes) or abs(slopes[i] - slopes[start]) > 0.02:
+            r0, r1 = ds["restitution"].values[start], ds["restitution"].values[i - 1]
+            t0, t1 = ds["theta_c"].values[start], ds["theta_c"].values[i - 1]
+            print(f"  r {r0:.3f} .. {r1:.3f}: slope {slopes[start]:.3f}   (theta_c {t0:.3f} .. {t1:.3f})")
+            start = i
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=False)
+    for ax, z0 in zip(axes, (1.08e-3, 0.05), strict=True):
+        comp = shape(args.out, z0)
+        ax.plot(comp["x"] * 100, comp["automaton_shape"] * 100, ".", ms=3, label="automaton")
+        ax.plot(comp["x"] * 100, comp["continuum_shape"] * 100, "-", label="continuum (analytic)")
+        ax.set_title(f"r = 0.5, u = 1.08 mm, delta = 2 mm, Z0 = {z0 * 100:g} cm")
+        ax.set_xlabel("x (cm)")
+        ax.set_ylabel("h - mean (cm)")
+        ax.legend()
+        dev = float(
+            np.abs(comp["automaton_shape"] - comp["continuum_shape"]).max() / np.ptp(comp["continuum_shape"].values)
+        )
+        print(
+            f"shape Z0 = {z0 * 100:g} cm: automaton relief {np.ptp(comp['automaton_shape'].values) * 100:.2f} cm, "
+            f"continuum relief {np.ptp(comp['continuum_shape'].values) * 100:.2f} cm, max difference / relief {dev:.2f}"
+        )
+    fig.tight_layout()
+    fig.savefig(args.out / "automaton_shape.png", dpi=120)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
