@@ -1,6 +1,6 @@
-"""Benchmark: a default run with heapflow's default solver beside py-pde's stock scipy solver.
+"""Benchmark: a default run with heapflow's default solver beside scipy BDF through py-pde, with and without sparsity.
 
-Both run the same scene to its steady state in one process, after one warm-up
+All run the same scene to its steady state in one process, after one warm-up
 run each (numba compilation is not counted); prints wall times, right-hand-side
 evaluations, the steady shape's deviation from the analytic profile, and the
 ratio.
@@ -30,17 +30,18 @@ def main() -> None:
     args = parser.parse_args()
     overrides = dict(parse_override(t) for t in args.overrides)
     results = {}
-    for solver in ("auto", "scipy"):
+    for solver in ("auto", "scipy-sparse", "scipy"):
         scene = load_scene(args.scene, {**overrides, "numerics.solver": solver})
         timed(load_scene(args.scene, {**overrides, "numerics.solver": solver, "numerics.t_end": 1.0}))  # warm-up
         results[solver] = timed(scene)
-    print(f"{'solver':<8} {'wall':>8} {'rhs evals':>10} {'deviation':>10} {'steady at':>10}")
+    print(f"{'solver':<13} {'wall':>8} {'rhs evals':>10} {'deviation':>10} {'steady at':>10}")
     for solver, (wall, ds) in results.items():
         print(
-            f"{solver:<8} {wall:>7.2f}s {ds.attrs['rhs_evaluations']:>10} "
+            f"{solver:<13} {wall:>7.2f}s {ds.attrs['rhs_evaluations']:>10} "
             f"{float(ds['deviation_from_analytic']):>10.3e} {float(ds['steady_time']):>9.0f}s"
         )
-    print(f"scipy / auto wall-time ratio: {results['scipy'][0] / results['auto'][0]:.2f}")
+    for other in ("scipy-sparse", "scipy"):
+        print(f"{other} / auto wall-time ratio: {results[other][0] / results['auto'][0]:.2f}")
 
 
 if __name__ == "__main__":

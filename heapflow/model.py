@@ -308,6 +308,12 @@ class HeapPDE(_pde_base()):  # type: ignore[misc]
         rate.data[:] = self.model.evolution_rate(state.data, t)
         return rate
 
+    def jacobian_sparsity(self) -> Any:
+        """Structural nonzeros of the Jacobian, for implicit steppers (:func:`heapflow.solvers.jacobian_sparsity`)."""
+        from .solvers import jacobian_sparsity
+
+        return jacobian_sparsity(self.model)
+
     def make_evolution_rate(self, state: Any, backend: Any) -> Any:
         if getattr(backend, "name", str(backend)) == "numba":
             return self.model.make_evolution_rate()

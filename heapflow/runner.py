@@ -127,9 +127,9 @@ def run(
         "steady_state_reached": "yes" if "steady_time" in derived else "no",
         "solver": scene.numerics.solver
         if scene.numerics.solver != "auto"
-        else "auto (scipy BDF with Jacobian sparsity)",
+        else "auto (persistent scipy BDF with Jacobian sparsity)",
         "wall_time_seconds": f"{wall:.3f}",
-        "rhs_evaluations": str(solver.info.get("steps", "")),
+        "rhs_evaluations": str(solver.info.get("rhs_evaluations", solver.info.get("steps", ""))),
         "model_processes": ", ".join(model.process_names),
     }
     if isinstance(sink, SnapshotFile):

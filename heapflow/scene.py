@@ -88,6 +88,8 @@ SOLVERS = (
     "implicit",
     "crank-nicolson",
     "scipy",
+    "scipy-sparse",
+    "persistent-bdf",
 )
 
 

@@ -1,10 +1,12 @@
 """Time steppers for the heap model, by the name ``numerics.solver`` gives.
 
-``"auto"`` is scipy's BDF, an implicit multistep method for stiff problems,
-through py-pde's ScipySolver, with the sparsity pattern of the model's
-Jacobian so that it is built by coloured finite differences from about twenty
-right-hand-side calls instead of one per unknown.  ``"scipy"`` is the same BDF
-without the pattern (py-pde's stock use).  The other names are py-pde's own
+``"auto"`` is ``"persistent-bdf"`` (:mod:`heapflow.stiff`): scipy's BDF, an
+implicit multistep method for stiff problems, kept alive for the whole run,
+with the sparsity pattern of the model's Jacobian so that it is built by
+grouped finite differences from about twenty right-hand-side calls instead of
+one per unknown.  ``"scipy-sparse"`` is the same BDF through py-pde's
+ScipySolver (restarted at every interrupt), ``"scipy"`` py-pde's stock use
+(no pattern).  The other names are py-pde's own
 solvers; the explicit ones start from a step inside their stability limit.
 """
 
@@ -54,7 +56,11 @@ def make_solver(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, floa
 
     name = scene.numerics.solver
     rtol, atol = scene.numerics.rtol, scene.numerics.atol
-    if name == "auto":
+    if name in ("auto", "persistent-bdf"):
+        from .stiff import PersistentBDF
+
+        return PersistentBDF(pde, rtol=rtol, atol=atol, sparsity=jacobian_sparsity(model)), None
+    if name == "scipy-sparse":
         return ScipySolver(
             pde, backend="numba", method="BDF", rtol=rtol, atol=atol, jac_sparsity=jacobian_sparsity(model)
         ), None

@@ -266,7 +266,17 @@ def test_failed_run_keeps_its_snapshots_and_says_why(tmp_path: Path, monkeypatch
         assert back.sizes["t"] == 2 and back.attrs["stop_reason"].startswith("failed")
 
 
-STEPPERS = ["auto", "scipy", "euler", "runge-kutta", "implicit", "crank-nicolson", "adams-bashforth"]
+STEPPERS = [
+    "auto",
+    "persistent-bdf",
+    "scipy-sparse",
+    "scipy",
+    "euler",
+    "runge-kutta",
+    "implicit",
+    "crank-nicolson",
+    "adams-bashforth",
+]
 
 
 @pytest.fixture(scope="module")
@@ -300,3 +310,28 @@ def test_a_run_cut_short_while_steadying_claims_no_steady_state() -> None:
     ds = run(scene)
     assert ds.attrs["stop_reason"] == "Reached final time"
     assert ds.attrs["steady_state_reached"] == "no" and "steady_shape" not in ds
+
+
+def test_persistent_bdf_does_not_restart_at_interrupts() -> None:
+    """One integrator for the whole run, however many snapshots py-pde asks for."""
+    from pde.solvers import Controller
+
+    from heapflow.model import HeapModel, HeapPDE
+    from heapflow.solvers import jacobian_sparsity
+    from heapflow.stiff import PersistentBDF
+
+    scene = load_scene("lead-beads", {"numerics.nx": 20})
+    model = HeapModel.from_scene(scene)
+    pde = HeapPDE(model)
+    solver = PersistentBDF(pde, sparsity=jacobian_sparsity(model))
+    state = pde.make_state()
+    state = Controller(solver, t_range=100.0, tracker=[]).run(state)
+    fine = pde.make_state()
+    fine_solver = PersistentBDF(pde, sparsity=jacobian_sparsity(model))
+    from heapflow.trackers import SteadyTranslationTracker
+
+    fine = Controller(fine_solver, t_range=100.0, tracker=[SteadyTranslationTracker(model, 1.0, 1e-30)]).run(fine)
+    assert solver.info["restarts"] == 1 and fine_solver.info["restarts"] == 1
+    # interrupts only read the dense output: the integrator takes the same steps, so the end state is identical
+    np.testing.assert_array_equal(fine.data, state.data)
+    assert fine_solver.info["steps"] == solver.info["steps"]
