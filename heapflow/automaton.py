@@ -183,7 +183,12 @@ class Automaton:
 
 
 def run_automaton(
-    scene: Scene, path: str | os.PathLike[str] | None = None, *, progress: bool = False, history: str | None = None
+    scene: Scene,
+    path: str | os.PathLike[str] | None = None,
+    *,
+    progress: bool = False,
+    history: str | None = None,
+    overwrite: bool = False,
 ) -> xr.Dataset:
     """Run the automaton of ``scene``: snapshots every ``automaton.snapshot_every`` grains.
 
@@ -207,7 +212,7 @@ def run_automaton(
     attrs = global_attributes(scene, f"heapflow automaton run: {scene.name}", "run")
     if history:
         attrs["history"] = history
-    sink: Any = SnapshotFile(path, attrs, grid, names) if path else SnapshotMemory(names)
+    sink: Any = SnapshotFile(path, attrs, grid, names, overwrite=overwrite) if path else SnapshotMemory(names)
     grain_time = delta * delta / scene.source.flux
     every = scene.automaton.snapshot_every
     total = scene.automaton.grains
@@ -269,8 +274,7 @@ def run_automaton(
     if unavailable:
         run_attrs["unavailable_variables"] = ", ".join(unavailable)
     if isinstance(sink, SnapshotFile):
-        sink.finish(derived, run_attrs)
-        return xr.load_dataset(sink.path, engine="netcdf4")
+        return xr.load_dataset(sink.finish(derived, run_attrs), engine="netcdf4")
     ds = sink.to_dataset(grid)
     for name, (dims, values) in derived.items():
         ds[name] = (dims, values)

@@ -34,6 +34,7 @@ def _scene_args(p: argparse.ArgumentParser) -> None:
         help="override a scene key, e.g. --set material.restitution=0.6 (repeatable)",
     )
     p.add_argument("-o", "--output", metavar="FILE.nc", help="netCDF file to write")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -48,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="run a scene (the main job)")
     _scene_args(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run from FILE.nc.part")
     p = sub.add_parser("show", help="summarise a heapflow netCDF file")
     p.add_argument("file", metavar="FILE.nc")
     return parser
@@ -83,11 +85,13 @@ def _stamp(ds: Any, args: argparse.Namespace) -> Any:
 
 
 def _cmd_steady(args: argparse.Namespace) -> int:
-    from .output import write_netcdf
+    from .output import OutputFileError, write_netcdf
     from .steady import steady_profile
 
     scene = _load(args)
     path = Path(args.output) if args.output else _default_output(scene, "-steady")
+    if path.exists() and not args.overwrite:
+        raise OutputFileError(f"output {str(path)!r}: exists; pass --overwrite to replace it")
     write_netcdf(_stamp(steady_profile(scene), args), path)
     print(f"wrote {path}")
     return 0
@@ -99,7 +103,14 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     scene = _load(args)
     path = Path(args.output) if args.output else _default_output(scene, "")
-    ds = run(scene, path, progress=not args.quiet, history=history_line(" ".join(["heapflow", *args.argv])))
+    ds = run(
+        scene,
+        path,
+        progress=not args.quiet,
+        history=history_line(" ".join(["heapflow", *args.argv])),
+        overwrite=args.overwrite,
+        resume=args.resume,
+    )
     if not args.quiet:
         print(f"wrote {path}: {ds.sizes['t']} snapshots to t = {float(ds['t'][-1]):g} s; {ds.attrs['stop_reason']}")
     return 0

@@ -181,25 +181,44 @@ TIME_SERIES = ("drop_height",)
 
 
 class SnapshotFile:
-    """A netCDF4 file that grows along ``t`` as snapshots arrive.
+    """A netCDF file that grows along ``t`` as snapshots arrive, under ``FILE.part`` until the run ends.
 
-    Created with its coordinates, empty variables and the global attributes
-    (``stop_reason = "running"``); every :meth:`append` writes one time and
-    syncs to disk, so an interrupted run keeps all snapshots written so far;
-    :meth:`finish` adds the derived results and the final attributes.
+    The partial file is netCDF-3 (64-bit offset): appending a record and syncing
+    updates the record count last, so a run killed at any moment, even by
+    SIGKILL, leaves a readable ``FILE.part`` holding every snapshot synced so far.
+    Each snapshot also stores the full model state (``model_state``), from which
+    ``heapflow run --resume`` continues.  :meth:`finish` adds the derived results,
+    writes the final netCDF4 file under ``FILE`` (atomically, by rename) and removes
+    the partial one; :meth:`abandon` records why the run stopped early and keeps it.
     """
 
     def __init__(
-        self, path: str | os.PathLike[str], attrs: dict[str, str], grid: CellGrid, names: tuple[str, ...]
+        self,
+        path: str | os.PathLike[str],
+        attrs: dict[str, str],
+        grid: CellGrid,
+        names: tuple[str, ...],
+        state_shape: tuple[int, int] | None = None,
+        *,
+        overwrite: bool = False,
     ) -> None:
         import netCDF4
 
         self.path = Path(path)
+        self.part = partial_path(self.path)
         folder = self.path.parent if str(self.path.parent) else Path(".")
         if not folder.is_dir():
             raise OutputFileError(f"output {str(self.path)!r}: folder {str(folder)!r} does not exist")
+        if not overwrite:
+            if self.path.exists():
+                raise OutputFileError(f"output {str(self.path)!r}: exists; pass --overwrite to replace it")
+            if self.part.exists():
+                raise OutputFileError(
+                    f"output {str(self.path)!r}: an interrupted run left {str(self.part)!r}; "
+                    "pass --resume to continue it or --overwrite to start again"
+                )
         try:
-            self.nc = netCDF4.Dataset(self.path, "w", format="NETCDF4")
+            self.nc = netCDF4.Dataset(self.part, "w", format="NETCDF3_64BIT_OFFSET")
         except OSError as exc:
             raise OutputFileError(f"output {str(self.path)!r}: cannot be written ({exc})") from None
         nc = self.nc
@@ -213,10 +232,50 @@ class SnapshotFile:
             var = self._var(name, dims)
             if "x" in dims:
                 var.coordinates = "distance"
+        if state_shape is not None:
+            nc.createDimension("state_field", state_shape[0])
+            nc.createDimension("state_cell", state_shape[1])
+            self._var("model_state", ("t", "state_field", "state_cell"))
         nc.setncatts({**attrs, "stop_reason": "running"})
         nc.sync()
         self.names = names
+        self.with_state = state_shape is not None
         self.count = 0
+
+    @classmethod
+    def reopen(cls, path: str | os.PathLike[str], scene_toml: str) -> SnapshotFile:
+        """Reopen the partial file of an interrupted run for appending (``--resume``)."""
+        import netCDF4
+
+        self = cls.__new__(cls)
+        self.path = Path(path)
+        self.part = partial_path(self.path)
+        if not self.part.is_file():
+            if self.path.is_file():
+                raise OutputFileError(f"--resume: {str(self.path)!r} is a finished run; there is nothing to resume")
+            raise OutputFileError(f"--resume: no interrupted run at {str(self.part)!r}")
+        try:
+            self.nc = netCDF4.Dataset(self.part, "a")
+        except OSError as exc:
+            raise OutputFileError(f"--resume: {str(self.part)!r} is not a readable netCDF file ({exc})") from None
+        nc = self.nc
+        if "scene" not in nc.ncattrs() or "model_state" not in nc.variables:
+            nc.close()
+            raise OutputFileError(f"--resume: {str(self.part)!r} is not a partial heapflow run")
+        if nc.getncattr("scene") != scene_toml:
+            nc.close()
+            raise OutputFileError(f"--resume: {str(self.part)!r} was written for another scene; give that scene")
+        self.count = len(nc.dimensions["t"])
+        if self.count == 0:
+            nc.close()
+            raise OutputFileError(f"--resume: {str(self.part)!r} holds no snapshot")
+        self.names = tuple(
+            name
+            for name, var in nc.variables.items()
+            if var.dimensions and var.dimensions[0] == "t" and name not in ("t", "model_state")
+        )
+        self.with_state = True
+        return self
 
     def _var(self, name: str, dims: tuple[str, ...]) -> Any:
         decl = VARIABLES[name]
@@ -224,16 +283,18 @@ class SnapshotFile:
         var.setncatts({"units": decl.units, "long_name": decl.long_name, "comment": decl.comment})
         return var
 
-    def append(self, t: float, fields: dict[str, np.ndarray]) -> None:
+    def append(self, t: float, fields: dict[str, np.ndarray], state: np.ndarray | None = None) -> None:
         k = self.count
-        self.nc["t"][k] = t
         for name in self.names:
             self.nc[name][k, ...] = fields[name]
+        if self.with_state and state is not None:
+            self.nc["model_state"][k, ...] = state
+        self.nc["t"][k] = t  # the time last: a snapshot counts once its time is there
         self.count += 1
         self.nc.sync()
 
-    def finish(self, derived: dict[str, tuple[tuple[str, ...], Any]], attrs: dict[str, str]) -> None:
-        """Add derived variables ``name -> (dims, values)`` and attributes, and close."""
+    def finish(self, derived: dict[str, tuple[tuple[str, ...], Any]], attrs: dict[str, str]) -> Path:
+        """Add derived variables ``name -> (dims, values)`` and attributes; write the final file."""
         for name, (dims, values) in derived.items():
             var = self._var(name, dims)
             var[...] = values
@@ -241,10 +302,27 @@ class SnapshotFile:
                 var.coordinates = "distance"
         self.nc.setncatts(attrs)
         self.close()
+        ds = xr.load_dataset(self.part, engine="netcdf4")
+        ds = ds.drop_vars("model_state", errors="ignore")
+        write_netcdf(ds, self.path)
+        self.part.unlink()
+        return self.path
+
+    def abandon(self, reason: str) -> Path:
+        """Record why the run stopped early; keep the partial file for --resume."""
+        if self.nc.isopen():
+            self.nc.setncatts({"stop_reason": reason})
+            self.close()
+        return self.part
 
     def close(self) -> None:
         if self.nc.isopen():
             self.nc.close()
+
+
+def partial_path(path: Path) -> Path:
+    """Where a run writes until it ends: ``FILE.nc.part``."""
+    return path.with_name(path.name + ".part")
 
 
 class SnapshotMemory:
@@ -256,7 +334,7 @@ class SnapshotMemory:
         self.values: dict[str, list[np.ndarray]] = {name: [] for name in names}
         self.count = 0
 
-    def append(self, t: float, fields: dict[str, np.ndarray]) -> None:
+    def append(self, t: float, fields: dict[str, np.ndarray], state: np.ndarray | None = None) -> None:
         self.times.append(float(t))
         for name in self.names:
             self.values[name].append(np.array(fields[name], dtype=float))

@@ -11,7 +11,10 @@ deviation from the analytic profile, with ``stop_reason`` as an attribute.
 from __future__ import annotations
 
 import collections
+import contextlib
 import os
+import signal
+import threading
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -21,7 +24,8 @@ from pde.trackers.base import TrackerBase
 
 from .analysis import fit_translation, mass_balance_error, shape_deviation
 from .model import HeapModel, HeapPDE
-from .output import SnapshotFile, SnapshotMemory, annotate, global_attributes
+from .output import OutputFileError, SnapshotFile, SnapshotMemory, annotate, global_attributes
+from .resources import check_resources
 from .solvers import make_solver
 from .steady import steady_profile
 from .trackers import FunnelTracker, ProgressTracker, SnapshotTracker, SteadyTranslationTracker
@@ -47,6 +51,8 @@ class _History:
         self.window: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=keep)
 
     def add(self, t: float, data: np.ndarray) -> None:
+        if self.times and t <= self.times[-1]:
+            return  # already recorded (the first interrupt of a resumed run)
         h = self.model.domain.to_cell(data[0])
         self.times.append(float(t))
         self.area.append(float(h.sum() * self.model.domain.grid.dx))
@@ -66,38 +72,65 @@ def _output_names(scene: Scene) -> tuple[str, ...]:
 
 
 def run(
-    scene: Scene, path: str | os.PathLike[str] | None = None, *, progress: bool = False, history: str | None = None
+    scene: Scene,
+    path: str | os.PathLike[str] | None = None,
+    *,
+    progress: bool = False,
+    history: str | None = None,
+    overwrite: bool = False,
+    resume: bool = False,
 ) -> xr.Dataset:
     """Run ``scene`` and return its Dataset (written to ``path`` if given).
 
     The engine is the scene's: the transient PDE model (default) or, with
     ``engine = "automaton"``, the lattice automaton (:mod:`heapflow.automaton`).
-
+    With a path, snapshots stream to ``path + ".part"``, which becomes ``path``
+    when the run ends; an existing file is refused unless ``overwrite``.  A run
+    interrupted (Ctrl-C, SIGTERM) keeps the partial file and returns what it
+    holds; ``resume=True`` continues it from its last snapshot.
     ``progress`` draws a progress bar; ``history`` replaces the file's history entry
     (the command line passes the command as typed).
     Raises :class:`RunError` when the solver fails or the state turns
-    non-finite; the file then holds every snapshot written before, and says why.
+    non-finite; the partial file then holds every snapshot written before, and says why.
     """
+    check_resources(scene, "run")
     if scene.engine == "automaton":
         from .automaton import run_automaton
 
-        return run_automaton(scene, path, progress=progress, history=history)
+        if resume:
+            raise OutputFileError("--resume: automaton runs are not resumable (they take seconds); run again")
+        return run_automaton(scene, path, progress=progress, history=history, overwrite=overwrite)
     from pde.solvers import Controller
 
     model = HeapModel.from_scene(scene)
     pde = HeapPDE(model)
-    state = pde.make_state()
     grid = model.domain.grid
     names = _output_names(scene)
     attrs = global_attributes(scene, f"heapflow run: {scene.name}", "run")
     if history:
         attrs["history"] = history
-    sink: SnapshotFile | SnapshotMemory = SnapshotFile(path, attrs, grid, names) if path else SnapshotMemory(names)
     interval, t_end = scene.output.interval, scene.numerics.t_end
     steady = SteadyTranslationTracker(model, interval, scene.numerics.steady_tol)
     recorded = _History(model, keep=steady.confirm + 1)
-
-    snapshots = SnapshotTracker(model, names, sink.append, interval)
+    t_start, initial = 0.0, model.initial_state()
+    sink: SnapshotFile | SnapshotMemory
+    if path is not None and resume:
+        sink = SnapshotFile.reopen(path, scene.to_toml())
+        times = np.asarray(sink.nc["t"][:], dtype=float)
+        states = np.asarray(sink.nc["model_state"][:], dtype=float)
+        for t, state_data in zip(times, states, strict=True):
+            recorded.add(float(t), state_data)
+            steady.observe(float(t), state_data[0])
+        t_start, initial = float(times[-1]), states[-1]
+        if t_start >= t_end:
+            sink.abandon(str(sink.nc.getncattr("stop_reason")))
+            raise OutputFileError(f"--resume: the run already reached numerics.t_end = {t_end:g} s")
+    elif path is not None:
+        sink = SnapshotFile(path, attrs, grid, names, state_shape=initial.shape, overwrite=overwrite)
+    else:
+        sink = SnapshotMemory(names)
+    state = pde.make_state(initial)
+    snapshots = SnapshotTracker(model, names, sink.append, interval, after=t_start if resume else None)
     trackers: list[Any] = [snapshots, _HistoryTracker(recorded, interval)]
     if progress:
         trackers.append(ProgressTracker(t_end, interval))
@@ -105,22 +138,28 @@ def run(
         trackers.append(FunnelTracker(model, interval))
     trackers.append(steady)
     solver, dt = make_solver(pde, model, scene)
-    controller = Controller(solver, t_range=t_end, tracker=trackers)
+    controller = Controller(solver, t_range=(t_start, t_end), tracker=trackers)
     started = time.perf_counter()
     try:
-        controller.run(state, dt=dt)
+        with _sigterm_as_interrupt():
+            controller.run(state, dt=dt)
     except Exception as exc:
         reason = f"failed at t = {controller.diagnostics.get('last_tracker_time', float('nan')):g} s: {exc}"
+        kept = ""
         if isinstance(sink, SnapshotFile):
-            sink.finish({}, {"stop_reason": reason})
-        kept = f"; {sink.count} snapshots kept in {path}" if path else ""
+            part = sink.abandon(reason)
+            kept = f"; {sink.count} snapshots kept in {part}"
         raise RunError(reason + kept) from exc
     except BaseException:  # interrupted outside py-pde's stepping loop (e.g. while compiling)
         if isinstance(sink, SnapshotFile):
-            sink.finish({}, {"stop_reason": "interrupted"})
+            sink.abandon("interrupted")
         raise
     wall = time.perf_counter() - started
     reason = str(controller.info.get("stop_reason", "unknown"))
+    if reason == "User interrupted simulation":
+        reason = "interrupted (Ctrl-C or SIGTERM); continue with --resume"
+        if isinstance(sink, SnapshotFile):
+            return xr.load_dataset(sink.abandon(reason), engine="netcdf4")
     derived = _derived(scene, model, recorded, steady)
     run_attrs = {
         "stop_reason": reason,
@@ -132,14 +171,32 @@ def run(
         "rhs_evaluations": str(solver.info.get("rhs_evaluations", solver.info.get("steps", ""))),
         "model_processes": ", ".join(model.process_names),
     }
+    if resume:
+        run_attrs["resumed_at"] = f"{t_start:g} s"
     if isinstance(sink, SnapshotFile):
-        sink.finish(derived, run_attrs)
-        return xr.load_dataset(sink.path, engine="netcdf4")
+        return xr.load_dataset(sink.finish(derived, run_attrs), engine="netcdf4")
     ds = sink.to_dataset(grid)
     for name, (dims, values) in derived.items():
         ds[name] = (dims, values)
     ds.attrs.update({**attrs, **run_attrs})
     return annotate(ds)
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Any:
+    """Within the block, SIGTERM stops the run like Ctrl-C (py-pde then ends it cleanly)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _derived(

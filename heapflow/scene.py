@@ -161,7 +161,12 @@ SCHEMA: dict[str, dict[str, KeySpec]] = {
     },
     "numerics": {
         "nx": KeySpec(
-            "int", "1", "number of grid cells across the cell", "an integer >= 3", lambda v: v >= 3, default=200
+            "int",
+            "1",
+            "number of grid cells across the cell",
+            "an integer with 3 <= nx <= 10**8",
+            lambda v: 3 <= v <= 10**8,
+            default=200,
         ),
         "solver": _str("time stepper", *SOLVERS, default="auto"),
         "t_end": _num(
@@ -188,22 +193,27 @@ SCHEMA: dict[str, dict[str, KeySpec]] = {
     },
     "automaton": {
         "grains": KeySpec(
-            "int", "1", "grains poured in an automaton run", "an integer >= 1", lambda v: v >= 1, default=100_000
+            "int",
+            "1",
+            "grains poured in an automaton run",
+            "an integer with 1 <= grains <= 10**15",
+            lambda v: 1 <= v <= 10**15,
+            default=100_000,
         ),
         "snapshot_every": KeySpec(
             "int",
             "1",
             "grains between two snapshots of an automaton run",
-            "an integer >= 1",
-            lambda v: v >= 1,
+            "an integer with 1 <= snapshot_every <= 10**15",
+            lambda v: 1 <= v <= 10**15,
             default=1000,
         ),
         "seed": KeySpec(
             "int",
             "1",
             "seed of the automaton's random generator (left/right choice, noise)",
-            "an integer >= 0",
-            lambda v: v >= 0,
+            "an integer with 0 <= seed < 2**63",
+            lambda v: 0 <= v < 2**63,
             default=0,
         ),
         "noise": _str(
@@ -223,6 +233,13 @@ SCHEMA: dict[str, dict[str, KeySpec]] = {
     },
     "output": {
         "interval": _num("s", "> 0 (s)", lambda v: v > 0, "simulated time between two snapshots", default=10.0),
+        "max_bytes": _num(
+            "bytes",
+            "> 0 (bytes)",
+            lambda v: v > 0,
+            "largest output a job may write; larger ones are refused before they start",
+            default=4e9,
+        ),
         "variables": KeySpec(
             "list[str]",
             "",

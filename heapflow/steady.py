@@ -230,6 +230,9 @@ def steady_profile(scene: Scene):  # -> xarray.Dataset (imported lazily by calle
     """
     from . import output
     from .grid import CellGrid
+    from .resources import check_resources
+
+    check_resources(scene, "steady")
 
     grid = CellGrid.from_scene(scene)
     model = SteadyModel.from_scene(scene)

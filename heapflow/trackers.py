@@ -31,22 +31,29 @@ class SnapshotTracker(TrackerBase):
     """Pass ``(t, fields)`` to ``sink`` at every interrupt; refuse a non-finite state."""
 
     def __init__(
-        self, model: HeapModel, names: tuple[str, ...], sink: Callable[[float, dict], None], interrupts: float
+        self,
+        model: HeapModel,
+        names: tuple[str, ...],
+        sink: Callable[..., None],
+        interrupts: float,
+        after: float | None = None,
     ) -> None:
         super().__init__(interrupts=interrupts)
         self.model = model
         self.names = names
         self.sink = sink
-        self.last_time: float | None = None
+        self.last_time: float | None = after  # a resumed run has its snapshots up to here already
 
     def handle(self, field: Any, t: float) -> None:
+        if self.last_time is not None and t <= self.last_time:
+            return
         data = field.data
         if not np.all(np.isfinite(data)):
             raise NonFiniteStateError(f"the state became non-finite (NaN or Inf) at t = {t:g} s")
         fields = self.model.cell_fields(data, t, self.names)
         if "drop_height" in self.names:
             fields["drop_height"] = np.asarray(self.model.inflow.inflow(data[0], t))
-        self.sink(t, fields)
+        self.sink(t, fields, data)
         self.last_time = t
 
 
@@ -72,8 +79,18 @@ class SteadyTranslationTracker(TrackerBase):
         self.history: list[tuple[float, float]] = []
 
     def handle(self, field: Any, t: float) -> None:
-        h = field.data[0].copy()
-        if self._prev is not None and t > self._prev[0]:
+        if self.observe(t, field.data[0]):
+            raise FinishedSimulation(
+                f"steady: the profile translated rigidly (dh/dt uniform to {self.spread:.1e} of W/width, "
+                f"tolerance {self.tol:g}) for {self.confirm} intervals since t = {self.steady_time:g} s"
+            )
+
+    def observe(self, t: float, height: np.ndarray) -> bool:
+        """Take one snapshot of the computed height; True once the state is steady."""
+        h = np.array(height, dtype=float)
+        if self._prev is not None and t <= self._prev[0]:
+            return False  # seen already (the first interrupt of a resumed run)
+        if self._prev is not None:
             rate = (h - self._prev[1]) / (t - self._prev[0])
             self.spread = float(np.max(np.abs(rate - rate.mean())) / self.scale)
             self.history.append((t, self.spread))
@@ -84,14 +101,12 @@ class SteadyTranslationTracker(TrackerBase):
                 if self._streak >= self.confirm:
                     self._prev = (t, h)
                     self.reached = True
-                    raise FinishedSimulation(
-                        f"steady: the profile translated rigidly (dh/dt uniform to {self.spread:.1e} of W/width, "
-                        f"tolerance {self.tol:g}) for {self.confirm} intervals since t = {self.steady_time:g} s"
-                    )
+                    return True
             else:
                 self._streak = 0
                 self.steady_time = None
         self._prev = (t, h)
+        return False
 
 
 class FunnelTracker(TrackerBase):

@@ -54,6 +54,12 @@ VARIABLES: dict[str, Variable] = {
         "fall height of the grains onto the heap top",
         "Z0(t) = Z0 - h(source, t) for a fixed funnel",
     ),
+    "model_state": Variable(
+        "m",
+        "full state of the transient model",
+        "height on the computed cells, energy and critical slope variable g on their faces; partial files only, "
+        "for --resume",
+    ),
     # derived results of a run
     "translation_speed": Variable(
         "m s-1",

@@ -242,8 +242,9 @@ def test_interrupted_run_keeps_its_snapshots(tmp_path: Path, monkeypatch: pytest
     path = tmp_path / "cut.nc"
     ds = run(load_scene("lead-beads", {"numerics.nx": 20}), path)
     assert ds.sizes["t"] == 4
-    with xr.open_dataset(path) as back:
-        assert back.sizes["t"] == 4 and back.attrs["stop_reason"] == "User interrupted simulation"
+    assert not path.exists()  # never a half-written file under the final name
+    with xr.open_dataset(tmp_path / "cut.nc.part") as back:
+        assert back.sizes["t"] == 4 and back.attrs["stop_reason"].startswith("interrupted")
 
 
 def test_failed_run_keeps_its_snapshots_and_says_why(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -260,9 +261,10 @@ def test_failed_run_keeps_its_snapshots_and_says_why(tmp_path: Path, monkeypatch
 
     monkeypatch.setattr(trackers.SnapshotTracker, "handle", poison_third)
     path = tmp_path / "bad.nc"
-    with pytest.raises(RunError, match=r"non-finite .* at t = 20 s; 2 snapshots kept"):
+    with pytest.raises(RunError, match=r"non-finite .* at t = 20 s; 2 snapshots kept in .*bad.nc.part"):
         run(load_scene("lead-beads", {"numerics.nx": 20}), path)
-    with xr.open_dataset(path) as back:
+    assert not path.exists()
+    with xr.open_dataset(tmp_path / "bad.nc.part") as back:
         assert back.sizes["t"] == 2 and back.attrs["stop_reason"].startswith("failed")
 
 

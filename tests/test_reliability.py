@@ -1,0 +1,171 @@
+"""Reliability: interruption (Ctrl-C, SIGTERM, SIGKILL), resume, overwrite protection, clear refusals."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from heapflow import OutputFileError, load_scene, run
+
+SCENE = {"numerics.nx": 40}  # steady at about t = 1250 s, a few seconds of wall time
+
+
+def heapflow(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "heapflow", *args], capture_output=True, text=True, cwd=cwd, timeout=300
+    )
+
+
+def start_run(cwd: Path, *extra: str) -> subprocess.Popen[str]:
+    args = ["run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", *extra]
+    return subprocess.Popen(
+        [sys.executable, "-m", "heapflow", *args], cwd=cwd, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+
+
+def wait_for_snapshots(part: Path, count: int, proc: subprocess.Popen[str], timeout: float = 120.0) -> None:
+    """Poll the partial file (netCDF-3, readable while it grows) until it holds `count` snapshots."""
+    import netCDF4
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        if part.exists():
+            try:
+                with netCDF4.Dataset(part) as nc:
+                    if len(nc.dimensions["t"]) >= count:
+                        return
+            except (OSError, KeyError, RuntimeError):
+                pass  # created but not yet through its header
+        time.sleep(0.05)
+    raise AssertionError(f"no {count} snapshots in {part} after {timeout} s")
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> xr.Dataset:
+    return run(load_scene("lead-beads", SCENE), tmp_path_factory.mktemp("full") / "run.nc")
+
+
+@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL, signal.SIGINT])
+def test_killed_run_keeps_its_snapshots_and_resumes_to_the_same_state(
+    tmp_path: Path, how: signal.Signals, uninterrupted: xr.Dataset
+) -> None:
+    proc = start_run(tmp_path)
+    part = tmp_path / "run.nc.part"
+    wait_for_snapshots(part, 30, proc)
+    os.kill(proc.pid, how)
+    proc.communicate(timeout=60)
+    assert not (tmp_path / "run.nc").exists()  # never a half-written file under the final name
+    with xr.open_dataset(part) as cut:  # readable, whatever the signal
+        kept = cut.sizes["t"]
+        assert kept >= 30
+        np.testing.assert_array_equal(cut["t"].values, uninterrupted["t"].values[:kept])
+        if how != signal.SIGKILL:
+            assert cut.attrs["stop_reason"].startswith("interrupted")
+    resumed = heapflow(
+        "run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", "--resume", cwd=tmp_path
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert not part.exists()
+    with xr.open_dataset(tmp_path / "run.nc") as done:
+        assert done.attrs["stop_reason"].startswith("steady") and done.attrs["resumed_at"]
+        # the restarted integrator takes other steps, so steadiness may be confirmed an interval apart
+        assert abs(float(done["t"][-1]) - float(uninterrupted["t"][-1])) <= 2 * 10.0
+        common = np.intersect1d(done["t"].values, uninterrupted["t"].values)
+        assert common.size >= 120
+        # the same states within the solver's tolerance (rtol 1e-6, atol 1e-9 on heights of ~0.1 m)
+        scale = float(np.abs(uninterrupted["height"]).max())
+        gap = done["height"].sel(t=common) - uninterrupted["height"].sel(t=common)
+        assert float(np.abs(gap).max()) < 1e-5 * scale
+        assert float(done["translation_speed"]) == pytest.approx(float(uninterrupted["translation_speed"]), rel=1e-9)
+        assert float(np.abs(done["steady_shape"] - uninterrupted["steady_shape"]).max()) < 1e-5 * scale
+
+
+def test_existing_output_is_not_overwritten(tmp_path: Path) -> None:
+    out = tmp_path / "s.nc"
+    assert heapflow("steady", "lead-beads", "-o", "s.nc", cwd=tmp_path).returncode == 0
+    before = out.read_bytes()
+    proc = heapflow("steady", "lead-beads", "-o", "s.nc", cwd=tmp_path)
+    assert proc.returncode == 2 and "exists; pass --overwrite" in proc.stderr and "Traceback" not in proc.stderr
+    assert out.read_bytes() == before
+    assert heapflow("steady", "lead-beads", "-o", "s.nc", "--overwrite", cwd=tmp_path).returncode == 0
+    proc = heapflow("run", "lead-beads", "-o", "s.nc", "--quiet", "--set", "numerics.nx=20", cwd=tmp_path)
+    assert proc.returncode == 2 and "exists; pass --overwrite" in proc.stderr
+
+
+def test_a_partial_file_is_neither_clobbered_nor_resumed_for_another_scene(tmp_path: Path) -> None:
+    proc = start_run(tmp_path)
+    wait_for_snapshots(tmp_path / "run.nc.part", 3, proc)
+    proc.send_signal(signal.SIGTERM)
+    proc.communicate(timeout=60)
+    again = heapflow("run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", cwd=tmp_path)
+    assert again.returncode == 2 and "pass --resume to continue it or --overwrite" in again.stderr
+    other = heapflow(
+        "run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=20", "--resume", cwd=tmp_path
+    )
+    assert other.returncode == 2 and "written for another scene" in other.stderr
+    assert len(other.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("content", [b"", b"garbage, not netCDF", "truncated"])
+def test_resume_refuses_a_corrupt_partial_file(tmp_path: Path, content: bytes | str) -> None:
+    part = tmp_path / "run.nc.part"
+    if content == "truncated":
+        ds = run(load_scene("lead-beads", {"numerics.nx": 20, "numerics.t_end": 30.0}), tmp_path / "whole.nc")
+        data = (tmp_path / "whole.nc").read_bytes()
+        part.write_bytes(data[: len(data) // 3])
+        del ds
+    else:
+        part.write_bytes(content)
+    proc = heapflow("run", "lead-beads", "-o", "run.nc", "--quiet", "--resume", cwd=tmp_path)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert proc.stderr.startswith("heapflow: error: --resume") and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_resume_without_a_partial_file(tmp_path: Path) -> None:
+    proc = heapflow("run", "lead-beads", "-o", "run.nc", "--quiet", "--resume", cwd=tmp_path)
+    assert proc.returncode == 2 and "no interrupted run" in proc.stderr
+    with pytest.raises(OutputFileError, match="not resumable"):
+        run(load_scene("lead-beads", {"engine": "automaton"}), tmp_path / "a.nc", resume=True)
+
+
+def test_a_run_too_large_to_write_is_refused_before_it_starts(tmp_path: Path) -> None:
+    proc = heapflow(
+        "run",
+        "lead-beads",
+        "-o",
+        "big.nc",
+        "--quiet",
+        "--set",
+        "numerics.nx=100000",
+        "--set",
+        "output.interval=0.001",
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    line = proc.stderr.strip()
+    assert line.startswith("heapflow: error: output.interval: the run would write up to")
+    assert "snapshots x" in line and "output.max_bytes" in line and len(line.splitlines()) == 1
+    assert not list(tmp_path.iterdir())  # nothing was started
+    huge = heapflow(
+        "steady", "lead-beads", "--set", "numerics.nx=100000000", "--set", "output.max_bytes=1e8", cwd=tmp_path
+    )
+    assert huge.returncode == 2 and "numerics.nx: the steady would" in huge.stderr
+
+
+def test_the_memory_guard_uses_what_the_machine_has(monkeypatch: pytest.MonkeyPatch) -> None:
+    from heapflow import SceneError, resources
+
+    monkeypatch.setattr(resources, "available_memory", lambda: 40_000_000)
+    scene = load_scene("lead-beads")  # 2001 snapshots x 902 values x 8 bytes = 14 MB, under half of 40 MB
+    resources.check_resources(scene, "run")
+    with pytest.raises(SceneError, match=r"would need about .* of memory .* available"):
+        resources.check_resources(load_scene("lead-beads", {"output.interval": 1.0}), "run")
