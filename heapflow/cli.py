@@ -111,6 +111,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         resume=args.resume,
     )
+    if ds.attrs["stop_reason"].startswith("interrupted"):
+        print(
+            f"heapflow: interrupted at t = {float(ds['t'][-1]):g} s; {ds.sizes['t']} snapshots kept in {path}.part; "
+            "continue with --resume",
+            file=sys.stderr,
+        )
+        return 130
     if not args.quiet:
         print(f"wrote {path}: {ds.sizes['t']} snapshots to t = {float(ds['t'][-1]):g} s; {ds.attrs['stop_reason']}")
     return 0
