@@ -98,3 +98,20 @@ def test_cli_accepts_or_refuses_in_one_line(overrides: dict) -> None:
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("heapflow: error: "), proc.stderr
+
+
+LEAD_TOML = (__import__("pathlib").Path(__file__).parents[1] / "heapflow" / "scenes" / "lead-beads.toml").read_text()
+
+
+@settings(
+    max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
+)
+@given(cut=st.integers(0, len(LEAD_TOML)), insert=st.text(max_size=20), drop=st.integers(0, 40))
+def test_malformed_scene_files_are_refused_in_one_line(tmp_path_factory, cut: int, insert: str, drop: int) -> None:
+    """Splice random text into a good scene file: it loads, or it is refused with one line."""
+    path = tmp_path_factory.mktemp("fuzz") / "scene.toml"
+    path.write_text(LEAD_TOML[:cut] + insert + LEAD_TOML[cut + drop :], encoding="utf-8")
+    try:
+        load_scene(path)
+    except SceneError as exc:
+        assert "\n" not in str(exc)
