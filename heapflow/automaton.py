@@ -198,7 +198,7 @@ def run_automaton(
     """
     from .analysis import fit_translation, mass_balance_error
     from .grid import CellGrid
-    from .output import SnapshotFile, SnapshotMemory, annotate, global_attributes
+    from .output import SnapshotFile, SnapshotMemory, finish_run, global_attributes
 
     auto = Automaton.from_scene(scene)
     delta = scene.material.jump_length
@@ -273,13 +273,7 @@ def run_automaton(
     }
     if unavailable:
         run_attrs["unavailable_variables"] = ", ".join(unavailable)
-    if isinstance(sink, SnapshotFile):
-        return xr.load_dataset(sink.finish(derived, run_attrs), engine="netcdf4")
-    ds = sink.to_dataset(grid)
-    for name, (dims, values) in derived.items():
-        ds[name] = (dims, values)
-    ds.attrs.update({**attrs, **run_attrs})
-    return annotate(ds)
+    return finish_run(sink, grid, derived, {**attrs, **run_attrs})
 
 
 def _downhill_slope(h: np.ndarray, grid: Any) -> np.ndarray:

@@ -320,6 +320,22 @@ class SnapshotFile:
             self.nc.close()
 
 
+def finish_run(
+    sink: SnapshotFile | SnapshotMemory,
+    grid: CellGrid,
+    derived: dict[str, tuple[tuple[str, ...], Any]],
+    attrs: dict[str, str],
+) -> xr.Dataset:
+    """End a run's output: the final file (returned loaded) or the in-memory Dataset, with its results."""
+    if isinstance(sink, SnapshotFile):
+        return xr.load_dataset(sink.finish(derived, attrs), engine="netcdf4")
+    ds = sink.to_dataset(grid)
+    for name, (dims, values) in derived.items():
+        ds[name] = (dims, values)
+    ds.attrs.update(attrs)
+    return annotate(ds)
+
+
 def partial_path(path: Path) -> Path:
     """Where a run writes until it ends: ``FILE.nc.part``."""
     return path.with_name(path.name + ".part")

@@ -24,7 +24,7 @@ from pde.trackers.base import TrackerBase
 
 from .analysis import fit_translation, mass_balance_error, shape_deviation
 from .model import HeapModel, HeapPDE
-from .output import OutputFileError, SnapshotFile, SnapshotMemory, annotate, global_attributes
+from .output import OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
 from .resources import check_resources
 from .solvers import make_solver
 from .steady import steady_profile
@@ -173,13 +173,7 @@ def run(
     }
     if resume:
         run_attrs["resumed_at"] = f"{t_start:g} s"
-    if isinstance(sink, SnapshotFile):
-        return xr.load_dataset(sink.finish(derived, run_attrs), engine="netcdf4")
-    ds = sink.to_dataset(grid)
-    for name, (dims, values) in derived.items():
-        ds[name] = (dims, values)
-    ds.attrs.update({**attrs, **run_attrs})
-    return annotate(ds)
+    return finish_run(sink, grid, derived, {**attrs, **run_attrs})
 
 
 @contextlib.contextmanager
