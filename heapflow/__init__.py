@@ -14,6 +14,7 @@ try:
 except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0+unknown"
 
+from .fitting import detect_dip, fit_profile
 from .output import OutputFileError, open_output, scene_of, write_netcdf
 from .runner import RunError, run
 from .scene import Scene, SceneError, builtin_scenes, load_scene
@@ -27,6 +28,8 @@ __all__ = [
     "SteadyModel",
     "__version__",
     "builtin_scenes",
+    "detect_dip",
+    "fit_profile",
     "load_scene",
     "open_output",
     "run",

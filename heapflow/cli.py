@@ -52,6 +52,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from FILE.nc.part")
     p = sub.add_parser("show", help="summarise a heapflow netCDF file")
     p.add_argument("file", metavar="FILE.nc")
+    p = sub.add_parser("fit", help="fit the paper's profile form to a file's steady shape (or last profile)")
+    p.add_argument("file", metavar="FILE.nc")
+    p.add_argument(
+        "--exclude",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="leave out points closer to the source than M metres (the funnel radius)",
+    )
     return parser
 
 
@@ -131,6 +140,37 @@ def _cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from .fitting import fit_profile
+    from .output import OutputFileError, open_output
+
+    if not (args.exclude >= 0 and args.exclude < float("inf")):
+        raise OutputFileError(f"--exclude: got {args.exclude!r}; allowed: a distance >= 0 in m")
+    with open_output(args.file) as ds:
+        if "steady_shape" in ds:
+            name, profile = "steady_shape", ds["steady_shape"]
+        elif "height" in ds:
+            profile = ds["height"].isel(t=-1) if "t" in ds["height"].dims else ds["height"]
+            name = "height" + (f" at t = {float(ds['t'][-1]):g} s" if "t" in ds["height"].dims else "")
+        else:
+            raise OutputFileError(f"file {args.file!r}: holds neither steady_shape nor height to fit")
+        try:
+            fit = fit_profile(profile.load(), exclude=args.exclude)
+        except ValueError as exc:
+            raise OutputFileError(f"file {args.file!r}: {exc}") from None
+    print(f"fit of {name} in {args.file}: {fit.attrs['form']}")
+    for key in ("theta_c", "xi", "amplitude"):
+        print(f"  {key:<10} {float(fit[key]):.6g} +- {float(fit[key + '_stderr']):.2g} [{fit[key].attrs['units']}]")
+    print(
+        f"  dip        depth {float(fit['dip_depth']):.4g} m, rim at {float(fit['dip_extent']):.4g} m from the source"
+    )
+    print(
+        f"  fitted     {int(fit['fit_points'])} points from {float(fit['fit_start']):.4g} m, "
+        f"x counted from {float(fit['fit_origin']):.4g} m; rms residual {float(fit['fit_rms']):.3g} m"
+    )
+    return 0
+
+
 def summary(ds: Any, scene: Any) -> str:
     """A short human summary of a heapflow Dataset."""
     lines = [
@@ -187,7 +227,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     args.argv = argv
-    commands = {"scenes": _cmd_scenes, "steady": _cmd_steady, "run": _cmd_run, "show": _cmd_show}
+    commands = {"scenes": _cmd_scenes, "steady": _cmd_steady, "run": _cmd_run, "show": _cmd_show, "fit": _cmd_fit}
     try:
         return commands[args.command](args)
     except (SceneError, OutputFileError) as exc:

@@ -6,7 +6,7 @@ import math
 import subprocess
 import sys
 
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from heapflow import SceneError, load_scene
@@ -91,6 +91,7 @@ def test_cli_accepts_or_refuses_in_one_line(overrides: dict) -> None:
     args = [sys.executable, "-m", "heapflow", "steady", "lead-beads", "-o", "/dev/null", "--overwrite"]
     for key, value in overrides.items():
         args += ["--set", f"{key}={toml_text(value)}"]
+    assume(not any("\x00" in a for a in args))  # no shell can pass a NUL byte in an argument
     proc = subprocess.run(args, capture_output=True, text=True, timeout=120)
     assert "Traceback" not in proc.stderr, proc.stderr
     if proc.returncode == 0:
