@@ -52,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from FILE.nc.part")
     p = sub.add_parser("show", help="summarise a heapflow netCDF file")
     p.add_argument("file", metavar="FILE.nc")
+    p = sub.add_parser("plot", help="profiles over time and the steady shape with its fit, as a PNG")
+    p.add_argument("file", metavar="FILE.nc")
+    p.add_argument("-o", "--output", metavar="FIG.png", help="figure to write (default: FILE.png)")
     p = sub.add_parser("fit", help="fit the paper's profile form to a file's steady shape (or last profile)")
     p.add_argument("file", metavar="FILE.nc")
     p.add_argument(
@@ -171,6 +174,17 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from .output import OutputFileError
+    from .plotting import plot_file
+
+    out = Path(args.output) if args.output else Path(args.file).with_suffix(".png")
+    if out.suffix.lower() != ".png":
+        raise OutputFileError(f"-o {str(out)!r}: the figure is written as PNG; give a .png file")
+    print(f"wrote {plot_file(args.file, out)}")
+    return 0
+
+
 def summary(ds: Any, scene: Any) -> str:
     """A short human summary of a heapflow Dataset."""
     lines = [
@@ -227,7 +241,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     args.argv = argv
-    commands = {"scenes": _cmd_scenes, "steady": _cmd_steady, "run": _cmd_run, "show": _cmd_show, "fit": _cmd_fit}
+    commands = {
+        "scenes": _cmd_scenes,
+        "steady": _cmd_steady,
+        "run": _cmd_run,
+        "show": _cmd_show,
+        "fit": _cmd_fit,
+        "plot": _cmd_plot,
+    }
     try:
         return commands[args.command](args)
     except (SceneError, OutputFileError) as exc:

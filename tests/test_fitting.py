@@ -100,3 +100,43 @@ def test_cli_fit(tmp_path: Path) -> None:
         [sys.executable, "-m", "heapflow", "fit", str(out), "--exclude", "-1"], capture_output=True, text=True
     )
     assert neg.returncode == 2 and "--exclude" in neg.stderr
+
+
+def test_cli_plot(tmp_path: Path) -> None:
+    run_file = tmp_path / "r.nc"
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "heapflow",
+            "run",
+            "lead-beads",
+            "-o",
+            str(run_file),
+            "--quiet",
+            "--set",
+            "numerics.nx=20",
+            "--set",
+            "numerics.t_end=200",
+        ],
+        check=True,
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "heapflow", "plot", str(run_file), "-o", str(tmp_path / "r.png")],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0, proc.stderr
+    png = (tmp_path / "r.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    wrong = subprocess.run(
+        [sys.executable, "-m", "heapflow", "plot", str(run_file), "-o", str(tmp_path / "r.pdf")],
+        capture_output=True,
+        text=True,
+    )
+    assert wrong.returncode == 2 and "give a .png file" in wrong.stderr
+    (tmp_path / "bad.nc").write_bytes(b"\x89HDF\r\n\x1a\n truncated")
+    bad = subprocess.run(
+        [sys.executable, "-m", "heapflow", "plot", str(tmp_path / "bad.nc")], capture_output=True, text=True
+    )
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
