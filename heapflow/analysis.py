@@ -57,7 +57,7 @@ def fit_translation(height: xr.DataArray, t_from: float | None = None) -> Transl
     tc = t - t.mean()
     speed = float(np.sum(tc * (mean_h - mean_h.mean())) / np.sum(tc * tc))
     base = window.mean("t") - speed * t.mean()
-    shape = base - base.mean("x")
+    shape = comoving_shape(base)
     fitted = base + speed * window["t"]
     relief = float(shape.max() - shape.min())
     misfit = float(np.abs(window - fitted).max())
@@ -75,6 +75,5 @@ def mass_balance_error(times: Sequence[float], area: Sequence[float], flux: floa
 
 def shape_deviation(shape: xr.DataArray, reference: xr.DataArray) -> float:
     """``max |shape - reference|`` after removing both means, relative to the reference's relief."""
-    a = shape - shape.mean("x")
-    b = reference - reference.mean("x")
+    a, b = comoving_shape(shape), comoving_shape(reference)
     return float(np.abs(a - b).max() / (b.max() - b.min()))

@@ -74,17 +74,22 @@ def global_attributes(scene: Scene, title: str, product: str) -> dict[str, str]:
     }
 
 
+def declared_attributes(name: str) -> dict[str, str]:
+    """units, long_name and comment of a variable from the registry; KeyError if it is not declared."""
+    try:
+        decl = VARIABLES[name]
+    except KeyError:
+        raise KeyError(f"variable {name!r} is not declared in heapflow.variables.VARIABLES") from None
+    return {"units": decl.units, "long_name": decl.long_name, "comment": decl.comment}
+
+
 def annotate(ds: xr.Dataset) -> xr.Dataset:
     """Copy units, long_name and comment of every variable from the registry.
 
     Raises ``KeyError`` for a variable that :mod:`heapflow.variables` does not declare.
     """
     for name in list(ds.variables):
-        try:
-            decl = VARIABLES[str(name)]
-        except KeyError:
-            raise KeyError(f"variable {name!r} is not declared in heapflow.variables.VARIABLES") from None
-        ds[name].attrs.update(units=decl.units, long_name=decl.long_name, comment=decl.comment)
+        ds[name].attrs.update(declared_attributes(str(name)))
     return ds
 
 
@@ -278,9 +283,8 @@ class SnapshotFile:
         return self
 
     def _var(self, name: str, dims: tuple[str, ...]) -> Any:
-        decl = VARIABLES[name]
         var = self.nc.createVariable(name, "f8", dims, fill_value=False)
-        var.setncatts({"units": decl.units, "long_name": decl.long_name, "comment": decl.comment})
+        var.setncatts(declared_attributes(name))
         return var
 
     def append(self, t: float, fields: dict[str, np.ndarray], state: np.ndarray | None = None) -> None:

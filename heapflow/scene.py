@@ -530,12 +530,17 @@ def _read_source(name_or_path: str | Path) -> tuple[str, str, str]:
         raise SceneError(f"scene file {str(path)!r}", f"cannot be read ({exc})") from None
 
 
+def _parse_toml(text: str, origin: str) -> dict[str, Any]:
+    """TOML text as data, or a one-line SceneError naming where it came from."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(origin, f"malformed TOML ({str(exc).splitlines()[0]})") from None
+
+
 def scene_from_toml(text: str, name: str = "<string>") -> Scene:
     """Validate TOML text into a Scene (as stored in an output file's ``scene`` attribute)."""
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SceneError(name, f"malformed TOML ({str(exc).splitlines()[0]})") from None
+    data = _parse_toml(text, name)
     return _build(data, name)
 
 
@@ -558,10 +563,7 @@ def load_scene(
         With a one-line message naming the key and what is allowed.
     """
     name, origin, text = _read_source(name_or_path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SceneError(origin, f"malformed TOML ({str(exc).splitlines()[0]})") from None
+    data = _parse_toml(text, origin)
     if overrides:
         items = overrides.items() if isinstance(overrides, Mapping) else overrides
         _apply_overrides(data, dict(items))
