@@ -10,9 +10,12 @@ the schema.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import os
+import signal
 import tempfile
+import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -167,6 +170,10 @@ def open_output(path: str | os.PathLike[str]) -> xr.Dataset:
     if "scene" not in ds.attrs or not str(ds.attrs.get("source", "")).startswith("heapflow"):
         ds.close()
         raise OutputFileError(f"file {str(p)!r}: not a heapflow file (no 'scene' and 'source' attributes)")
+    if "t" in ds.dims:  # a partial file of a killed run may end in a record cut short
+        complete = complete_records(ds["t"].values)
+        if complete < ds.sizes["t"]:
+            ds = ds.isel(t=slice(0, complete))
     return ds
 
 
@@ -183,6 +190,31 @@ def scene_of(ds: xr.Dataset) -> Scene:
 
 #: Output variables that are time series of one value (the rest are fields on x).
 TIME_SERIES = ("drop_height",)
+
+
+@contextlib.contextmanager
+def _uninterrupted() -> Any:
+    """Hold Ctrl-C and SIGTERM while a record or the file's end is written; act on them afterwards.
+
+    A KeyboardInterrupt raised inside the netCDF library could leave a record or
+    the header half-written; raised here, after the block, it finds the file whole.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+
+    def hold(signum: int, frame: Any) -> None:
+        caught.append(signum)
+
+    previous = {sig: signal.signal(sig, hold) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    if caught:
+        raise KeyboardInterrupt
 
 
 class SnapshotFile:
@@ -231,7 +263,10 @@ class SnapshotFile:
         nc.createDimension("x", grid.nx)
         self._var("x", ("x",))[:] = grid.x
         self._var("distance", ("x",))[:] = grid.distance
-        self._var("t", ("t",))
+        # the time is filled by default (no _FillValue attribute, so the final file stays CF-clean): a record
+        # whose time is still the fill value was cut short and does not count
+        var_t = self.nc.createVariable("t", "f8", ("t",))
+        var_t.setncatts(declared_attributes("t"))
         for name in names:
             dims = ("t",) if name in TIME_SERIES else ("t", "x")
             var = self._var(name, dims)
@@ -270,7 +305,7 @@ class SnapshotFile:
         if nc.getncattr("scene") != scene_toml:
             nc.close()
             raise OutputFileError(f"--resume: {str(self.part)!r} was written for another scene; give that scene")
-        self.count = len(nc.dimensions["t"])
+        self.count = complete_records(nc["t"][:])  # later records were cut short; they get overwritten
         if self.count == 0:
             nc.close()
             raise OutputFileError(f"--resume: {str(self.part)!r} holds no snapshot")
@@ -289,13 +324,15 @@ class SnapshotFile:
 
     def append(self, t: float, fields: dict[str, np.ndarray], state: np.ndarray | None = None) -> None:
         k = self.count
-        for name in self.names:
-            self.nc[name][k, ...] = fields[name]
-        if self.with_state and state is not None:
-            self.nc["model_state"][k, ...] = state
-        self.nc["t"][k] = t  # the time last: a snapshot counts once its time is there
-        self.count += 1
-        self.nc.sync()
+        with _uninterrupted():
+            for name in self.names:
+                self.nc[name][k, ...] = fields[name]
+            if self.with_state and state is not None:
+                self.nc["model_state"][k, ...] = state
+            self.nc.sync()  # the fields are on disk before their time is written...
+            self.nc["t"][k] = t
+            self.nc.sync()  # ...so a record whose time is there is complete, whenever the process dies
+            self.count += 1
 
     def finish(self, derived: dict[str, tuple[tuple[str, ...], Any]], attrs: dict[str, str]) -> Path:
         """Add derived variables ``name -> (dims, values)`` and attributes; write the final file."""
@@ -314,9 +351,10 @@ class SnapshotFile:
 
     def abandon(self, reason: str) -> Path:
         """Record why the run stopped early; keep the partial file for --resume."""
-        if self.nc.isopen():
-            self.nc.setncatts({"stop_reason": reason})
-            self.close()
+        with _uninterrupted():
+            if self.nc.isopen():
+                self.nc.setncatts({"stop_reason": reason})
+                self.close()
         return self.part
 
     def close(self) -> None:
@@ -338,6 +376,17 @@ def finish_run(
         ds[name] = (dims, values)
     ds.attrs.update(attrs)
     return annotate(ds)
+
+
+def complete_records(times: Any) -> int:
+    """How many leading records of a partial file are complete: their times finite, below the
+    netCDF fill value and increasing."""
+    t: np.ndarray = np.ma.filled(np.ma.asarray(times, dtype=float), np.nan)
+    ok = np.isfinite(t) & (np.abs(t) < 1e30)
+    if t.size > 1:
+        ok[1:] &= np.diff(t) > 0
+    bad = np.flatnonzero(~ok)
+    return int(bad[0]) if bad.size else int(t.size)
 
 
 def partial_path(path: Path) -> Path:

@@ -116,8 +116,8 @@ def run(
     sink: SnapshotFile | SnapshotMemory
     if path is not None and resume:
         sink = SnapshotFile.reopen(path, scene.to_toml())
-        times = np.asarray(sink.nc["t"][:], dtype=float)
-        states = np.asarray(sink.nc["model_state"][:], dtype=float)
+        times = np.asarray(sink.nc["t"][: sink.count], dtype=float)  # the complete records only
+        states = np.asarray(sink.nc["model_state"][: sink.count], dtype=float)
         for t, state_data in zip(times, states, strict=True):
             recorded.add(float(t), state_data)
             steady.observe(float(t), state_data[0])

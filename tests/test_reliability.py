@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from heapflow import OutputFileError, load_scene, run
+from heapflow import OutputFileError, load_scene, open_output, run
 
 SCENE = {"numerics.nx": 40}  # steady at about t = 1250 s, a few seconds of wall time
 
@@ -64,7 +64,7 @@ def test_killed_run_keeps_its_snapshots_and_resumes_to_the_same_state(
     os.kill(proc.pid, how)
     proc.communicate(timeout=60)
     assert not (tmp_path / "run.nc").exists()  # never a half-written file under the final name
-    with xr.open_dataset(part) as cut:  # readable, whatever the signal
+    with open_output(part) as cut:  # readable, whatever the signal (a record cut short by SIGKILL is left out)
         kept = cut.sizes["t"]
         assert kept >= 30
         np.testing.assert_array_equal(cut["t"].values, uninterrupted["t"].values[:kept])
@@ -169,3 +169,31 @@ def test_the_memory_guard_uses_what_the_machine_has(monkeypatch: pytest.MonkeyPa
     resources.check_resources(scene, "run")
     with pytest.raises(SceneError, match=r"would need about .* of memory .* available"):
         resources.check_resources(load_scene("lead-beads", {"output.interval": 1.0}), "run")
+
+
+def test_a_record_cut_short_does_not_count(tmp_path: Path) -> None:
+    """SIGKILL between a record's fields and its time leaves the time at the fill value: readers and
+    --resume stop before that record (found by the kill test above, once in several runs)."""
+    import netCDF4
+
+    from heapflow.output import complete_records
+
+    path = tmp_path / "run.nc"
+    proc = start_run(tmp_path)
+    wait_for_snapshots(tmp_path / "run.nc.part", 5, proc)
+    proc.send_signal(signal.SIGTERM)
+    proc.communicate(timeout=60)
+    part = tmp_path / "run.nc.part"
+    with netCDF4.Dataset(part, "a") as nc:  # imitate the kill: fields of one more record, no time
+        k = len(nc.dimensions["t"])
+        nc["height"][k, :] = nc["height"][k - 1, :]
+    with open_output(part) as ds:
+        assert ds.sizes["t"] == k and float(ds["t"][-1]) < 1e30
+    assert complete_records([0.0, 10.0, 9.969209968386869e36]) == 2
+    assert complete_records([0.0, 10.0, 5.0]) == 2
+    resumed = heapflow(
+        "run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", "--resume", cwd=tmp_path
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    with xr.open_dataset(path) as done:
+        assert np.all(np.diff(done["t"].values) == 10.0)
