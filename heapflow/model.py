@@ -162,19 +162,30 @@ class HeapModel:
 
     # -- numba ---------------------------------------------------------------------
 
-    def make_evolution_rate(self) -> Any:
-        """A numba-compiled ``rhs(state, t)`` equal to :meth:`evolution_rate`.
+    def compiled_parts(self) -> tuple[Any, tuple[Any, ...]]:
+        """``(impl, args)`` with ``impl(state, t, *args)`` the compiled right-hand side.
 
-        The composition is compiled once per combination of inflow, edge and
-        source kernels in a process (the kernels themselves are cached on disk);
-        the parameters are bound in a thin wrapper.
+        ``impl`` is compiled once per combination of inflow, edge and source
+        kernels in a process (the kernels themselves are cached on disk); ``args``
+        holds this model's parameters.  Compiled integrators call it directly.
         """
         impl = _compose(type(self.inflow).kernel, type(self.edge).kernel, type(self.source).cell_kernel)
-        dx = self.domain.dx
-        pe, pc, pf = self.energy.params, self.closure.params, self.flow.params
-        pin, psrc, pedge = self.inflow.params, self.source.params, self.edge.params
-        weights = self.source.weights(self.domain.n, dx)
-        q0 = float(self.source.face_flux)
+        args = (
+            float(self.domain.dx),
+            self.energy.params,
+            self.closure.params,
+            self.flow.params,
+            self.inflow.params,
+            self.source.params,
+            self.source.weights(self.domain.n, self.domain.dx),
+            self.edge.params,
+            float(self.source.face_flux),
+        )
+        return impl, args
+
+    def make_evolution_rate(self) -> Any:
+        """A numba-compiled ``rhs(state, t)`` equal to :meth:`evolution_rate` (a thin wrapper of :meth:`compiled_parts`)."""
+        impl, (dx, pe, pc, pf, pin, psrc, weights, pedge, q0) = self.compiled_parts()
 
         @nb.njit
         def rhs(state, t):  # pragma: no cover - compiled

@@ -36,18 +36,37 @@ class PersistentBDF(SolverBase):
     Args:
         pde: the py-pde PDE; ``pde.jacobian_sparsity()`` (or ``sparsity``) gives the Jacobian's pattern.
         rtol, atol: tolerances of the local error.
-        sparsity: structural nonzeros of the Jacobian (scipy sparse), or None for a dense one.
+        sparsity: structural nonzeros of the Jacobian (scipy sparse), or None for a dense one; used
+            when the Jacobian is left to scipy's grouped finite differences.
+        compiled_jacobian: for a heapflow PDE, build the Jacobian with the compiled coloured
+            finite differences of :mod:`heapflow.jacobian` (mass-exact) instead of scipy's ``num_jac``.
         backend: py-pde backend for the right-hand side ("numba" by default).
     """
 
     name = "persistent-bdf"
 
     def __init__(
-        self, pde: Any, *, rtol: float = 1e-6, atol: float = 1e-9, sparsity: Any = None, backend: str = "numba"
+        self,
+        pde: Any,
+        *,
+        rtol: float = 1e-6,
+        atol: float = 1e-9,
+        sparsity: Any = None,
+        compiled_jacobian: bool = True,
+        backend: str = "numba",
     ) -> None:
         super().__init__(pde, backend=backend)
         self.rtol, self.atol = rtol, atol
         self.sparsity = sparsity
+        self.compiled_jacobian = compiled_jacobian
+
+    def _jacobian(self) -> tuple[Any, dict[str, int]]:
+        """The model's compiled Jacobian (:mod:`heapflow.jacobian`) when the PDE is heapflow's, else None."""
+        if not self.compiled_jacobian or not hasattr(self.pde, "model"):
+            return None, {}
+        from .jacobian import make_jacobian
+
+        return make_jacobian(self.pde.model)
 
     def make_stepper(self, state: Any, dt: float | None = None) -> Any:
         from scipy.integrate import BDF
@@ -68,8 +87,12 @@ class PersistentBDF(SolverBase):
 
         memory: dict[str, Any] = {"bdf": None, "handed": None}
 
+        jac, jac_counts = self._jacobian()
+
         def start(t0: float, y0: np.ndarray) -> Any:
             info["restarts"] += 1
+            if jac is not None:
+                return BDF(fun, t0, y0, t_bound=np.inf, rtol=self.rtol, atol=self.atol, jac=jac, first_step=dt)
             return BDF(fun, t0, y0, t_bound=np.inf, rtol=self.rtol, atol=self.atol, jac_sparsity=pattern, first_step=dt)
 
         def stepper(state_obj: Any, t_start: float, t_end: float) -> float:
@@ -88,7 +111,7 @@ class PersistentBDF(SolverBase):
             state_obj.data[...] = y.reshape(shape)
             memory["bdf"], memory["handed"] = bdf, (t_end, y.copy())
             info["dt"] = float(bdf.step_size) if bdf.step_size is not None else None
-            info["rhs_evaluations"] = int(bdf.nfev)
+            info["rhs_evaluations"] = int(bdf.nfev) + jac_counts.get("rhs_evaluations", 0)
             info["jacobians"] = int(bdf.njev)
             info["factorisations"] = int(bdf.nlu)
             return t_end
