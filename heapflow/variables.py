@@ -83,6 +83,17 @@ VARIABLES: dict[str, Variable] = {
         "deviation of the steady shape from the analytic profile",
         "max |steady_shape - analytic shape| / analytic relief, both means removed; finite mobility and grid",
     ),
+    # a sweep: one value per member, along a dimension per varied scene key
+    "status": Variable(
+        "1",
+        "status of the sweep member",
+        "flag: 0 pending (not run yet), 1 done, 2 failed (see message); written without units, as CF asks of flags",
+    ),
+    "message": Variable("1", "why the sweep member failed", "the error of a failed member; empty otherwise"),
+    "stop_reason": Variable(
+        "1", "why the member's run stopped", "the run's stop_reason attribute, e.g. steady: ... or Reached final time"
+    ),
+    "member_wall_time": Variable("s", "wall time of the member's run", "on its worker, loading the scene included"),
     # constants of the steady model
     "theta_c": Variable("1", "angle of repose (asymptotic slope)", "theta_c = (1 - r) u / (r delta)"),
     "xi_plus": Variable("m", "decay length of the slow relaxation mode", "xi_+ = -delta / Re(lambda_+)"),
