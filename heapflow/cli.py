@@ -1,8 +1,9 @@
 """The ``heapflow`` command line.
 
-``heapflow scenes`` | ``steady SCENE`` | ``run SCENE`` | ``show FILE.nc``.
+``heapflow scenes`` | ``steady SCENE`` | ``run SCENE`` | ``sweep SCENE --vary ...`` | ``show FILE.nc``.
 Bad input is refused with one line on stderr and exit status 2, never a
-traceback.
+traceback; a failed run (or a sweep with a failed member) exits with 1, an
+interrupted one with 130.
 """
 
 from __future__ import annotations
@@ -50,6 +51,23 @@ def build_parser() -> argparse.ArgumentParser:
     _scene_args(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run from FILE.nc.part")
+    p = sub.add_parser("sweep", help="run a scene for every combination of values, on dask.distributed")
+    _scene_args(p)
+    p.add_argument(
+        "--vary",
+        action="append",
+        required=True,
+        metavar="KEY=V1,V2,...|KEY=START:STOP:COUNT",
+        help="values of a scene key, listed or COUNT from START to STOP inclusive, e.g. "
+        "--vary source.drop_height=0.01:0.14:14 (repeatable: the sweep is the cartesian product)",
+    )
+    where = p.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers", type=_positive_int, metavar="N", help="worker processes of a new local cluster (default: cores)"
+    )
+    where.add_argument("--scheduler", metavar="ADDRESS", help="run on an existing dask cluster, e.g. tcp://host:8786")
+    p.add_argument("--snapshots", action="store_true", help="keep every member's full run file in FILE.nc.members/")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p = sub.add_parser("show", help="summarise a heapflow netCDF file")
     p.add_argument("file", metavar="FILE.nc")
     p = sub.add_parser("plot", help="profiles over time and the steady shape with its fit, as a PNG")
@@ -65,6 +83,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="leave out points closer to the source than M metres (the funnel radius)",
     )
     return parser
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"got {text!r}; allowed: an integer >= 1")
+    return value
 
 
 def _load(args: argparse.Namespace) -> Any:
@@ -132,6 +160,55 @@ def _cmd_run(args: argparse.Namespace) -> int:
         return 130
     if not args.quiet:
         print(f"wrote {path}: {ds.sizes['t']} snapshots to t = {float(ds['t'][-1]):g} s; {ds.attrs['stop_reason']}")
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace) -> int:
+    from .output import history_line
+    from .scene import SceneError, parse_override
+    from .sweep import parse_vary, store_path, sweep
+
+    scene = _load(args)
+    vary: dict[str, Any] = {}
+    for text in args.vary:
+        key, values = parse_vary(text)
+        if key in vary:
+            raise SceneError(key, "given twice in --vary; list all its values in one --vary")
+        vary[key] = values
+    for text in args.overrides:
+        key = parse_override(text)[0]
+        if key in vary:
+            raise SceneError(key, "given both in --set and --vary; a varied key takes its values from --vary")
+    path = Path(args.output) if args.output else _default_output(scene, "-sweep")
+    try:
+        ds = sweep(
+            scene,
+            vary,
+            path,
+            workers=args.workers,
+            scheduler=args.scheduler,
+            progress=not args.quiet,
+            snapshots=args.snapshots,
+            overwrite=args.overwrite,
+            history=history_line(" ".join(["heapflow", *args.argv])),
+        )
+    except KeyboardInterrupt:
+        print(
+            f"heapflow: sweep interrupted; the finished members are kept in {store_path(path)}; "
+            "run the same command again to continue",
+            file=sys.stderr,
+        )
+        return 130
+    total, failed = int(ds.attrs["members_total"]), int(ds.attrs["members_failed"])
+    if failed:
+        print(f"heapflow: sweep: {failed} of {total} members failed (status, message in {path}):", file=sys.stderr)
+        for index in zip(*(a.tolist() for a in (ds["status"].values == 2).nonzero()), strict=True):
+            member = ds.isel(dict(zip(ds["status"].dims, index, strict=True)))
+            where = ", ".join(f"{dim}={member[dim].item()!r}" for dim in ds["status"].dims)
+            print(f"  {where}: {member['message'].item()}", file=sys.stderr)
+        return 1
+    if not args.quiet:
+        print(f"wrote {path}: {total} members done")
     return 0
 
 
@@ -213,6 +290,12 @@ def summary(ds: Any, scene: Any) -> str:
             f"  height     min {float(h.min()):.4g} m, max {float(h.max()):.4g} m, "
             f"relief {float(h.max() - h.min()):.4g} m"
         )
+    if ds.attrs.get("product") == "sweep":
+        sizes = " x ".join(f"{dim} ({ds.sizes[dim]})" for dim in ds["status"].dims)
+        lines.append(
+            f"  sweep      {ds.attrs['members_total']} members over {sizes}: {ds.attrs['members_done']} done, "
+            f"{ds.attrs['members_failed']} failed; steady_shape {ds.attrs['steady_shape']}"
+        )
     if "stop_reason" in ds.attrs:
         lines.append(f"  stopped    {ds.attrs['stop_reason']}")
         if ds.attrs.get("engine") == "automaton":
@@ -236,6 +319,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from .output import OutputFileError
     from .runner import RunError
     from .scene import SceneError
+    from .sweep import SweepError
 
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -245,13 +329,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         "scenes": _cmd_scenes,
         "steady": _cmd_steady,
         "run": _cmd_run,
+        "sweep": _cmd_sweep,
         "show": _cmd_show,
         "fit": _cmd_fit,
         "plot": _cmd_plot,
     }
     try:
         return commands[args.command](args)
-    except (SceneError, OutputFileError) as exc:
+    except (SceneError, OutputFileError, SweepError) as exc:
         print(f"heapflow: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except RunError as exc:

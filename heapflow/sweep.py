@@ -184,8 +184,8 @@ def run_member(scene_toml: str, name: str, path: str | None) -> dict[str, Any]:
         ds = run(scene_from_toml(scene_toml, name), path, progress=False, overwrite=True)
     except Exception as exc:
         return {"status": "failed", "message": f"{type(exc).__name__}: {exc}", "wall": time.perf_counter() - started}
-    if str(ds.attrs["stop_reason"]).startswith("interrupted"):
-        return {"status": "failed", "message": f"interrupted: {ds.attrs['stop_reason']}", "wall": 0.0}
+    if str(ds.attrs["stop_reason"]).startswith("interrupted"):  # Ctrl-C reached the worker too: not a result
+        return {"status": "interrupted", "message": "", "wall": time.perf_counter() - started}
     out: dict[str, Any] = {
         "status": "done",
         "message": "",
@@ -459,11 +459,13 @@ def _run_members(
                 result = future.result()
             except Exception as exc:  # the worker died, or the task could not run
                 result = {"status": "failed", "message": f"{type(exc).__name__}: {exc}", "wall": math.nan}
+            if result["status"] == "interrupted":
+                continue  # still pending: a rerun runs it
             results[member.flat] = result
             if store is not None:
                 write_netcdf(_member_dataset(member, result), _member_file(store, member))
             bar.update(1)
-            if result["status"] == "failed" and progress:
+            if result["status"] == "failed" and not bar.disable:
                 bar.write(f"heapflow sweep: member {member.label()} failed: {result['message']}")
     finally:
         bar.close()
@@ -533,7 +535,8 @@ def combine(
     ds["status"].attrs.update(
         flag_values=np.array(list(STATUS.values()), dtype=np.int8), flag_meanings=" ".join(STATUS)
     )
-    del ds["status"].attrs["units"]  # a flag has no units (CF 3.5)
+    for var in ("status", "message", "stop_reason"):
+        del ds[var].attrs["units"]  # a flag has no units (CF 3.5), nor has text
     if "steady_shape" in ds:
         ds["steady_shape"].attrs["coordinates"] = "distance"
     done = int((status == STATUS["done"]).sum())

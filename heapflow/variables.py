@@ -89,9 +89,13 @@ VARIABLES: dict[str, Variable] = {
         "status of the sweep member",
         "flag: 0 pending (not run yet), 1 done, 2 failed (see message); written without units, as CF asks of flags",
     ),
-    "message": Variable("1", "why the sweep member failed", "the error of a failed member; empty otherwise"),
+    "message": Variable(
+        "1", "why the sweep member failed", "the error of a failed member, empty otherwise; text, written without units"
+    ),
     "stop_reason": Variable(
-        "1", "why the member's run stopped", "the run's stop_reason attribute, e.g. steady: ... or Reached final time"
+        "1",
+        "why the member's run stopped",
+        "the run's stop_reason attribute, e.g. steady: ... or Reached final time; text, written without units",
     ),
     "member_wall_time": Variable("s", "wall time of the member's run", "on its worker, loading the scene included"),
     # constants of the steady model
