@@ -22,6 +22,7 @@ import logging
 import math
 import os
 import time
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -180,15 +181,18 @@ def run_member(scene_toml: str, name: str, path: str | None) -> dict[str, Any]:
     from .scene import scene_from_toml
 
     started = time.perf_counter()
-    try:
-        ds = run(scene_from_toml(scene_toml, name), path, progress=False, overwrite=True)
-    except Exception as exc:
-        return {"status": "failed", "message": f"{type(exc).__name__}: {exc}", "wall": time.perf_counter() - started}
+    with warnings.catch_warnings(record=True) as caught:  # kept with the member, not printed by its worker
+        warnings.simplefilter("always")
+        try:
+            ds = run(scene_from_toml(scene_toml, name), path, progress=False, overwrite=True)
+        except Exception as exc:
+            message = f"{type(exc).__name__}: {exc}" + _warned(caught, "; ")
+            return {"status": "failed", "message": message, "wall": time.perf_counter() - started}
     if str(ds.attrs["stop_reason"]).startswith("interrupted"):  # Ctrl-C reached the worker too: not a result
         return {"status": "interrupted", "message": "", "wall": time.perf_counter() - started}
     out: dict[str, Any] = {
         "status": "done",
-        "message": "",
+        "message": _warned(caught, ""),
         "stop_reason": str(ds.attrs["stop_reason"]),
         "wall": time.perf_counter() - started,
         "x": ds["x"].values,
@@ -198,6 +202,15 @@ def run_member(scene_toml: str, name: str, path: str | None) -> dict[str, Any]:
     for result in RESULTS:
         out[result] = float(ds[result]) if result in ds else math.nan
     return out
+
+
+def _warned(caught: list[warnings.WarningMessage], lead: str) -> str:
+    """The first warning a member's run raised, and how many followed, as text ('' if none)."""
+    if not caught:
+        return ""
+    first = caught[0]
+    more = f" (and {len(caught) - 1} more warnings)" if len(caught) > 1 else ""
+    return f"{lead}{first.category.__name__}: {str(first.message).splitlines()[0]}{more}"
 
 
 # --------------------------------------------------------------------------
@@ -237,7 +250,7 @@ def _member_dataset(member: Member, result: dict[str, Any]) -> xr.Dataset:
         status=result["status"],
         message=result["message"],
         stop_reason=result.get("stop_reason", ""),
-        wall_time_seconds=f"{result['wall']:.3f}",
+        wall_time_seconds=repr(float(result["wall"])),
     )
     return ds
 
@@ -304,11 +317,18 @@ def _prepare(path: Path, identity: dict[str, Any], overwrite: bool) -> tuple[Pat
             f"output {str(path)!r}: some members are not done and their store {str(store)!r} is gone; "
             "pass --overwrite to run the sweep again"
         )
+    return store, None
+
+
+def _create_store(store: Path, identity: dict[str, Any]) -> None:
+    """Make the member store with its manifest (what sweep it belongs to), unless it is there."""
+    manifest = store / _MANIFEST
+    if manifest.is_file():
+        return
     store.mkdir(exist_ok=True)
     tmp = manifest.with_suffix(".json.part")
     tmp.write_text(json.dumps(identity), encoding="utf-8")
     os.replace(tmp, manifest)
-    return store, None
 
 
 def _remove_store(store: Path) -> None:
@@ -384,6 +404,7 @@ def sweep(
             todo,
             results,
             store,
+            identity,
             workers=workers,
             scheduler=scheduler,
             progress=progress,
@@ -427,6 +448,7 @@ def _run_members(
     todo: list[Member],
     results: dict[int, dict[str, Any]],
     store: Path | None,
+    identity: dict[str, Any],
     *,
     workers: int | None,
     scheduler: str | None,
@@ -439,6 +461,14 @@ def _run_members(
     from tqdm.auto import tqdm
 
     client, cluster = _client(workers, scheduler, len(todo))
+    if store is not None:  # once the cluster is there: a sweep that cannot start leaves nothing behind
+        try:
+            _create_store(store, identity)
+        except BaseException:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+            raise
     bar = tqdm(
         total=total,
         initial=already,

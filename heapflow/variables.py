@@ -90,7 +90,10 @@ VARIABLES: dict[str, Variable] = {
         "flag: 0 pending (not run yet), 1 done, 2 failed (see message); written without units, as CF asks of flags",
     ),
     "message": Variable(
-        "1", "why the sweep member failed", "the error of a failed member, empty otherwise; text, written without units"
+        "1",
+        "what went wrong in the sweep member",
+        "the error of a failed member, then the first warning its run raised; for a member done, the first warning; "
+        "empty when the member ran cleanly; text, written without units",
     ),
     "stop_reason": Variable(
         "1",
