@@ -2,7 +2,8 @@
 
 After Grasselli, Herrmann, Oron and Zapperi, "Effect of impact energy on the
 shape of granular heaps".  Data flow in one direction: a scene
-(:func:`load_scene`) -> a model -> a solver -> an xarray Dataset / netCDF file.
+(:func:`load_scene`) -> a model -> a solver -> an xarray Dataset / netCDF file;
+:func:`sweep` runs a scene over a product of values on dask.distributed.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from .output import OutputFileError, open_output, scene_of, write_netcdf
 from .runner import RunError, run
 from .scene import Scene, SceneError, builtin_scenes, load_scene
 from .steady import SteadyModel, steady_profile
+from .sweep import sweep
 
 __all__ = [
     "OutputFileError",
@@ -35,5 +37,6 @@ __all__ = [
     "run",
     "scene_of",
     "steady_profile",
+    "sweep",
     "write_netcdf",
 ]
