@@ -213,6 +213,29 @@ def test_a_failing_member_is_recorded_and_a_rerun_skips_what_is_done(cluster: st
     xr.testing.assert_identical(again.drop_vars("member_wall_time"), ds.drop_vars("member_wall_time"))
 
 
+def test_snapshots_keep_each_members_run_file_and_without_a_path_nothing_is_written(
+    cluster: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from heapflow.sweep import SweepError
+
+    scene = load_scene("lead-beads", {"numerics.nx": 20, "numerics.t_end": 30.0})
+    path = tmp_path / "s.nc"
+    ds = sweep(scene, {"material.gamma": [0.1, 0.2]}, path, scheduler=cluster, progress=False, snapshots=True)
+    assert (ds["status"] == STATUS["done"]).all()
+    for flat in (0, 1):
+        with xr.open_dataset(store_path(path) / f"run-{flat:06d}.nc") as member_run:
+            assert member_run.sizes["t"] == 4 and "height" in member_run
+    with pytest.raises(SweepError, match="give a path"):
+        sweep(scene, {"material.gamma": [0.1]}, scheduler=cluster, snapshots=True)
+    monkeypatch.chdir(tmp_path / "..")
+    before = sorted(p.name for p in Path().iterdir())
+    mem = sweep(scene, {"material.gamma": [0.1]}, scheduler=cluster, progress=False)
+    assert (
+        float(mem["mass_balance_error"][0]) == float(ds["mass_balance_error"][0]) and mem["steady_shape"].isnull().all()
+    )
+    assert sorted(p.name for p in Path().iterdir()) == before
+
+
 # --------------------------------------------------------------------------
 # the command line
 # --------------------------------------------------------------------------
