@@ -210,7 +210,8 @@ def test_a_failing_member_is_recorded_and_a_rerun_skips_what_is_done(cluster: st
     assert done_file.stat().st_mtime_ns == stamps[0] and failed_file.stat().st_mtime_ns != stamps[1]
     assert float(again["member_wall_time"][0]) == float(ds["member_wall_time"][0])  # read back, not rerun
     assert int(again["status"][1]) == STATUS["failed"]
-    xr.testing.assert_identical(again.drop_vars("member_wall_time"), ds.drop_vars("member_wall_time"))
+    xr.testing.assert_equal(again.drop_vars("member_wall_time"), ds.drop_vars("member_wall_time"))
+    assert {**again.attrs, "history": ""} == {**ds.attrs, "history": ""}  # the history's time stamp moves on
 
 
 def test_snapshots_keep_each_members_run_file_and_without_a_path_nothing_is_written(
