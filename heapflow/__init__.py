@@ -18,9 +18,10 @@ from .fitting import detect_dip, fit_profile
 from .output import OutputFileError, open_output, scene_of, write_netcdf
 from .runner import RunError, run
 from .scene import Scene, SceneError, builtin_scenes, load_scene
-from .steady import SteadyModel, steady_profile
+from .steady import EnergyJumpModel, SteadyModel, steady_model, steady_profile
 
 __all__ = [
+    "EnergyJumpModel",
     "OutputFileError",
     "RunError",
     "Scene",
@@ -34,6 +35,7 @@ __all__ = [
     "open_output",
     "run",
     "scene_of",
+    "steady_model",
     "steady_profile",
     "write_netcdf",
 ]

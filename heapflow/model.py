@@ -28,6 +28,8 @@ from .grid import CellGrid
 from .processes import (
     CriticalStateFlow,
     DistributedSource,
+    EnergyJumpClosure,
+    EnergyJumpRelaxation,
     EnergyRelaxation,
     FixedFunnel,
     OpenEdge,
@@ -35,8 +37,6 @@ from .processes import (
     SlopeClosure,
     TrackingFunnel,
     Wall,
-    _closure_kernel,
-    _energy_kernel,
     _flow_kernel,
 )
 
@@ -94,8 +94,8 @@ class HeapModel:
     """A transient heap model: a domain and one process of each kind."""
 
     domain: Domain
-    energy: EnergyRelaxation
-    closure: SlopeClosure
+    energy: EnergyRelaxation | EnergyJumpRelaxation
+    closure: SlopeClosure | EnergyJumpClosure
     flow: CriticalStateFlow
     source: PointSource | DistributedSource
     inflow: TrackingFunnel | FixedFunnel
@@ -116,10 +116,18 @@ class HeapModel:
         source = DistributedSource(side_flux, src.radius) if src.radius > 0 else PointSource(side_flux)
         inflow: TrackingFunnel | FixedFunnel
         inflow = TrackingFunnel(src.drop_height) if src.funnel == "tracking" else FixedFunnel(src.drop_height)
+        energy: EnergyRelaxation | EnergyJumpRelaxation
+        closure: SlopeClosure | EnergyJumpClosure
+        if m.jump_law == "energy":  # delta(e) = delta_0 + beta max(e, 0): the two relaxation processes change
+            energy = EnergyJumpRelaxation(m.restitution, m.jump_length, dyn.grain_speed, m.jump_growth)
+            closure = EnergyJumpClosure(m.gamma, m.trap_energy, m.jump_length, dyn.grain_speed, m.jump_growth)
+        else:
+            energy = EnergyRelaxation(m.restitution, m.jump_length, dyn.grain_speed)
+            closure = SlopeClosure(m.gamma, m.trap_energy, m.jump_length, dyn.grain_speed)
         return cls(
             domain=domain,
-            energy=EnergyRelaxation(m.restitution, m.jump_length, dyn.grain_speed),
-            closure=SlopeClosure(m.gamma, m.trap_energy, m.jump_length, dyn.grain_speed),
+            energy=energy,
+            closure=closure,
             flow=flow,
             source=source,
             inflow=inflow,
@@ -152,9 +160,10 @@ class HeapModel:
         """Right-hand side in numpy: ``state = (h, e, g)``, each of N values."""
         h, e, g = state
         n, dx = self.domain.n, self.domain.dx
-        s, q_edge = self.face_slopes(h, g)
+        g_flow = self.closure.referred(e, g)  # g as the flow (critical slope g_flow / delta_0) sees it
+        s, q_edge = self.face_slopes(h, g_flow)
         e_in = self.inflow.inflow(h, t)
-        q = np.concatenate(([self.source.face_flux], self.flow.interior_fluxes(h, g, s), [q_edge]))
+        q = np.concatenate(([self.source.face_flux], self.flow.interior_fluxes(h, g_flow, s), [q_edge]))
         dh = -(q[1:] - q[:-1]) / dx + self.source.cell_rate(n, dx)
         de = self.energy.rate(e, s, e_in, dx)
         dg = self.closure.rate(e, g, e_in, dx)
@@ -169,7 +178,14 @@ class HeapModel:
         source kernels in a process (the kernels themselves are cached on disk);
         the parameters are bound in a thin wrapper.
         """
-        impl = _compose(type(self.inflow).kernel, type(self.edge).kernel, type(self.source).cell_kernel)
+        impl = _compose(
+            type(self.energy).kernel,
+            type(self.closure).kernel,
+            type(self.closure).referred_kernel,
+            type(self.inflow).kernel,
+            type(self.edge).kernel,
+            type(self.source).cell_kernel,
+        )
         dx = self.domain.dx
         pe, pc, pf = self.energy.params, self.closure.params, self.flow.params
         pin, psrc, pedge = self.inflow.params, self.source.params, self.edge.params
@@ -190,21 +206,9 @@ class HeapModel:
         Marches the discrete steady equations of the two processes (the
         trapezoidal rule for the paper's ODEs) downstream from the source.
         """
-        r, delta = self.energy.restitution, self.energy.jump_length
-        gam, u = self.closure.gamma, self.closure.trap_energy
         dx = self.domain.dx
-        n = self.domain.n
-        e = np.empty(n)
-        g = np.empty(n)
-        e_prev, g_prev = e_in, 0.0
-        a = delta / dx
-        for j in range(n):
-            # a (e - e_prev) = ((r - 1)(e + e_prev) + r delta (s_{j+1} + s_j)) / 2
-            e_cur = ((a + 0.5 * (r - 1)) * e_prev + 0.5 * r * delta * (s[j + 1] + s[j])) / (a - 0.5 * (r - 1))
-            g_cur = g_prev + gam * (2 * u - e_cur - e_prev) / (2 * a)
-            e[j], g[j] = e_cur, g_cur
-            e_prev, g_prev = e_cur, g_cur
-        return e, g
+        e = self.energy.steady_march(s, e_in, dx)
+        return e, self.closure.steady_march(e, e_in, dx)
 
     def initial_state(self) -> NDArray[np.float64]:
         """An empty cell (h = 0) with the energy and critical slope in balance with the flat floor."""
@@ -223,25 +227,31 @@ class HeapModel:
         """
         h, e, g = state
         out: dict[str, NDArray[np.float64]] = {}
-        delta = self.energy.jump_length
         if "height" in names:
             out["height"] = self.domain.to_cell(h)
         if "energy" in names:
             faces = np.concatenate(([self.inflow.inflow(h, t)], e))
             out["energy"] = self.domain.to_cell(0.5 * (faces[1:] + faces[:-1]))
         if "critical_slope" in names:
-            faces = np.concatenate(([0.0], g)) / delta
+            faces = np.concatenate(([0.0], self.closure.critical_slope(e, g)))
             out["critical_slope"] = self.domain.to_cell(0.5 * (faces[1:] + faces[:-1]))
         if "slope" in names:
-            s, _ = self.face_slopes(h, g)
+            s, _ = self.face_slopes(h, self.closure.referred(e, g))
             out["slope"] = self.domain.to_cell(0.5 * (s[1:] + s[:-1]))
         return out
 
 
 @functools.cache
-def _compose(inflow_kernel: Any, edge_kernel: Any, cell_kernel: Any) -> Any:
+def _compose(
+    energy_kernel: Any,
+    closure_kernel: Any,
+    referred_kernel: Any,
+    inflow_kernel: Any,
+    edge_kernel: Any,
+    cell_kernel: Any,
+) -> Any:
     """Compile the right-hand side for one combination of process kernels."""
-    energy_kernel, closure_kernel, flow_kernel = _energy_kernel, _closure_kernel, _flow_kernel
+    flow_kernel = _flow_kernel
 
     @nb.njit
     def impl(state, t, dx, pe, pc, pf, pin, psrc, weights, pedge, q0):  # pragma: no cover - compiled
@@ -256,11 +266,12 @@ def _compose(inflow_kernel: Any, edge_kernel: Any, cell_kernel: Any) -> Any:
         for f in range(1, n):
             s[f] = (h[f - 1] - h[f]) / dx
         q[0] = q0
-        q[n] = edge_kernel(h, g, s, dx, pedge)  # also sets s[n]
+        g_flow = referred_kernel(e, g, pc)  # g as the flow sees it: g itself, or g delta_0 / delta(e)
+        q[n] = edge_kernel(h, g_flow, s, dx, pedge)  # also sets s[n]
         e_in = inflow_kernel(h, t, pin)
         energy_kernel(e, s, e_in, dx, pe, out[1])
         closure_kernel(e, g, e_in, dx, pc, out[2])
-        flow_kernel(h, g, s, pf, q)
+        flow_kernel(h, g_flow, s, pf, q)
         dh = out[0]
         for c in range(n):
             dh[c] = (q[c] - q[c + 1]) / dx

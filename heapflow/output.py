@@ -119,6 +119,13 @@ def steady_dataset(scene: Scene, grid: CellGrid, model: SteadyModel, fields: dic
     ds = xr.Dataset(data, coords=coords)
     ds.attrs.update(global_attributes(scene, f"heapflow analytic steady profile: {scene.name}", "steady_profile"))
     ds.attrs["regime"] = model.regime
+    if scene.material.jump_law == "energy":
+        ds.attrs["steady_solution"] = (
+            "numerical: solve_ivp DOP853 of the ODEs with delta(e) = jump_length + jump_growth * e; "
+            "theta_c, eigenvalues and decay lengths are the far field's, with delta(u)"
+        )
+    else:
+        ds.attrs["steady_solution"] = "closed form"
     return annotate(ds)
 
 

@@ -14,6 +14,9 @@ Processes (docs/model.md derives them and their steady limit):
   ``de/dt = (v/delta) [ -delta de/dxi + (r - 1) e + r delta s ]``;
 * :class:`SlopeClosure`, the paper's closure for the critical slope:
   ``dg/dt = (v/delta) [ -delta dg/dxi + Gamma (u - e) ]``;
+* with ``material.jump_law = "energy"`` their variants :class:`EnergyJumpRelaxation` and
+  :class:`EnergyJumpClosure`, in which the jump length grows with the energy,
+  ``delta(e) = delta_0 + beta max(e, 0)``, and the critical slope is ``g / delta(e)``;
 * :class:`CriticalStateFlow`, the surface flux ``q = D F(s - g/delta) phi(h)``
   where ``F`` is a C1 ``max(0, .)`` and ``phi`` stops a bare floor from flowing;
   ``dh/dt = -dq/dxi``;
@@ -33,6 +36,7 @@ applied to the paper's ODEs: second order in ``dx``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -42,6 +46,8 @@ import numpy as np
 __all__ = [
     "CriticalStateFlow",
     "DistributedSource",
+    "EnergyJumpClosure",
+    "EnergyJumpRelaxation",
     "EnergyRelaxation",
     "FixedFunnel",
     "OpenEdge",
@@ -126,6 +132,11 @@ def _closure_kernel(e, g, e_in, dx, p, out):  # pragma: no cover - compiled
         g_prev = g[j]
 
 
+@nb.njit(cache=True)
+def _referred_identity(e, g, p):  # pragma: no cover - compiled
+    return g
+
+
 def _upstream(values: np.ndarray, inflow: float) -> np.ndarray:
     """Face values shifted one face upstream, with the inflow value at face 0."""
     return np.concatenate(([inflow], values[:-1]))
@@ -156,6 +167,21 @@ class EnergyRelaxation:
         dissipation = 0.5 * ((r - 1) * (e + prev) + r * delta * (s[1:] + s[:-1]))
         return (self.grain_speed / delta) * (advection + dissipation)
 
+    def steady_march(self, s: np.ndarray, e_in: float, dx: float) -> np.ndarray:
+        """Energy on faces 1..N solving the discrete steady equation for face slopes s on faces 0..N.
+
+        Marched downstream from the source:
+        ``a (e - e_prev) = ((r - 1)(e + e_prev) + r delta (s_{j+1} + s_j)) / 2``, ``a = delta / dx``.
+        """
+        r, delta = self.restitution, self.jump_length
+        a = delta / dx
+        out = np.empty(s.size - 1)
+        prev = e_in
+        for j in range(out.size):
+            prev = ((a + 0.5 * (r - 1)) * prev + 0.5 * r * delta * (s[j + 1] + s[j])) / (a - 0.5 * (r - 1))
+            out[j] = prev
+        return out
+
 
 @dataclass(frozen=True)
 class SlopeClosure:
@@ -172,6 +198,7 @@ class SlopeClosure:
     grain_speed: float
     name: ClassVar[str] = "slope_closure"
     kernel: ClassVar[Any] = _closure_kernel
+    referred_kernel: ClassVar[Any] = _referred_identity
 
     @property
     def params(self) -> np.ndarray:
@@ -184,6 +211,169 @@ class SlopeClosure:
         advection = -delta * (g - g_prev) / dx
         relaxation = 0.5 * self.gamma * (2 * self.trap_energy - e - e_prev)
         return (self.grain_speed / delta) * (advection + relaxation)
+
+    def steady_march(self, e: np.ndarray, e_in: float, dx: float) -> np.ndarray:
+        """g on faces 1..N in steady balance with the energies e on faces 1..N."""
+        a = self.jump_length / dx
+        e_prev = _upstream(e, e_in)
+        return np.cumsum(self.gamma * (2 * self.trap_energy - e - e_prev) / (2 * a))
+
+    def critical_slope(self, e: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """``g / delta`` on the faces."""
+        return g / self.jump_length
+
+    def referred(self, e: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """g as the flow sees it (it divides by delta): g itself."""
+        return g
+
+
+# --------------------------------------------------------------------------
+# energy-dependent jumps: delta(e) = delta_0 + beta max(e, 0)
+# --------------------------------------------------------------------------
+
+
+@nb.njit(cache=True)
+def _jump(e: float, delta0: float, beta: float) -> float:
+    return delta0 + beta * max(e, 0.0)
+
+
+@nb.njit(cache=True)
+def _energy_jump_kernel(e, s, e_in, dx, p, out):  # pragma: no cover - compiled
+    r, delta0, v, beta = p[0], p[1], p[2], p[3]
+    prev = e_in
+    src_prev = (r - 1.0) * prev / _jump(prev, delta0, beta) + r * s[0]
+    for j in range(e.size):
+        cur = e[j]
+        src = (r - 1.0) * cur / _jump(cur, delta0, beta) + r * s[j + 1]
+        out[j] = v * (-(cur - prev) / dx + 0.5 * (src + src_prev))
+        prev = cur
+        src_prev = src
+
+
+@nb.njit(cache=True)
+def _closure_jump_kernel(e, g, e_in, dx, p, out):  # pragma: no cover - compiled
+    gam, u, delta0, v, beta = p[0], p[1], p[2], p[3], p[4]
+    g_prev = 0.0
+    src_prev = gam * (u - e_in) / _jump(e_in, delta0, beta)
+    for j in range(g.size):
+        src = gam * (u - e[j]) / _jump(e[j], delta0, beta)
+        out[j] = v * (-(g[j] - g_prev) / dx + 0.5 * (src + src_prev))
+        g_prev = g[j]
+        src_prev = src
+
+
+@nb.njit(cache=True)
+def _referred_jump_kernel(e, g, p):  # pragma: no cover - compiled
+    delta0, beta = p[2], p[4]
+    out = np.empty_like(g)
+    for j in range(g.size):
+        out[j] = g[j] * delta0 / _jump(e[j], delta0, beta)
+    return out
+
+
+def jump_length(e: np.ndarray | float, delta0: float, beta: float) -> np.ndarray:
+    """``delta(e) = delta_0 + beta max(e, 0)`` (m): the jump never shrinks below delta_0,
+    even where the paper's linear model lets the energy undershoot below zero."""
+    return delta0 + beta * np.maximum(np.asarray(e, dtype=float), 0.0)
+
+
+@dataclass(frozen=True)
+class EnergyJumpRelaxation:
+    r"""The dissipation law with a jump length that grows with the energy.
+
+    Over one jump ``delta(e)`` the grain loses ``(1 - r) e`` and gains ``r`` times the
+    height drop ``delta(e) s``; carried at speed v:
+    ``de/dt = v [ -de/dxi + (r - 1) e / delta(e) + r s ]``, ``e = e_in`` at the source.
+    Steady: ``delta(e) de/dxi = (r - 1) e + r gamma`` with ``gamma = delta(e) s``.  With
+    beta = 0 it is :class:`EnergyRelaxation` (``v/delta`` factored out).
+    """
+
+    restitution: float
+    jump_length: float
+    grain_speed: float
+    jump_growth: float
+    name: ClassVar[str] = "energy_relaxation_energy_jumps"
+    kernel: ClassVar[Any] = _energy_jump_kernel
+
+    @property
+    def params(self) -> np.ndarray:
+        return np.array([self.restitution, self.jump_length, self.grain_speed, self.jump_growth])
+
+    def source(self, e: np.ndarray, s: np.ndarray) -> np.ndarray:
+        r = self.restitution
+        return (r - 1) * e / jump_length(e, self.jump_length, self.jump_growth) + r * s
+
+    def rate(self, e: np.ndarray, s: np.ndarray, e_in: float, dx: float) -> np.ndarray:
+        faces = np.concatenate(([e_in], e))
+        src = self.source(faces, s)
+        return self.grain_speed * (-(faces[1:] - faces[:-1]) / dx + 0.5 * (src[1:] + src[:-1]))
+
+    def steady_march(self, s: np.ndarray, e_in: float, dx: float) -> np.ndarray:
+        """Energy on faces 1..N solving the discrete steady equation (the trapezoidal rule)
+        for face slopes s on faces 0..N: face by face a quadratic in e_f, where
+        ``e_f - k e_f / (delta_0 + beta e_f) = C`` with ``k = dx (r - 1) / 2``."""
+        r, d0, beta = self.restitution, self.jump_length, self.jump_growth
+        k = 0.5 * dx * (r - 1)
+        out = np.empty(s.size - 1)
+        prev = e_in
+        for j in range(out.size):
+            c = prev + 0.5 * dx * ((r - 1) * prev / (d0 + beta * max(prev, 0.0)) + r * (s[j] + s[j + 1]))
+            # e - k e / delta(e) increases with e and is 0 at e = 0: e_f has the sign of c
+            if c < 0:
+                prev = c * d0 / (d0 - k)
+            else:  # beta e^2 + b e - c d0 = 0, the non-negative root in a form that never cancels
+                b = d0 - k - beta * c
+                root = math.sqrt(b * b + 4 * beta * c * d0)
+                prev = 2 * c * d0 / (b + root) if b > 0 else (root - b) / (2 * beta)
+            out[j] = prev
+        return out
+
+
+@dataclass(frozen=True)
+class EnergyJumpClosure:
+    r"""The closure per jump of length ``delta(e)``: ``delta(e) dg/dxi = Gamma (u - e)`` when steady.
+
+    ``dg/dt = v [ -dg/dxi + Gamma (u - e) / delta(e) ]``, ``g = 0`` at the source; g is the
+    height drop over one jump at the critical slope, so the critical slope is ``g / delta(e)``.
+    The flow and the open edge see it through :attr:`referred_kernel`, which hands them
+    ``g delta_0 / delta(e)`` in place of g (their ``g / delta_0`` is then ``g / delta(e)``).
+    """
+
+    gamma: float
+    trap_energy: float
+    jump_length: float
+    grain_speed: float
+    jump_growth: float
+    name: ClassVar[str] = "slope_closure_energy_jumps"
+    kernel: ClassVar[Any] = _closure_jump_kernel
+    referred_kernel: ClassVar[Any] = _referred_jump_kernel
+
+    @property
+    def params(self) -> np.ndarray:
+        return np.array([self.gamma, self.trap_energy, self.jump_length, self.grain_speed, self.jump_growth])
+
+    def jump(self, e: np.ndarray | float) -> np.ndarray:
+        return jump_length(e, self.jump_length, self.jump_growth)
+
+    def rate(self, e: np.ndarray, g: np.ndarray, e_in: float, dx: float) -> np.ndarray:
+        faces_e = np.concatenate(([e_in], e))
+        faces_g = np.concatenate(([0.0], g))
+        src = self.gamma * (self.trap_energy - faces_e) / self.jump(faces_e)
+        return self.grain_speed * (-(faces_g[1:] - faces_g[:-1]) / dx + 0.5 * (src[1:] + src[:-1]))
+
+    def steady_march(self, e: np.ndarray, e_in: float, dx: float) -> np.ndarray:
+        """g on faces 1..N in steady balance with the energies e on faces 1..N."""
+        faces = np.concatenate(([e_in], e))
+        src = self.gamma * (self.trap_energy - faces) / self.jump(faces)
+        return np.cumsum(0.5 * dx * (src[1:] + src[:-1]))
+
+    def critical_slope(self, e: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """``g / delta(e)`` on the faces."""
+        return g / self.jump(e)
+
+    def referred(self, e: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """``g delta_0 / delta(e)``: what the flow, which divides by delta_0, must see."""
+        return g * self.jump_length / self.jump(e)
 
 
 # --------------------------------------------------------------------------

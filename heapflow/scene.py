@@ -93,6 +93,10 @@ SOLVERS = (
 )
 
 
+#: How the jump length depends on the grain's energy (``material.jump_law``).
+JUMP_LAWS = ("constant", "energy")
+
+
 def _choices(*names: str) -> str:
     return "one of " + ", ".join(f'"{c}"' for c in names)
 
@@ -116,6 +120,19 @@ SCHEMA: dict[str, dict[str, KeySpec]] = {
         "jump_length": _num("m", "> 0 (m)", lambda v: v > 0, "characteristic jump length delta of a flowing grain"),
         "gamma": _num(
             "1", "> 0", lambda v: v > 0, "phenomenological slope-relaxation coefficient Gamma of the closure"
+        ),
+        "jump_law": _str(
+            "jump length of a grain: constant (delta = jump_length) or growing with its energy "
+            "(delta = jump_length + jump_growth * e)",
+            *JUMP_LAWS,
+            default="constant",
+        ),
+        "jump_growth": _num(
+            "1",
+            ">= 0",
+            lambda v: v >= 0,
+            "beta in delta(e) = jump_length + beta e (e per unit weight, a length); 0 unless jump_law is energy",
+            default=0.0,
         ),
     },
     "source": {
@@ -445,6 +462,18 @@ def _check_consistency(scene: Scene) -> None:
         raise SceneError(
             "numerics.nx",
             f"got {scene.numerics.nx}; must be even for a centre pour (the run computes one mirrored half)",
+        )
+    law, growth = scene.material.jump_law, scene.material.jump_growth
+    if law == "constant" and growth != 0.0:
+        raise SceneError(
+            "material.jump_growth",
+            f'got {growth!r}; must be 0 with material.jump_law = "constant" '
+            '(set material.jump_law = "energy" for delta = jump_length + jump_growth * e)',
+        )
+    if scene.engine == "automaton" and law != "constant":
+        raise SceneError(
+            "material.jump_law",
+            f'got {law!r}; the automaton jumps one column at a time and needs material.jump_law = "constant"',
         )
     if scene.engine == "automaton":
         columns = scene.cell.width / scene.material.jump_length

@@ -45,7 +45,7 @@ if TYPE_CHECKING:
 
     from .scene import Scene
 
-__all__ = ["SteadyModel", "steady_profile"]
+__all__ = ["EnergyJumpModel", "SteadyModel", "steady_model", "steady_profile"]
 
 #: Below this |q| s the difference quotient b of the integrated exponential is
 #: summed as a series; there the direct quotient would lose up to
@@ -82,9 +82,14 @@ class SteadyModel:
         return (1.0 - r) * self.trap_energy / r
 
     @property
+    def far_jump_length(self) -> float:
+        """Jump length where the grains are at the trap energy (m): delta, constant here."""
+        return self.jump_length
+
+    @property
     def theta_c(self) -> float:
         """Angle of repose (asymptotic slope) ``theta_c = (1 - r) u / (r delta)``."""
-        return self.gamma_inf / self.jump_length
+        return self.gamma_inf / self.far_jump_length
 
     @property
     def _m(self) -> float:
@@ -122,19 +127,19 @@ class SteadyModel:
     @property
     def xi_plus(self) -> float:
         """Decay length ``xi_+ = -delta / Re(lambda_+)`` (m), the slower mode."""
-        return -self.jump_length / self.eigenvalues[0].real
+        return -self.far_jump_length / self.eigenvalues[0].real
 
     @property
     def xi_minus(self) -> float:
         """Decay length ``xi_- = -delta / Re(lambda_-)`` (m), the faster mode."""
-        return -self.jump_length / self.eigenvalues[1].real
+        return -self.far_jump_length / self.eigenvalues[1].real
 
     @property
     def wavelength(self) -> float | None:
         """``2 pi delta / Im(lambda)`` (m) in the complex regime, else ``None``."""
         if self.discriminant >= 0:
             return None
-        return 2 * math.pi * self.jump_length / self.eigenvalues[0].imag
+        return 2 * math.pi * self.far_jump_length / self.eigenvalues[0].imag
 
     # -- the solution -----------------------------------------------------------------
 
@@ -218,8 +223,103 @@ class SteadyModel:
         return {name: values.reshape(x.shape) for name, values in out.items()}
 
 
+@dataclass(frozen=True)
+class EnergyJumpModel(SteadyModel):
+    r"""The steady model with a jump length that grows with the energy, solved numerically.
+
+    With ``delta(e) = delta_0 + beta e`` (``jump_length`` delta_0, ``jump_growth``
+    beta) the automaton's rule over one jump, ``e(x + delta) = r (e + h(x) - h(x + delta))``,
+    gives to first order ``delta(e) e' = (r - 1) e + r gamma`` with the height drop over
+    one jump ``gamma = -delta(e) h'``; the closure changes gamma by ``Gamma (u - e)`` per
+    jump, ``delta(e) gamma' = Gamma (u - e)``.  So, in x,
+
+    .. math::
+
+        e' = \frac{(r-1) e + r \gamma}{\delta(e)}, \qquad
+        \gamma' = \frac{\Gamma (u - e)}{\delta(e)}, \qquad
+        h' = -\frac{\gamma}{\delta(e)},
+
+    nonlinear unless beta = 0.  The paper's model lets e undershoot below 0 near
+    the source (the lead scene's reaches -0.52 cm), which no energy can; there
+    ``delta(e) = delta_0 + beta max(e, 0)`` stays at delta_0 instead of shrinking
+    to zero (docs/model.md).  The fixed point is unchanged (``e = u``,
+    ``gamma = (1 - r) u / r``); linearised about it the system is the paper's with
+    delta replaced by ``delta(u)``, which gives theta_c, the eigenvalues and xi_+-
+    (the far field).  :meth:`solve` integrates the ODEs with scipy's DOP853.
+    """
+
+    jump_growth: float = 0.0
+    #: relative tolerance of the integration (absolute: this times the field scales)
+    rtol: float = 1e-12
+
+    @classmethod
+    def from_scene(cls, scene: Scene) -> EnergyJumpModel:
+        m = scene.material
+        return cls(
+            m.restitution, m.trap_energy, m.jump_length, m.gamma, scene.source.drop_height, jump_growth=m.jump_growth
+        )
+
+    def jump(self, energy: ArrayLike) -> NDArray[np.float64]:
+        """``delta(e) = delta_0 + beta max(e, 0)`` (m)."""
+        return self.jump_length + self.jump_growth * np.maximum(np.asarray(energy, dtype=float), 0.0)
+
+    @property
+    def far_jump_length(self) -> float:
+        """``delta(u)``: the jump length of grains at the trap energy, which sets the far field (m)."""
+        return self.jump_length + self.jump_growth * self.trap_energy
+
+    def rhs(self, x: float, y: NDArray[np.float64]) -> list[float]:
+        """``d(e, gamma, h)/dx``."""
+        e, gam, _ = y
+        r = self.restitution
+        delta = self.jump_length + self.jump_growth * max(e, 0.0)
+        return [((r - 1) * e + r * gam) / delta, self.gamma * (self.trap_energy - e) / delta, -gam / delta]
+
+    def solve(self, distance: ArrayLike) -> dict[str, NDArray[np.float64]]:
+        """Energy e (m), slope variable gamma (m), slope ``gamma / delta(e)`` and height h (m, 0 at the source)."""
+        from scipy.integrate import solve_ivp
+
+        x = np.asarray(distance, dtype=float)
+        if np.any(x < 0) or not np.all(np.isfinite(x)):
+            raise ValueError("distance must be finite and >= 0")
+        flat = x.reshape(-1)
+        x_max = float(flat.max()) if flat.size else 0.0
+        scale = max(self.drop_height, self.trap_energy)
+        y0 = [self.drop_height, 0.0, 0.0]
+        if x_max > 0:
+            sol = solve_ivp(
+                self.rhs,
+                (0.0, x_max),
+                y0,
+                method="DOP853",
+                rtol=self.rtol,
+                atol=self.rtol * scale * np.array([1.0, 1.0, 1.0]),
+                dense_output=True,
+            )
+            if not sol.success:  # pragma: no cover - the system is smooth for delta > 0
+                raise RuntimeError(f"steady profile: integration failed ({sol.message})")
+            values = sol.sol(flat)
+            values[:, flat == 0] = np.array(y0)[:, None]
+        else:
+            values = np.repeat(np.array(y0)[:, None], flat.size, axis=1)
+        e, gam, h = values
+        out = {"energy": e, "gamma": gam, "slope": gam / self.jump(e), "height": h}
+        return {name: v.reshape(x.shape) for name, v in out.items()}
+
+
+def steady_model(scene: Scene) -> SteadyModel:
+    """The scene's steady model: the closed form for a constant jump length, else :class:`EnergyJumpModel`."""
+    if scene.material.jump_law == "energy":
+        return EnergyJumpModel.from_scene(scene)
+    return SteadyModel.from_scene(scene)
+
+
 def steady_profile(scene: Scene):  # -> xarray.Dataset (imported lazily by callers)
-    """The analytic steady profile of ``scene`` on its cell, as an xarray Dataset.
+    """The steady profile of ``scene`` on its cell, as an xarray Dataset.
+
+    For ``material.jump_law = "constant"`` the closed form; for ``"energy"`` the
+    numerical solution of :class:`EnergyJumpModel` (the attribute ``steady_solution``
+    says which).
 
     Variables: ``height`` (m, relative to the surface at the source),
     ``energy`` (m) and ``slope`` (downhill slope away from the source) on ``x``,
@@ -235,6 +335,6 @@ def steady_profile(scene: Scene):  # -> xarray.Dataset (imported lazily by calle
     check_resources(scene, "steady")
 
     grid = CellGrid.from_scene(scene)
-    model = SteadyModel.from_scene(scene)
+    model = steady_model(scene)
     fields = model.solve(grid.distance)
     return output.steady_dataset(scene, grid, model, fields)

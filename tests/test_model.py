@@ -17,6 +17,17 @@ VARIANTS = {
     "glass": ("glass-beads", {"numerics.nx": 64}),
     "glass-open-fixed": ("glass-beads", {"numerics.nx": 64, "cell.boundary": "open", "source.funnel": "fixed"}),
     "glass-point": ("glass-beads", {"numerics.nx": 64, "source.radius": 0.0}),
+    "lead-energy-jumps": ("lead-beads", {"material.jump_law": "energy", "material.jump_growth": 0.3}),
+    "glass-energy-jumps-open-fixed": (
+        "glass-beads",
+        {
+            "numerics.nx": 64,
+            "material.jump_law": "energy",
+            "material.jump_growth": 0.5,
+            "cell.boundary": "open",
+            "source.funnel": "fixed",
+        },
+    ),
 }
 
 
@@ -68,7 +79,7 @@ def test_discrete_conservation(case: str) -> None:
     model = model_of(case)
     state = random_state(model, 1)
     rate = model.evolution_rate(state, 0.0)
-    _, q_edge = model.face_slopes(state[0], state[2])
+    _, q_edge = model.face_slopes(state[0], model.closure.referred(state[1], state[2]))
     total = rate[0].sum() * model.domain.dx
     assert total == pytest.approx(model.source_flux - q_edge, rel=1e-12)
     if model.edge.name == "wall":
