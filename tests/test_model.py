@@ -190,3 +190,49 @@ def test_cell_fields_compute_only_what_is_asked() -> None:
     assert all(v.shape == (200,) for v in full.values())
     np.testing.assert_array_equal(full["height"][:100], state[0][::-1])  # mirrored half
     np.testing.assert_array_equal(full["height"][100:], state[0])
+
+
+def test_energy_jump_processes_with_zero_growth_are_the_constant_ones() -> None:
+    """beta = 0: the variant's rate equals the paper's processes' to rounding (the same arithmetic
+    with v / delta factored differently: a few ulps of each rate's scale)."""
+    const = model_of("lead")
+    variant = HeapModel.from_scene(load_scene("lead-beads", {"material.jump_law": "energy"}))
+    assert variant.energy.name == "energy_relaxation_energy_jumps"
+    for seed in range(3):
+        state = random_state(const, seed)
+        a, b = variant.evolution_rate(state, 0.0), const.evolution_rate(state, 0.0)
+        scale = np.max(np.abs(b), axis=1, keepdims=True)
+        assert np.all(np.abs(a - b) <= 1e-12 * scale)
+    np.testing.assert_allclose(variant.initial_state(), const.initial_state(), rtol=1e-12, atol=1e-15)
+
+
+def test_energy_jump_steady_faces_converge_to_the_numerical_profile() -> None:
+    """With s = g / delta(e) the discrete steady state of the variant converges to EnergyJumpModel
+    at second order (the trapezoidal rule for its ODEs): measured 1.997, 1.992 at Z0 = 1 cm.  At
+    Z0 = 5 cm the observed order is irregular (1.1, 1.5, 4.8 from 100 to 800 cells) with errors
+    below the constant-jump ones (1.8e-3 against 6.3e-3 at 100 cells); not traced further (the
+    kink of max(e, 0), where e undershoots 0, is a suspect), so that case is left to the run test."""
+    from heapflow import EnergyJumpModel
+
+    errors = []
+    for nx in (100, 200, 400):
+        scene = load_scene(
+            "lead-beads",
+            {
+                "numerics.nx": nx,
+                "material.jump_law": "energy",
+                "material.jump_growth": 0.3,
+                "source.drop_height": 0.01,
+            },
+        )
+        model = HeapModel.from_scene(scene)
+        exact = EnergyJumpModel.from_scene(scene)
+        n, dx = model.domain.n, model.domain.dx
+        s = np.zeros(n + 1)
+        for _ in range(200):
+            e, g = model.steady_faces(s, exact.drop_height)
+            s = np.concatenate(([0.0], model.closure.critical_slope(e, g)))
+        faces = np.arange(1, n + 1) * dx
+        errors.append(np.max(np.abs(e - exact.solve(faces)["energy"])) / exact.drop_height)
+    orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
+    assert np.all(np.abs(orders - 2) < 0.05), orders  # measured 1.997, 1.992

@@ -105,6 +105,22 @@ def test_quasi_static_convergence_is_second_order() -> None:
     assert 1.8 < observed_order(50, 100) < 2.2
 
 
+def test_energy_jump_run_reaches_the_numerical_steady_profile() -> None:
+    """jump_law = energy: the run's co-moving shape converges to EnergyJumpModel's profile (what
+    deviation_from_analytic then compares with) at second order, as for constant jumps.  Measured
+    7.1e-3 at nx = 50 and 2.0e-3 at nx = 100 (order 1.83); the bound 4e-3 at nx = 100 is twice the
+    measurement and below the constant-jump grid error there (7.4e-3)."""
+    base = {"dynamics.mobility": 1.0, "material.jump_law": "energy", "material.jump_growth": 0.3}
+    runs = [run(load_scene("lead-beads", {**base, "numerics.nx": nx})) for nx in (50, 100)]
+    deviations = [float(ds["deviation_from_analytic"]) for ds in runs]
+    assert deviations[1] < 4e-3
+    assert 1.6 < np.log2(deviations[0] / deviations[1]) < 2.2
+    fine = runs[1]
+    assert "energy_relaxation_energy_jumps" in fine.attrs["model_processes"]
+    c = 1e-5 / 0.2
+    assert abs(float(fine["translation_speed"]) / c - 1) < 1e-6
+
+
 def finite_mobility_profile(scene, distance: np.ndarray) -> np.ndarray:
     """Steady translating state at finite D, integrated independently (solve_ivp).
 

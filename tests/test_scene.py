@@ -132,9 +132,19 @@ BAD_OVERRIDES = [
     ("source.funnel", "moving", 'one of "tracking", "fixed"'),
     ("cell.boundary", "periodic", 'one of "walls", "open"'),
     ("numerics.solver", "magic", 'one of "auto"'),
+    ("material.jump_law", "linear", 'one of "constant", "energy"'),
+    ("material.jump_growth", -0.1, ">= 0"),
     # consistency
     ("source.radius", 0.1, "smaller than half the cell width"),
+    ("material.jump_growth", 0.5, 'must be 0 with material.jump_law = "constant"'),
 ]
+
+
+def test_energy_jumps_need_the_pde_engine() -> None:
+    with pytest.raises(SceneError, match=r'^material.jump_law: .*needs material.jump_law = "constant"$'):
+        load_scene("lead-beads", {"engine": "automaton", "material.jump_law": "energy"})
+    scene = load_scene("lead-beads", {"material.jump_law": "energy", "material.jump_growth": 0.5})
+    assert scene.material.jump_growth == 0.5 and load_scene("lead-beads").material.jump_law == "constant"
 
 
 @pytest.mark.parametrize(("key", "value", "allowed"), BAD_OVERRIDES)

@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from heapflow import SteadyModel, load_scene, steady_profile
+from heapflow import EnergyJumpModel, SteadyModel, load_scene, steady_profile
 
 
 def degenerate_gamma(r: float) -> float:
@@ -309,3 +309,114 @@ def test_scalar_and_shaped_distances() -> None:
     scalar = m.solve(5e-2)
     assert scalar["height"].shape == ()
     assert float(scalar["height"]) == out["height"][1, 1]
+
+
+# -- energy-dependent jumps: delta(e) = delta_0 + beta max(e, 0), solved numerically ------------
+
+
+def energy_jump_model(beta: float, z0: float = 0.05, r: float = 0.5, gamma: float = 0.1) -> EnergyJumpModel:
+    return EnergyJumpModel(
+        restitution=r, trap_energy=U, jump_length=DELTA, gamma=gamma, drop_height=z0, jump_growth=beta
+    )
+
+
+def jump_count_reference(m: EnergyJumpModel, x_end: float) -> dict[str, np.ndarray]:
+    """The same model integrated in the jump count n instead of x, by another method (Radau):
+    de/dn = (r-1) e + r gamma, dgamma/dn = Gamma (u - e), dx/dn = delta(e), dh/dn = -gamma.
+    Linear in (e, gamma) but for dx/dn: nothing here shares code with EnergyJumpModel.solve."""
+    r, g, u = m.restitution, m.gamma, m.trap_energy
+
+    def rhs(_n, y):
+        e, gam, _x, _h = y
+        return [(r - 1) * e + r * gam, g * (u - e), m.jump_length + m.jump_growth * max(e, 0.0), -gam]
+
+    def reach(_n, y):
+        return y[2] - x_end
+
+    reach.terminal = True  # type: ignore[attr-defined]
+    scale = max(m.drop_height, u)
+    sol = solve_ivp(
+        rhs, (0, 1e6), [m.drop_height, 0.0, 0.0, 0.0], method="Radau", rtol=1e-12, atol=1e-15 * scale, events=reach
+    )
+    assert sol.success
+    return {"distance": sol.y[2], "energy": sol.y[0], "gamma": sol.y[1], "height": sol.y[3]}
+
+
+def test_energy_jumps_with_zero_growth_are_the_closed_form() -> None:
+    """beta = 0 is the paper's model: the numerical path must give the closed form (to its
+    tolerance, 1e-12 relative per step over ~100 steps: 1e-9 leaves a wide margin)."""
+    x = np.linspace(0, 0.1, 201)
+    for case in ("real-lead", "complex-lead", "degenerate-0.5"):
+        r, g = CASES[case]
+        exact = model(r, g).solve(x)
+        numerical = energy_jump_model(0.0, r=r, gamma=g).solve(x)
+        for name in ("energy", "gamma", "height", "slope"):
+            assert rel_err(numerical[name], exact[name]) < 1e-9, (case, name)
+
+
+@pytest.mark.parametrize("beta", [0.05, 0.3, 1.0])
+@pytest.mark.parametrize("z0", [U, 0.01, 0.05])
+def test_energy_jumps_against_jump_count_integration(beta: float, z0: float) -> None:
+    """Integrated in x (DOP853) and in the jump count (Radau) the same profile, to 1e-7 of each
+    field's scale (both run at rtol 1e-12; the kink of max(e, 0) where e crosses 0 costs each
+    solver local accuracy, measured 1e-9 at worst)."""
+    m = energy_jump_model(beta, z0)
+    ref = jump_count_reference(m, 0.1)
+    got = m.solve(ref["distance"])
+    for name in ("energy", "gamma", "height"):
+        assert rel_err(got[name], ref[name]) < 1e-7, name
+
+
+def test_energy_jumps_substituted_into_their_odes() -> None:
+    """Fourth-order central differences of the solution satisfy delta(e) e' = (r-1) e + r gamma and
+    delta(e) gamma' = Gamma (u - e), with slope = gamma / delta(e), away from the kink at e = 0
+    (the difference error there is first order).  Step 2e-5 m: truncation (h^4 f^(5) ~ 1e-9 of
+    the scale) and round-off (1e-16 / h ~ 1e-11) both far below the 1e-6 asked."""
+    m = energy_jump_model(0.3)
+    r, g, u = m.restitution, m.gamma, m.trap_energy
+    h = 2e-5
+    x = np.linspace(4 * h, 0.08, 400)
+    shifts = [m.solve(x + k * h) for k in (-2, -1, 0, 1, 2)]
+
+    def deriv(name: str) -> np.ndarray:
+        a, b, _, c, d = (s[name] for s in shifts)
+        return (a - 8 * b + 8 * c - d) / (12 * h)
+
+    mid = shifts[2]
+    e, gam = mid["energy"], mid["gamma"]
+    delta = m.jump(e)
+    away = np.all([np.abs(s["energy"]) > 1e-4 for s in shifts], axis=0)
+    res_e = delta * deriv("energy") - ((r - 1) * e + r * gam)
+    res_g = delta * deriv("gamma") - g * (u - e)
+    scale = m.drop_height
+    assert np.max(np.abs(res_e[away])) < 1e-6 * scale and np.max(np.abs(res_g[away])) < 1e-6 * scale
+    np.testing.assert_allclose(deriv("height")[away], -mid["slope"][away], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(mid["slope"], gam / delta, rtol=1e-14)
+
+
+def test_energy_jumps_far_field_and_linear_response_in_beta() -> None:
+    """Far away e -> u and the slope -> theta_c = (1-r) u / (r delta(u)); for small beta the
+    profile leaves the closed form linearly in beta.  The expansion parameter is beta Z0 / delta_0
+    (the relative change of the jump at the source): at beta = 1e-4 it is 2.5e-3, so the
+    quadratic remainder d(2 beta) - 2 d(beta) is about that fraction of d(beta) (measured 1.5 %
+    at beta = 1e-3); 1 % of it still fails if the response were not linear."""
+    m = energy_jump_model(0.3)
+    far = m.solve(np.array([0.6]))
+    assert far["energy"][0] == pytest.approx(U, rel=1e-6)
+    assert far["slope"][0] == pytest.approx(m.theta_c, rel=1e-6)
+    assert m.theta_c == pytest.approx((1 - 0.5) * U / (0.5 * (DELTA + 0.3 * U)))
+    assert m.xi_plus == pytest.approx(-(DELTA + 0.3 * U) / m.eigenvalues[0].real)
+    x = np.linspace(0, 0.1, 101)
+    base = model(0.5, 0.1).solve(x)["height"]
+    d1 = energy_jump_model(1e-4).solve(x)["height"] - base
+    d2 = energy_jump_model(2e-4).solve(x)["height"] - base
+    assert np.max(np.abs(d2 - 2 * d1)) < 0.01 * np.max(np.abs(d1))
+
+
+def test_steady_profile_picks_the_solution_of_its_jump_law() -> None:
+    const = steady_profile(load_scene("lead-beads"))
+    energy = steady_profile(load_scene("lead-beads", {"material.jump_law": "energy", "material.jump_growth": 0.3}))
+    assert const.attrs["steady_solution"] == "closed form"
+    assert energy.attrs["steady_solution"].startswith("numerical")
+    assert float(energy["theta_c"]) < float(const["theta_c"])  # delta(u) > delta_0
+    assert float(np.abs(energy["height"] - const["height"]).max()) > 0.01 * float(np.ptp(const["height"].values))
