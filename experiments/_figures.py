@@ -85,7 +85,8 @@ def report(name: str, data: xr.Dataset) -> str:
     return (
         f"{name}: theta_c {float(data['theta_c'].min()):.4f} .. {float(data['theta_c'].max()):.4f}; "
         f"xi {float(data['xi'].min()) * 100:.3f} .. {float(data['xi'].max()) * 100:.3f} cm; "
-        f"h(0) = {slope[0]:.4f} Z0 + {slope[1] * 100:.3f} cm, max misfit {float(np.abs(data['h0'] - fit_h0).max()):.2e} m"
+        f"h(0) = {slope[0]:.4f} Z0 + {slope[1] * 100:.3f} cm, "
+        f"max misfit {float(np.abs(data['h0'] - fit_h0).max()):.2e} m"
     )
 
 

@@ -43,7 +43,8 @@ def main() -> None:
     for name, data in (("lead", lead), ("glass", glass)):
         slope = np.polyfit(data["drop_height"], data["xi"], 1)[0]
         print(
-            f"{name}: xi {float(data['xi'].min()) * 100:.3f} .. {float(data['xi'].max()) * 100:.3f} cm, d xi / d Z0 = {slope:.4f}"
+            f"{name}: xi {float(data['xi'].min()) * 100:.3f} .. {float(data['xi'].max()) * 100:.3f} cm, "
+            f"d xi / d Z0 = {slope:.4f}"
         )
 
 

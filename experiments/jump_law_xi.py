@@ -112,10 +112,11 @@ def main() -> None:
         for i, beta in enumerate(data["jump_growth"].values):
             xi = data["xi"].isel(jump_growth=i).values
             fitted = np.isfinite(xi)
+            rim = data["dip_extent"].isel(jump_growth=i).values
             print(
                 f"{material} beta {beta:g}: xi {np.nanmin(xi) * 100:.3f} .. {np.nanmax(xi) * 100:.3f} cm over "
                 f"{int(fitted.sum())}/{xi.size} Z0, d xi / d Z0 = {float(data['xi_slope'][i]):+.4f}, "
-                f"rim at {np.nanmin(data['dip_extent'][i].values) * 100:.2f} .. {np.nanmax(data['dip_extent'][i].values) * 100:.2f} cm"
+                f"rim at {np.nanmin(rim) * 100:.2f} .. {np.nanmax(rim) * 100:.2f} cm"
             )
     fig.tight_layout()
     fig.savefig(args.out / "jump_law_xi.png", dpi=120)
