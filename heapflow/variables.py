@@ -47,7 +47,8 @@ VARIABLES: dict[str, Variable] = {
     "critical_slope": Variable(
         "1",
         "critical slope set by the energy field",
-        "g / delta; the surface flows where it is steeper than this (transient model)",
+        "g / delta (g / delta(e) with energy-dependent jumps); the surface flows where it is steeper than this "
+        "(transient model)",
     ),
     "drop_height": Variable(
         "m",
@@ -81,7 +82,8 @@ VARIABLES: dict[str, Variable] = {
     "deviation_from_analytic": Variable(
         "1",
         "deviation of the steady shape from the analytic profile",
-        "max |steady_shape - analytic shape| / analytic relief, both means removed; finite mobility and grid",
+        "max |steady_shape - steady profile| / its relief, both means removed; the closed form, or the "
+        "numerical profile for material.jump_law = energy; finite mobility and grid",
     ),
     # constants of the steady model
     "theta_c": Variable("1", "angle of repose (asymptotic slope)", "theta_c = (1 - r) u / (r delta)"),
