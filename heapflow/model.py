@@ -200,7 +200,7 @@ class HeapModel:
         return impl, args
 
     def make_evolution_rate(self) -> Any:
-        """A numba-compiled ``rhs(state, t)`` equal to :meth:`evolution_rate` (a thin wrapper of :meth:`compiled_parts`)."""
+        """A numba-compiled ``rhs(state, t)`` equal to :meth:`evolution_rate` (wraps :meth:`compiled_parts`)."""
         impl, (dx, pe, pc, pf, pin, psrc, weights, pedge, q0) = self.compiled_parts()
 
         @nb.njit

@@ -26,7 +26,7 @@ from .analysis import fit_translation, mass_balance_error, shape_deviation
 from .model import HeapModel, HeapPDE
 from .output import OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
 from .resources import check_resources
-from .solvers import make_solver
+from .solvers import check_explicit_step, make_solver
 from .steady import steady_profile
 from .trackers import FunnelTracker, ProgressTracker, SnapshotTracker, SteadyTranslationTracker
 
@@ -103,6 +103,7 @@ def run(
     from pde.solvers import Controller
 
     model = HeapModel.from_scene(scene)
+    check_explicit_step(model, scene)  # before any file is touched
     pde = HeapPDE(model)
     grid = model.domain.grid
     names = _output_names(scene)

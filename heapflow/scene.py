@@ -189,6 +189,22 @@ SCHEMA: dict[str, dict[str, KeySpec]] = {
         "t_end": _num(
             "s", "> 0 (s)", lambda v: v > 0, "simulated time at which a run stops at the latest", default=2000.0
         ),
+        "max_steps": KeySpec(
+            "int",
+            "1",
+            "steps the default solver may take in a run before it stops with an error (a guard against a hang)",
+            "an integer with 1 <= max_steps <= 10**9",
+            lambda v: 1 <= v <= 10**9,
+            default=200_000,
+        ),
+        "dt": _num(
+            "s",
+            ">= 0 (s)",
+            lambda v: v >= 0,
+            "time step of py-pde's explicit steppers (euler, adams-bashforth; the first step of runge-kutta);"
+            " 0: half their estimated stability limit",
+            default=0.0,
+        ),
         "rtol": _num(
             "1", "with 0 < rtol < 1", lambda v: 0 < v < 1, "relative tolerance of adaptive steppers", default=1e-6
         ),

@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     from .model import HeapModel, HeapPDE
     from .scene import Scene
 
-__all__ = ["explicit_step_limit", "jacobian_sparsity", "make_solver"]
+__all__ = ["EXPLICIT", "check_explicit_step", "explicit_step_limit", "jacobian_sparsity", "make_solver"]
 
 
 def jacobian_sparsity(model: HeapModel) -> sp.csr_matrix:
@@ -49,6 +49,28 @@ def explicit_step_limit(model: HeapModel) -> float:
     return min(flow, grains)
 
 
+#: py-pde's explicit steppers, bound by the stability limit of :func:`explicit_step_limit`.
+EXPLICIT = ("euler", "runge-kutta", "adams-bashforth")
+
+
+def check_explicit_step(model: HeapModel, scene: Scene) -> float:
+    """``numerics.dt`` for an explicit stepper, refused (SceneError) above its stability limit; 0 if unset."""
+    from .scene import SceneError
+
+    dt = scene.numerics.dt
+    if scene.numerics.solver not in EXPLICIT or dt == 0:
+        return 0.0
+    limit = explicit_step_limit(model)
+    if dt > limit:
+        raise SceneError(
+            "numerics.dt",
+            f"{dt:g} s is above the stability limit of the explicit {scene.numerics.solver} stepper for this scene, "
+            f"{limit:.3g} s = min(dx^2/(2 D), 1/(v/dx + v (1 - r + Gamma)/delta)); use numerics.dt <= {limit:.3g}, "
+            'or 0 for half of it, or an implicit solver (numerics.solver = "auto")',
+        )
+    return dt
+
+
 def make_solver(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, float | None]:
     """The py-pde solver for the scene, and the initial step to hand to the controller."""
     from pde.solvers import ScipySolver
@@ -59,14 +81,16 @@ def make_solver(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, floa
     if name in ("auto", "persistent-bdf"):
         from .stiff import PersistentBDF
 
-        return PersistentBDF(pde, rtol=rtol, atol=atol, sparsity=jacobian_sparsity(model)), None
+        return PersistentBDF(
+            pde, rtol=rtol, atol=atol, sparsity=jacobian_sparsity(model), max_steps=scene.numerics.max_steps
+        ), None
     if name == "scipy-sparse":
         return ScipySolver(
             pde, backend="numba", method="BDF", rtol=rtol, atol=atol, jac_sparsity=jacobian_sparsity(model)
         ), None
     if name == "scipy":
         return ScipySolver(pde, backend="numba", method="BDF", rtol=rtol, atol=atol), None
-    dt = 0.5 * explicit_step_limit(model)
+    dt = check_explicit_step(model, scene) or 0.5 * explicit_step_limit(model)
     kwargs: dict[str, Any] = {"backend": "numba"}
     if name == "runge-kutta":
         kwargs.update(adaptive=True, tolerance=rtol)

@@ -38,6 +38,7 @@ class PersistentBDF(SolverBase):
         rtol, atol: tolerances of the local error.
         sparsity: structural nonzeros of the Jacobian (scipy sparse), or None for a dense one; used
             when the Jacobian is left to scipy's grouped finite differences.
+        max_steps: steps allowed in the whole run (None: no limit); more raise :class:`StepperError`.
         compiled_jacobian: for a heapflow PDE, build the Jacobian with the compiled coloured
             finite differences of :mod:`heapflow.jacobian` (mass-exact) instead of scipy's ``num_jac``.
         backend: py-pde backend for the right-hand side ("numba" by default).
@@ -53,12 +54,14 @@ class PersistentBDF(SolverBase):
         atol: float = 1e-9,
         sparsity: Any = None,
         compiled_jacobian: bool = True,
+        max_steps: int | None = None,
         backend: str = "numba",
     ) -> None:
         super().__init__(pde, backend=backend)
         self.rtol, self.atol = rtol, atol
         self.sparsity = sparsity
         self.compiled_jacobian = compiled_jacobian
+        self.max_steps = max_steps
 
     def _jacobian(self) -> tuple[Any, dict[str, int]]:
         """The model's compiled Jacobian (:mod:`heapflow.jacobian`) when the PDE is heapflow's, else None."""
@@ -105,6 +108,12 @@ class PersistentBDF(SolverBase):
                 info["steps"] += 1
                 if bdf.status == "failed":
                     raise StepperError(f"BDF failed at t = {bdf.t:g} s: {message}")
+                if self.max_steps is not None and info["steps"] >= self.max_steps:
+                    raise StepperError(
+                        f"numerics.max_steps: {self.max_steps} steps taken by t = {bdf.t:g} s "
+                        f"(step {bdf.step_size:.3g} s); the scene is stiffer than the solver gets through in that "
+                        "budget: raise numerics.max_steps, coarsen numerics.nx or loosen numerics.rtol"
+                    )
             y = bdf.dense_output()(t_end) if bdf.t > t_end else bdf.y.copy()
             if not np.all(np.isfinite(y)):
                 raise StepperError(f"the state became non-finite (NaN or Inf) by t = {t_end:g} s")

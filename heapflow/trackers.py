@@ -20,15 +20,34 @@ from pde.trackers.base import FinishedSimulation, TrackerBase
 if TYPE_CHECKING:
     from .model import HeapModel
 
-__all__ = ["FunnelTracker", "NonFiniteStateError", "ProgressTracker", "SnapshotTracker", "SteadyTranslationTracker"]
+__all__ = [
+    "ConservationError",
+    "FunnelTracker",
+    "NonFiniteStateError",
+    "ProgressTracker",
+    "SnapshotTracker",
+    "SteadyTranslationTracker",
+]
 
 
 class NonFiniteStateError(FloatingPointError):
     """The state holds NaN or Inf."""
 
 
+class ConservationError(ArithmeticError):
+    """The heap's mass no longer matches what the source poured in (closed cell)."""
+
+
+#: Relative breach of the mass balance that stops a run (runs keep it to 1e-12 or so).
+MASS_TOLERANCE = 1e-6
+
+
 class SnapshotTracker(TrackerBase):
-    """Pass ``(t, fields)`` to ``sink`` at every interrupt; refuse a non-finite state."""
+    """Pass ``(t, fields)`` to ``sink`` at every interrupt; refuse a non-finite state or a mass leak.
+
+    In a closed cell the heap's mass ``sum(h) dx`` must grow as ``W_side t``;
+    a breach larger than :data:`MASS_TOLERANCE` of the poured mass stops the run.
+    """
 
     def __init__(
         self,
@@ -43,6 +62,8 @@ class SnapshotTracker(TrackerBase):
         self.names = names
         self.sink = sink
         self.last_time: float | None = after  # a resumed run has its snapshots up to here already
+        self.closed = type(model.edge).__name__ == "Wall"
+        self._mass_ref: tuple[float, float] | None = None
 
     def handle(self, field: Any, t: float) -> None:
         if self.last_time is not None and t <= self.last_time:
@@ -50,11 +71,27 @@ class SnapshotTracker(TrackerBase):
         data = field.data
         if not np.all(np.isfinite(data)):
             raise NonFiniteStateError(f"the state became non-finite (NaN or Inf) at t = {t:g} s")
+        if self.closed:
+            self._check_mass(data[0], t)
         fields = self.model.cell_fields(data, t, self.names)
         if "drop_height" in self.names:
             fields["drop_height"] = np.asarray(self.model.inflow.inflow(data[0], t))
         self.sink(t, fields, data)
         self.last_time = t
+
+    def _check_mass(self, h: np.ndarray, t: float) -> None:
+        mass = float(h.sum()) * self.model.domain.dx
+        if self._mass_ref is None:
+            self._mass_ref = (t, mass)
+            return
+        t0, m0 = self._mass_ref
+        poured = self.model.source_flux * (t - t0)
+        expected = m0 + poured
+        if abs(mass - expected) > MASS_TOLERANCE * max(expected, poured):
+            raise ConservationError(
+                f"mass balance broken at t = {t:g} s: the heap holds {mass:.6g} m2 where the source poured "
+                f"{expected:.6g} m2 (relative error {abs(mass - expected) / expected:.2g} > {MASS_TOLERANCE:g})"
+            )
 
 
 class SteadyTranslationTracker(TrackerBase):

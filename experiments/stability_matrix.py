@@ -1,0 +1,110 @@
+"""Stability matrix: the transient model on stiff and extreme cases, each a finished run or a clear refusal.
+
+Every case is the lead-beads scene with a few keys changed, run in this process
+with the default solver.  A row records how it ended: ``steady`` (reached the
+translating state), ``finished`` (reached t_end), ``stopped`` (a tracker stopped
+it, with the reason), ``refused`` (a one-line SceneError before any work) or
+``failed`` (RunError with its message; the snapshots so far are kept), with the
+wall time, mass balance, speed error and deviation from the analytic profile.
+Nothing may hang, return NaN silently or leave a corrupt file: each case also
+writes its netCDF and reopens it.
+
+    python experiments/stability_matrix.py            # the whole matrix, a few minutes
+    python experiments/stability_matrix.py --fast     # the subset tests/test_stability.py runs
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from heapflow import RunError, SceneError, load_scene, open_output, run
+
+#: (name, overrides, in the fast subset)
+CASES: list[tuple[str, dict, bool]] = [
+    ("reference (lead-beads, nx 40)", {"numerics.nx": 40}, True),
+    ("mobility x 1e3", {"dynamics.mobility": 10.0, "numerics.nx": 40}, True),
+    ("mobility x 1e6", {"dynamics.mobility": 1.0e4, "numerics.nx": 40}, True),
+    ("grain speed x 1e3", {"dynamics.grain_speed": 500.0, "numerics.nx": 40}, True),
+    ("restitution 0.01", {"material.restitution": 0.01, "numerics.nx": 40}, True),
+    ("restitution 0.99", {"material.restitution": 0.99, "numerics.nx": 40}, False),
+    ("complex eigenvalues (Gamma = 1)", {"material.gamma": 1.0, "numerics.nx": 40}, True),
+    ("Gamma tiny (1e-6)", {"material.gamma": 1e-6, "numerics.nx": 40}, False),
+    ("Z0 = 0", {"source.drop_height": 0.0, "numerics.nx": 40}, True),
+    ("Z0 = 10 m, far above the cell", {"source.drop_height": 10.0, "numerics.nx": 40}, True),
+    ("u near 0 (1e-9 m)", {"material.trap_energy": 1e-9, "numerics.nx": 40}, False),
+    ("nx = 8", {"numerics.nx": 8}, True),
+    ("nx = 10^4, to t = 20 s", {"numerics.nx": 10_000, "numerics.t_end": 20.0, "output.interval": 5.0}, False),
+    ("very long t_end (1e9 s)", {"numerics.t_end": 1e9, "numerics.nx": 40}, True),
+    ("negative restitution (refused)", {"material.restitution": -0.5}, True),
+    ("nx = 1e9 (refused)", {"numerics.nx": 1_000_000_000}, True),
+    ("explicit step above its limit (refused)", {"numerics.solver": "euler", "numerics.dt": 1.0}, True),
+]
+
+
+def run_case(overrides: dict, directory: Path) -> dict:
+    """Run one case; a dict with its outcome, message and measured errors (NaN where none)."""
+    row = {"outcome": "", "message": "", "wall": np.nan, "t": np.nan, "mass": np.nan, "speed": np.nan, "shape": np.nan}
+    started = time.perf_counter()
+    try:
+        scene = load_scene("lead-beads", overrides)
+    except SceneError as exc:
+        row.update(outcome="refused", message=str(exc), wall=time.perf_counter() - started)
+        return row
+    path = directory / "case.nc"
+    try:
+        ds = run(scene, path, progress=False, overwrite=True)
+    except SceneError as exc:
+        row.update(outcome="refused", message=str(exc))
+    except RunError as exc:
+        row.update(outcome="failed", message=str(exc))
+        partial = Path(str(path) + ".part")
+        if partial.exists():
+            with open_output(partial) as kept:
+                row["t"] = float(kept["t"].values[-1]) if kept.sizes.get("t", 0) else np.nan
+    else:
+        reason = str(ds.attrs.get("stop_reason", ""))
+        steady = np.isfinite(float(ds["steady_time"])) if "steady_time" in ds else False
+        row.update(
+            outcome="steady" if steady else ("finished" if reason.startswith("Reached final time") else "stopped"),
+            message=reason,
+            t=float(ds["t"].values[-1]),
+            mass=float(ds["mass_balance_error"]) if "mass_balance_error" in ds else np.nan,
+            speed=float(ds["translation_speed"]) / (scene.source.flux / scene.cell.width) - 1 if steady else np.nan,
+            shape=float(ds["deviation_from_analytic"]) if steady else np.nan,
+        )
+        with open_output(path) as reread:  # the file is complete and readable
+            assert reread.sizes["t"] == ds.sizes["t"]
+        values = ds["height"].values
+        if not np.all(np.isfinite(values)):
+            row.update(outcome="failed", message="NaN in the output (must never happen)")
+    row["wall"] = time.perf_counter() - started
+    return row
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--fast", action="store_true", help="only the subset the test runs")
+    args = parser.parse_args()
+    run_case({"numerics.nx": 20, "numerics.t_end": 1.0}, Path(tempfile.mkdtemp()))  # compile first
+    print("| case | outcome | t reached (s) | wall (s) | mass balance | speed error | shape vs analytic | message |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name, overrides, fast in CASES:
+        if args.fast and not fast:
+            continue
+        with tempfile.TemporaryDirectory() as tmp:
+            r = run_case(overrides, Path(tmp))
+        message = r["message"].replace("|", "/")
+        print(
+            f"| {name} | {r['outcome']} | {r['t']:.4g} | {r['wall']:.2f} | {r['mass']:.1e} | {r['speed']:.1e} | "
+            f"{r['shape']:.2e} | {message} |",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,188 @@
+"""Work-precision of the time steppers: error of the steady shape against wall time to reach it.
+
+For each solver and a range of resolutions (numerics.nx) and tolerances
+(numerics.rtol, atol = 1e-3 rtol m), one warm run of the lead-beads scene from the empty
+cell to its steady state, all in this process on this machine.  Two errors of the
+steady shape, both max |difference| of the co-moving shapes over the relief:
+
+* ``error_reference``: against a converged reference of the same discrete
+  equations (same nx, heapflow's default solver at rtol 1e-10): the time
+  integration's error alone;
+* ``error_analytic``: against the analytic quasi-static profile (the
+  ``deviation_from_analytic`` of the run): discretisation in x plus the
+  finite-mobility correction.
+
+Also the hand-written method of lines of the solver issue (experiments/mol_baseline.py,
+first-order upwind, numpy, scipy BDF with a sparsity pattern) at the same nx, run
+to t = 2000 s as the issue did.  Writes experiments/work_precision.nc and .png and
+prints a markdown table with the observed orders and the time ratios.
+
+    python experiments/work_precision.py            # about 10 minutes on 2 cores
+    python experiments/work_precision.py --quick    # nx 50 and 100 only
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import xarray as xr
+
+from heapflow import load_scene, run
+from heapflow.analysis import comoving_shape
+
+HERE = Path(__file__).parent
+
+#: solver -> (resolutions, tolerances); explicit steppers are stiffness-bound, so only the coarse grids.
+PLAN = {
+    "auto": ((50, 100, 200, 400), (1e-4, 1e-6, 1e-8)),
+    "scipy-sparse": ((50, 100, 200), (1e-4, 1e-6)),
+    "scipy": ((50, 100, 200), (1e-6,)),
+    "runge-kutta": ((50, 100), (1e-4,)),
+    "euler": ((50, 100), (np.nan,)),
+}
+
+
+def scene_for(solver: str, nx: int, rtol: float):
+    over = {"numerics.solver": solver, "numerics.nx": nx}
+    if np.isfinite(rtol):
+        over.update({"numerics.rtol": rtol, "numerics.atol": 1e-3 * rtol})
+    return load_scene("lead-beads", over)
+
+
+def timed_run(scene):
+    started = time.perf_counter()
+    ds = run(scene, progress=False)
+    return time.perf_counter() - started, ds
+
+
+def relative(shape: xr.DataArray, reference: xr.DataArray) -> float:
+    a, b = comoving_shape(shape), comoving_shape(reference)
+    return float(np.abs(a - b).max() / (b.max() - b.min()))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="nx 50 and 100 only")
+    args = parser.parse_args()
+    import sys
+
+    sys.path.insert(0, str(HERE))
+    from mol_baseline import baseline_run
+
+    rows = []
+    references = {}
+    for solver, (grids, tols) in PLAN.items():
+        grids = tuple(n for n in grids if not args.quick or n <= 100)
+        timed_run(load_scene("lead-beads", {"numerics.solver": solver, "numerics.nx": 20, "numerics.t_end": 1.0}))
+        for nx in grids:
+            if nx not in references:
+                _, ref = timed_run(scene_for("auto", nx, 1e-10))
+                references[nx] = ref["steady_shape"]
+            for rtol in tols:
+                wall, ds = timed_run(scene_for(solver, nx, rtol))
+                steady = "steady_shape" in ds and np.isfinite(float(ds["steady_time"]))
+                rows.append(
+                    {
+                        "solver": solver,
+                        "nx": nx,
+                        "rtol": rtol,
+                        "wall_time": wall,
+                        "steady_time": float(ds["steady_time"]) if steady else np.nan,
+                        "error_reference": relative(ds["steady_shape"], references[nx]) if steady else np.nan,
+                        "error_analytic": float(ds["deviation_from_analytic"]) if steady else np.nan,
+                        "mass_balance_error": float(ds["mass_balance_error"]),
+                        "rhs_evaluations": float(ds.attrs.get("rhs_evaluations") or np.nan),
+                    }
+                )
+                print(rows[-1], flush=True)
+    for nx in (50, 100, 200) if not args.quick else (50, 100):
+        base = baseline_run(load_scene("lead-beads"), 2000.0, nx)
+        rows.append(
+            {
+                "solver": "mol-baseline",
+                "nx": nx,
+                "rtol": 1e-6,
+                "wall_time": base["wall"],
+                "steady_time": np.nan,
+                "error_reference": np.nan,
+                "error_analytic": base["error"],
+                "mass_balance_error": np.nan,
+                "rhs_evaluations": float(base["nfev"]),
+            }
+        )
+        print(rows[-1], flush=True)
+
+    ds = xr.Dataset(
+        {k: ("run", np.array([r[k] for r in rows])) for k in rows[0]},
+        attrs={"title": "heapflow work-precision, lead-beads", "command": "python experiments/work_precision.py"},
+    )
+    units = {"nx": "1", "rtol": "1", "wall_time": "s", "steady_time": "s", "error_reference": "1"}
+    for k, u in units.items():
+        ds[k].attrs["units"] = u
+    ds.to_netcdf(HERE / "work_precision.nc")
+    report(ds)
+    plot(ds)
+
+
+def report(ds: xr.Dataset) -> None:
+    print("\n| solver | nx | rtol | wall (s) | steady at (s) | error vs reference | error vs analytic | mass |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for i in range(ds.sizes["run"]):
+        r = {k: ds[k].values[i] for k in ds}
+        print(
+            f"| {r['solver']} | {r['nx']} | {r['rtol']:.0e} | {r['wall_time']:.2f} | {r['steady_time']:.0f} | "
+            f"{r['error_reference']:.2e} | {r['error_analytic']:.2e} | {r['mass_balance_error']:.1e} |"
+        )
+    solver = ds["solver"].values
+    auto = (solver == "auto") & (ds["rtol"].values == 1e-8)
+    nxs, errs = ds["nx"].values[auto], ds["error_analytic"].values[auto]
+    orders = np.log(errs[:-1] / errs[1:]) / np.log(nxs[1:] / nxs[:-1])
+    print("\nobserved order in nx (auto, rtol 1e-8, against the analytic profile):", np.round(orders, 2))
+    for nx in np.unique(ds["nx"].values[solver == "auto"]):
+        sel = (solver == "auto") & (ds["nx"].values == nx)
+        tol, err = ds["rtol"].values[sel], ds["error_reference"].values[sel]
+        if len(tol) > 1 and np.all(err > 0):
+            slope = np.polyfit(np.log(tol), np.log(err), 1)[0]
+            print(f"observed order in rtol (auto, nx = {nx}, against the reference): {slope:.2f}")
+    default = (solver == "auto") & (ds["nx"].values == 200) & (ds["rtol"].values == 1e-6)
+    if default.any():
+        t_default = ds["wall_time"].values[default][0]
+        for other in ("mol-baseline", "scipy", "scipy-sparse"):
+            sel = (solver == other) & (ds["nx"].values == 200)
+            if sel.any():
+                print(f"{other} (nx 200) / default wall time: {ds['wall_time'].values[sel][0] / t_default:.2f}")
+
+
+def plot(ds: xr.Dataset) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    solver = ds["solver"].values
+    for name in dict.fromkeys(solver):
+        sel = solver == name
+        for ax, key in zip(axes, ("error_analytic", "error_reference"), strict=True):
+            y = ds[key].values[sel]
+            if np.all(~np.isfinite(y)):
+                continue
+            ax.loglog(ds["wall_time"].values[sel], y, "o", label=name)
+            for x_, y_, n_ in zip(ds["wall_time"].values[sel], y, ds["nx"].values[sel], strict=True):
+                if np.isfinite(y_):
+                    ax.annotate(str(n_), (x_, y_), fontsize=7)
+    axes[0].set(xlabel="wall time to the steady state (s)", ylabel="steady shape vs analytic (of relief)")
+    axes[1].set(xlabel="wall time to the steady state (s)", ylabel="steady shape vs same-nx reference (of relief)")
+    for ax in axes:
+        ax.legend(fontsize=8)
+        ax.grid(True, which="both", alpha=0.3)
+    fig.suptitle("lead-beads: work-precision (labels: nx)")
+    fig.tight_layout()
+    fig.savefig(HERE / "work_precision.png", dpi=120)
+
+
+if __name__ == "__main__":
+    main()
