@@ -1,0 +1,163 @@
+"""Numerical stability: guards, the compiled Jacobian, and the fast subset of the stability matrix.
+
+The matrix itself is experiments/stability_matrix.py (docs/stability.md has its table);
+here every case flagged fast runs and must end as a finished run with its
+invariants, or as a clear refusal, never a NaN or a hang.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from heapflow import RunError, SceneError, load_scene, run
+from heapflow.jacobian import make_jacobian
+from heapflow.model import HeapModel
+from heapflow.solvers import explicit_step_limit
+from heapflow.trackers import MASS_TOLERANCE, ConservationError, SnapshotTracker
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _matrix():
+    spec = importlib.util.spec_from_file_location("stability_matrix", ROOT / "experiments" / "stability_matrix.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+MATRIX = _matrix()
+FAST = [(name, over) for name, over, fast in MATRIX.CASES if fast]
+
+
+@pytest.mark.parametrize(("name", "overrides"), FAST, ids=[name for name, _ in FAST])
+def test_fast_stability_cases_finish_or_are_refused(name, overrides, tmp_path):
+    row = MATRIX.run_case(overrides, tmp_path)
+    assert row["outcome"] in {"steady", "finished", "stopped", "refused", "failed"}, row
+    assert row["message"], "every outcome says why"
+    if "(refused)" in name:
+        assert row["outcome"] == "refused"
+        key = next(iter(overrides)) if len(overrides) == 1 else "numerics.dt"
+        assert row["message"].startswith(key), "the refusal names the key"
+    else:
+        assert row["outcome"] in {"steady", "finished"}, row
+        # a closed cell keeps its mass to round-off accumulated over the run (1e-12 measured; 1e-9 is the
+        # transient issue's requirement), and the rigid translation runs at W / width (the issue's 1e-6)
+        assert abs(row["mass"]) < 1e-9
+        if row["outcome"] == "steady":
+            assert abs(row["speed"]) < 1e-6
+            assert np.isfinite(row["shape"])
+
+
+def test_explicit_step_above_the_limit_is_refused_and_names_it(tmp_path):
+    scene = load_scene("lead-beads", {"numerics.solver": "euler", "numerics.dt": 1e-2, "numerics.nx": 40})
+    limit = explicit_step_limit(HeapModel.from_scene(scene))
+    with pytest.raises(SceneError) as info:
+        run(scene, tmp_path / "run.nc", progress=False)
+    message = str(info.value)
+    assert message.startswith("numerics.dt:")
+    assert f"{limit:.3g}" in message
+    assert not list(tmp_path.iterdir()), "nothing is written before the refusal"
+
+
+def test_explicit_step_refusal_from_the_cli_is_one_line(tmp_path):
+    out = tmp_path / "run.nc"
+    proc = subprocess.run(
+        [sys.executable, "-m", "heapflow", "run", "lead-beads", "--set", "numerics.solver=euler"]
+        + ["--set", "numerics.dt=1", "-o", str(out), "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "numerics.dt" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_explicit_step_within_the_limit_is_used():
+    scene = load_scene("lead-beads", {"numerics.nx": 20, "numerics.solver": "euler", "numerics.t_end": 0.05})
+    limit = explicit_step_limit(HeapModel.from_scene(scene))
+    ds = run(scene.with_overrides({"numerics.dt": 0.9 * limit, "output.interval": 0.01}), progress=False)
+    assert np.all(np.isfinite(ds["height"].values))
+
+
+def test_step_budget_stops_the_run_and_keeps_the_snapshots(tmp_path):
+    scene = load_scene("lead-beads", {"numerics.nx": 20, "numerics.max_steps": 300, "output.interval": 1.0})
+    path = tmp_path / "run.nc"
+    with pytest.raises(RunError, match="numerics.max_steps"):
+        run(scene, path, progress=False)
+    from heapflow import open_output
+
+    with open_output(Path(str(path) + ".part")) as kept:
+        assert kept.sizes["t"] >= 1
+
+
+def test_a_mass_breach_stops_the_run():
+    model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 20}))
+    tracker = SnapshotTracker(model, ("height",), lambda *a: None, 1.0)
+
+    class Field:
+        def __init__(self, data):
+            self.data = data
+
+    state = model.initial_state()
+    tracker.handle(Field(state), 0.0)
+    poured = state.copy()
+    poured[0] += model.source_flux * 1.0 / model.domain.length  # exactly what the source gave in 1 s
+    tracker.handle(Field(poured), 1.0)
+    leaked = poured.copy()
+    leaked[0] *= 1 - 10 * MASS_TOLERANCE
+    with pytest.raises(ConservationError, match="mass balance broken at t = 2"):
+        tracker.handle(Field(leaked), 2.0)
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"numerics.nx": 30},
+        {"numerics.nx": 9, "source.position": "side", "cell.boundary": "open"},
+        {"numerics.nx": 24, "source.radius": 0.02, "source.funnel": "fixed"},
+        {"numerics.nx": 24, "material.jump_law": "energy", "material.jump_growth": 0.2},
+        {"numerics.nx": 6},
+    ],
+    ids=["centre-wall", "side-open", "radius-fixed", "energy-jumps", "tiny"],
+)
+def test_compiled_jacobian_matches_dense_differences(overrides):
+    """The coloured band Jacobian equals column-by-column central differences of the numpy rate.
+
+    The reference uses central differences with steps of 1e-9 of each value, so its
+    own error is round-off, ~1e-5 of the largest entry.  The compiled Jacobian is a
+    forward difference with steps sqrt(eps) max|field|; where the excess slope lies in
+    the flow law's C1 ramp (width 1e-4, curvature up to 4/1e-4) its truncation error is
+    F'' dz / 2 <= 2e4 * 1.5e-8 * max|g| / delta, about 2e-3 of the entry for these states.
+    """
+    model = HeapModel.from_scene(load_scene("lead-beads", overrides))
+    rng = np.random.default_rng(3)
+    n = model.domain.n
+    state = model.initial_state().copy()
+    state[0] = np.linspace(0.04, 0.0, n) + 1e-3 * rng.random(n)
+    state[1] += 2 * model.closure.trap_energy  # clear of e = 0, where delta(e) = delta_0 + beta max(e, 0) has a kink
+    y = state.ravel()
+    jac, counts = make_jacobian(model)
+    got = jac(0.0, y).toarray()
+
+    def f(z):
+        return model.evolution_rate(z.reshape(3, n), 0.0).ravel()
+
+    reference = np.empty_like(got)
+    for j in range(y.size):
+        step = 1e-9 * max(abs(y[j]), 1e-4)
+        up, down = y.copy(), y.copy()
+        up[j] += step
+        down[j] -= step
+        reference[:, j] = (f(up) - f(down)) / (2 * step)
+    scale = np.abs(reference).max()
+    assert np.all(np.abs(got - reference) <= 3e-3 * np.abs(reference) + 1e-5 * scale)
+    assert counts["rhs_evaluations"] <= 24, "23 colours and one base evaluation"
+    if "cell.boundary" not in overrides:
+        # closed cell: the height rows' columns sum to zero (mass), to round-off
+        assert np.abs(got[:n].sum(axis=0)).max() <= 1e-12 * np.abs(got).max()
