@@ -22,6 +22,7 @@ from heapflow.solvers import explicit_step_limit
 from heapflow.trackers import MASS_TOLERANCE, ConservationError, SnapshotTracker
 
 ROOT = Path(__file__).resolve().parents[1]
+HEAPFLOW = (sys.executable, "-m", "heapflow")
 
 
 def _matrix():
@@ -68,8 +69,7 @@ def test_explicit_step_above_the_limit_is_refused_and_names_it(tmp_path):
 def test_explicit_step_refusal_from_the_cli_is_one_line(tmp_path):
     out = tmp_path / "run.nc"
     proc = subprocess.run(
-        [sys.executable, "-m", "heapflow", "run", "lead-beads", "--set", "numerics.solver=euler"]
-        + ["--set", "numerics.dt=1", "-o", str(out), "--quiet"],
+        [*HEAPFLOW, "run", "lead-beads", "--set", "numerics.solver=euler", "--set", "numerics.dt=1", "-o", str(out)],
         capture_output=True,
         text=True,
         timeout=120,
