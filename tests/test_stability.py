@@ -88,7 +88,7 @@ def test_explicit_step_within_the_limit_is_used():
 def test_step_budget_stops_the_run_and_keeps_the_snapshots(tmp_path):
     scene = load_scene("lead-beads", {"numerics.nx": 20, "numerics.max_steps": 300, "output.interval": 1.0})
     path = tmp_path / "run.nc"
-    with pytest.raises(RunError, match="numerics.max_steps"):
+    with pytest.raises(RunError, match=r"numerics\.max_steps"):
         run(scene, path, progress=False)
     from heapflow import open_output
 
@@ -111,7 +111,7 @@ def test_a_mass_breach_stops_the_run():
     tracker.handle(Field(poured), 1.0)
     leaked = poured.copy()
     leaked[0] *= 1 - 10 * MASS_TOLERANCE
-    with pytest.raises(ConservationError, match="mass balance broken at t = 2"):
+    with pytest.raises(ConservationError, match=r"mass balance broken at t = 2 s"):
         tracker.handle(Field(leaked), 2.0)
 
 
