@@ -1,47 +1,84 @@
-"""Benchmark: a default run with heapflow's default solver beside scipy BDF through py-pde, with and without sparsity.
+"""Benchmark: the default run beside py-pde's stock solver and the solver issue's hand-written baseline.
 
-All run the same scene to its steady state in one process, after one warm-up
-run each (numba compilation is not counted); prints wall times, right-hand-side
-evaluations, the steady shape's deviation from the analytic profile, and the
-ratio.
+In one process, warm (one short run of each first, so numba compilation is not
+counted), interleaved, ``--repeat`` times each, median wall times:
 
-    python experiments/bench_run.py [--scene lead-beads] [--set KEY=VALUE ...]
+* ``default``: ``heapflow.run`` of the scene as it is (heapflow's ``auto`` solver);
+* ``scipy``: the same scene with ``numerics.solver = "scipy"``, py-pde's stock
+  ScipySolver (BDF, dense finite-difference Jacobian, restarted at every interrupt);
+* ``scipy-sparse``: the same with the Jacobian's sparsity pattern;
+* ``mol-baseline``: the solver issue's hand-written method of lines at
+  ``--baseline-nx`` cells (experiments/mol_baseline.py: numpy, first-order upwind,
+  ``solve_ivp`` BDF with a sparsity pattern) to t = 2000 s, as the issue measured it.
+
+Prints wall times, right-hand-side evaluations, each steady shape's deviation
+from the analytic profile, and the ratios to the default.
+
+    python experiments/bench_run.py [--scene lead-beads] [--repeat 3] [--baseline-nx 200] [--set KEY=VALUE ...]
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
+import sys
 import time
+from pathlib import Path
 
 from heapflow import load_scene, run
 from heapflow.scene import parse_override
 
-
-def timed(scene):
-    started = time.perf_counter()
-    ds = run(scene)
-    return time.perf_counter() - started, ds
+sys.path.insert(0, str(Path(__file__).parent))
+from mol_baseline import baseline_run
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", default="lead-beads")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--baseline-nx", type=int, default=200)
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     args = parser.parse_args()
     overrides = dict(parse_override(t) for t in args.overrides)
-    results = {}
-    for solver in ("auto", "scipy-sparse", "scipy"):
-        scene = load_scene(args.scene, {**overrides, "numerics.solver": solver})
-        timed(load_scene(args.scene, {**overrides, "numerics.solver": solver, "numerics.t_end": 1.0}))  # warm-up
-        results[solver] = timed(scene)
-    print(f"{'solver':<13} {'wall':>8} {'rhs evals':>10} {'deviation':>10} {'steady at':>10}")
-    for solver, (wall, ds) in results.items():
-        print(
-            f"{solver:<13} {wall:>7.2f}s {ds.attrs['rhs_evaluations']:>10} "
-            f"{float(ds['deviation_from_analytic']):>10.3e} {float(ds['steady_time']):>9.0f}s"
-        )
-    for other in ("scipy-sparse", "scipy"):
-        print(f"{other} / auto wall-time ratio: {results[other][0] / results['auto'][0]:.2f}")
+    scene = load_scene(args.scene, overrides)
+    solvers = {
+        "default": {},
+        "scipy-sparse": {"numerics.solver": "scipy-sparse"},
+        "scipy": {"numerics.solver": "scipy"},
+    }
+
+    def heapflow_case(extra):
+        def go():
+            started = time.perf_counter()
+            ds = run(scene.with_overrides(extra), progress=False)
+            return time.perf_counter() - started, int(ds.attrs["rhs_evaluations"]), float(ds["deviation_from_analytic"])
+
+        return go
+
+    def baseline_case():
+        result = baseline_run(scene, 2000.0, args.baseline_nx)
+        return result["wall"], result["nfev"], result["error"]
+
+    cases = {name: heapflow_case(extra) for name, extra in solvers.items()}
+    cases[f"mol-baseline (nx {args.baseline_nx})"] = baseline_case
+    for name, extra in solvers.items():  # warm-up: compile
+        run(scene.with_overrides({**extra, "numerics.t_end": 1.0}), progress=False)
+    baseline_run(scene, 1.0, args.baseline_nx)
+    samples: dict[str, list] = {name: [] for name in cases}
+    for _ in range(args.repeat):
+        for name, case in cases.items():
+            samples[name].append(case())
+    print(f"scene {args.scene}, nx = {scene.numerics.nx}, solver {scene.numerics.solver}; median of {args.repeat}")
+    print(f"{'case':<24} {'wall (median)':>13} {'all walls':>26} {'rhs evals':>10} {'deviation':>10}")
+    medians = {}
+    for name, rows in samples.items():
+        walls = [r[0] for r in rows]
+        medians[name] = statistics.median(walls)
+        shown = " ".join(f"{w:.2f}" for w in walls)
+        print(f"{name:<24} {medians[name]:>12.2f}s {shown:>26} {rows[-1][1]:>10} {rows[-1][2]:>10.3e}")
+    for name in cases:
+        if name != "default":
+            print(f"{name} / default wall-time ratio: {medians[name] / medians['default']:.2f}")
 
 
 if __name__ == "__main__":

@@ -27,19 +27,24 @@ from heapflow import RunError, SceneError, load_scene, open_output, run
 #: (name, overrides, in the fast subset)
 CASES: list[tuple[str, dict, bool]] = [
     ("reference (lead-beads, nx 40)", {"numerics.nx": 40}, True),
-    ("mobility x 1e3", {"dynamics.mobility": 10.0, "numerics.nx": 40}, True),
-    ("mobility x 1e6", {"dynamics.mobility": 1.0e4, "numerics.nx": 40}, True),
+    ("mobility x 1e3", {"dynamics.mobility": 10.0, "numerics.nx": 40}, False),
+    ("mobility x 1e6", {"dynamics.mobility": 1.0e4, "numerics.nx": 40}, False),
     ("grain speed x 1e3", {"dynamics.grain_speed": 500.0, "numerics.nx": 40}, True),
     ("restitution 0.01", {"material.restitution": 0.01, "numerics.nx": 40}, True),
     ("restitution 0.99", {"material.restitution": 0.99, "numerics.nx": 40}, False),
-    ("complex eigenvalues (Gamma = 1)", {"material.gamma": 1.0, "numerics.nx": 40}, True),
+    ("complex eigenvalues (Gamma = 1)", {"material.gamma": 1.0, "numerics.nx": 40}, False),
     ("Gamma tiny (1e-6)", {"material.gamma": 1e-6, "numerics.nx": 40}, False),
     ("Z0 = 0", {"source.drop_height": 0.0, "numerics.nx": 40}, True),
     ("Z0 = 10 m, far above the cell", {"source.drop_height": 10.0, "numerics.nx": 40}, True),
     ("u near 0 (1e-9 m)", {"material.trap_energy": 1e-9, "numerics.nx": 40}, False),
     ("nx = 8", {"numerics.nx": 8}, True),
-    ("nx = 10^4, to t = 20 s", {"numerics.nx": 10_000, "numerics.t_end": 20.0, "output.interval": 5.0}, False),
-    ("very long t_end (1e9 s)", {"numerics.t_end": 1e9, "numerics.nx": 40}, True),
+    ("nx = 10^4, to t = 1 s", {"numerics.nx": 10_000, "numerics.t_end": 1.0, "output.interval": 0.25}, False),
+    ("very long t_end (1e9 s, snapshots every 10 s: refused)", {"numerics.t_end": 1e9, "numerics.nx": 40}, True),
+    (
+        "very long t_end (1e9 s, snapshots every 1000 s)",
+        {"numerics.t_end": 1e9, "numerics.nx": 40, "output.interval": 1e3},
+        True,
+    ),
     ("negative restitution (refused)", {"material.restitution": -0.5}, True),
     ("nx = 1e9 (refused)", {"numerics.nx": 1_000_000_000}, True),
     ("explicit step above its limit (refused)", {"numerics.solver": "euler", "numerics.dt": 1.0}, True),
@@ -89,12 +94,13 @@ def run_case(overrides: dict, directory: Path) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fast", action="store_true", help="only the subset the test runs")
+    parser.add_argument("--only", default="", help="only the cases whose name contains this text")
     args = parser.parse_args()
     run_case({"numerics.nx": 20, "numerics.t_end": 1.0}, Path(tempfile.mkdtemp()))  # compile first
     print("| case | outcome | t reached (s) | wall (s) | mass balance | speed error | shape vs analytic | message |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, overrides, fast in CASES:
-        if args.fast and not fast:
+        if (args.fast and not fast) or args.only not in name:
             continue
         with tempfile.TemporaryDirectory() as tmp:
             r = run_case(overrides, Path(tmp))

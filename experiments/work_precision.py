@@ -30,14 +30,14 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from heapflow import load_scene, run
+from heapflow import RunError, load_scene, run
 from heapflow.analysis import comoving_shape
 
 HERE = Path(__file__).parent
 
 #: solver -> (resolutions, tolerances); explicit steppers are stiffness-bound, so only the coarse grids.
 PLAN = {
-    "auto": ((50, 100, 200, 400), (1e-4, 1e-6, 1e-8)),
+    "auto": ((50, 100, 200), (1e-4, 1e-5, 1e-6, 1e-7, 1e-8)),
     "scipy-sparse": ((50, 100, 200), (1e-4, 1e-6)),
     "scipy": ((50, 100, 200), (1e-6,)),
     "runge-kutta": ((50, 100), (1e-4,)),
@@ -46,7 +46,7 @@ PLAN = {
 
 
 def scene_for(solver: str, nx: int, rtol: float):
-    over = {"numerics.solver": solver, "numerics.nx": nx}
+    over = {"numerics.solver": solver, "numerics.nx": nx, "numerics.max_steps": 10**8}
     if np.isfinite(rtol):
         over.update({"numerics.rtol": rtol, "numerics.atol": 1e-3 * rtol})
     return load_scene("lead-beads", over)
@@ -54,7 +54,11 @@ def scene_for(solver: str, nx: int, rtol: float):
 
 def timed_run(scene):
     started = time.perf_counter()
-    ds = run(scene, progress=False)
+    try:
+        ds = run(scene, progress=False)
+    except RunError as exc:  # recorded as a row without a steady shape
+        print(f"  {scene.numerics.solver} nx={scene.numerics.nx}: {exc}", flush=True)
+        ds = xr.Dataset({"mass_balance_error": ((), np.nan)})
     return time.perf_counter() - started, ds
 
 
@@ -80,10 +84,11 @@ def main() -> None:
         for nx in grids:
             if nx not in references:
                 _, ref = timed_run(scene_for("auto", nx, 1e-10))
-                references[nx] = ref["steady_shape"]
+                if "steady_shape" in ref:
+                    references[nx] = ref["steady_shape"]
             for rtol in tols:
                 wall, ds = timed_run(scene_for(solver, nx, rtol))
-                steady = "steady_shape" in ds and np.isfinite(float(ds["steady_time"]))
+                steady = "steady_shape" in ds and np.isfinite(float(ds["steady_time"])) and nx in references
                 rows.append(
                     {
                         "solver": solver,

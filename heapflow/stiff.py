@@ -75,7 +75,16 @@ class PersistentBDF(SolverBase):
         from scipy.integrate import BDF
 
         self._select_backend(state)
-        rhs = self.backend.make_pde_rhs(self.pde, state)
+        model = getattr(self.pde, "model", None)
+        if model is not None and self.backend.name == "numba":
+            # the memoised compiled composition itself: no per-run wrapper to compile (0.2 s a run)
+            impl, args = model.compiled_parts()
+
+            def rhs(data: np.ndarray, t: float) -> np.ndarray:
+                return impl(data, t, *args)
+
+        else:
+            rhs = self.backend.make_pde_rhs(self.pde, state)
         shape = state.data.shape
         pattern = self.sparsity
         if pattern is None and hasattr(self.pde, "jacobian_sparsity"):
