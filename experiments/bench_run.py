@@ -61,7 +61,7 @@ def main() -> None:
 
     cases = {name: heapflow_case(extra) for name, extra in solvers.items()}
     cases[f"mol-baseline (nx {args.baseline_nx})"] = baseline_case
-    for name, extra in solvers.items():  # warm-up: compile
+    for extra in solvers.values():  # warm-up: compile
         run(scene.with_overrides({**extra, "numerics.t_end": 1.0}), progress=False)
     baseline_run(scene, 1.0, args.baseline_nx)
     samples: dict[str, list] = {name: [] for name in cases}
