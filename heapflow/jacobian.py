@@ -23,11 +23,8 @@ CSC matrix with the fixed band pattern.
 
 from __future__ import annotations
 
-import functools
-import math
 from typing import Any
 
-import numba as nb
 import numpy as np
 import scipy.sparse as sp
 
@@ -35,52 +32,6 @@ __all__ = ["HALF_BAND", "make_jacobian"]
 
 #: Half bandwidth in the interleaved ordering: three fields, rates reach cells at most three apart.
 HALF_BAND = 3 * 3 + 2
-SQRT_EPS = math.sqrt(np.finfo(np.float64).eps)
-
-
-@functools.cache
-def _compiled(impl: Any) -> Any:
-    """The compiled band Jacobian for one right-hand side ``impl(state, t, *args)`` (memoised)."""
-
-    @nb.njit
-    def band(state, t, args, b, out):  # pragma: no cover - compiled
-        """``out[b + i - j, j] = d rate_i / d y_j`` (interleaved indices i, j)."""
-        nf, n = state.shape
-        m = nf * n
-        work = state.copy()
-        f0 = impl(work, t, *args)
-        scale = np.empty(nf)
-        for k in range(nf):
-            big = 0.0
-            for c in range(n):
-                big = max(big, abs(state[k, c]))
-            scale[k] = big
-        colours = min(2 * b + 1, m)
-        steps = np.empty(m)
-        for col in range(colours):
-            for j in range(col, m, colours):
-                k, c = j % nf, j // nf
-                steps[j] = SQRT_EPS * max(abs(state[k, c]), scale[k], 1e-30)
-                work[k, c] = state[k, c] + steps[j]
-            f1 = impl(work, t, *args)
-            for j in range(col, m, colours):
-                k, c = j % nf, j // nf
-                work[k, c] = state[k, c]
-                for i in range(max(0, j - b), min(m - 1, j + b) + 1):
-                    out[b + i - j, j] = (f1[i % nf, i // nf] - f0[i % nf, i // nf]) / steps[j]
-        for j in range(m):
-            total = 0.0
-            size = 0.0
-            for i in range(max(0, j - b), min(m - 1, j + b) + 1):
-                if i % nf == 0:
-                    total += out[b + i - j, j]
-                    size += abs(out[b + i - j, j])
-            if abs(total) <= 1e-6 * size:
-                own = nf * (j // nf)
-                out[b + own - j, j] -= total
-        return colours + 1
-
-    return band
 
 
 def make_jacobian(model: Any) -> tuple[Any, dict[str, int]]:
@@ -88,8 +39,10 @@ def make_jacobian(model: Any) -> tuple[Any, dict[str, int]]:
 
     ``counts["rhs_evaluations"]`` adds up the right-hand-side calls spent on it.
     """
-    impl, args = model.compiled_parts()
-    band = _compiled(impl)
+    from .compiled import composition
+
+    _, args = model.compiled_parts()
+    band = composition(*model.kernels).band
     nf, n = 3, model.domain.n
     m = nf * n
     b = min(HALF_BAND, m - 1)

@@ -17,7 +17,6 @@ composed from the processes' compiled kernels; a test checks that they agree.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -37,7 +36,6 @@ from .processes import (
     SlopeClosure,
     TrackingFunnel,
     Wall,
-    _flow_kernel,
 )
 
 if TYPE_CHECKING:
@@ -171,14 +169,10 @@ class HeapModel:
 
     # -- numba ---------------------------------------------------------------------
 
-    def compiled_parts(self) -> tuple[Any, tuple[Any, ...]]:
-        """``(impl, args)`` with ``impl(state, t, *args)`` the compiled right-hand side.
-
-        ``impl`` is compiled once per combination of inflow, edge and source
-        kernels in a process (the kernels themselves are cached on disk); ``args``
-        holds this model's parameters.  Compiled integrators call it directly.
-        """
-        impl = _compose(
+    @property
+    def kernels(self) -> tuple[Any, ...]:
+        """The processes' compiled kernels, in the roles of :data:`heapflow.compiled.ROLES`."""
+        return (
             type(self.energy).kernel,
             type(self.closure).kernel,
             type(self.closure).referred_kernel,
@@ -186,6 +180,15 @@ class HeapModel:
             type(self.edge).kernel,
             type(self.source).cell_kernel,
         )
+
+    def compiled_parts(self) -> tuple[Any, tuple[Any, ...]]:
+        """``(impl, args)`` with ``impl(state, t, *args)`` the compiled right-hand side.
+
+        ``impl`` is compiled once per combination of kernels and cached on disk
+        (:mod:`heapflow.compiled`); ``args`` holds this model's parameters.
+        Compiled integrators call it directly.
+        """
+        impl = _compose(*self.kernels)
         args = (
             float(self.domain.dx),
             self.energy.params,
@@ -252,44 +255,11 @@ class HeapModel:
         return out
 
 
-@functools.cache
-def _compose(
-    energy_kernel: Any,
-    closure_kernel: Any,
-    referred_kernel: Any,
-    inflow_kernel: Any,
-    edge_kernel: Any,
-    cell_kernel: Any,
-) -> Any:
-    """Compile the right-hand side for one combination of process kernels."""
-    flow_kernel = _flow_kernel
+def _compose(*kernels: Any) -> Any:
+    """The compiled right-hand side for one combination of process kernels (:mod:`heapflow.compiled`)."""
+    from .compiled import composition
 
-    @nb.njit
-    def impl(state, t, dx, pe, pc, pf, pin, psrc, weights, pedge, q0):  # pragma: no cover - compiled
-        h = state[0]
-        e = state[1]
-        g = state[2]
-        n = h.size
-        out = np.empty_like(state)
-        s = np.empty(n + 1)
-        q = np.empty(n + 1)
-        s[0] = 0.0
-        for f in range(1, n):
-            s[f] = (h[f - 1] - h[f]) / dx
-        q[0] = q0
-        g_flow = referred_kernel(e, g, pc)  # g as the flow sees it: g itself, or g delta_0 / delta(e)
-        q[n] = edge_kernel(h, g_flow, s, dx, pedge)  # also sets s[n]
-        e_in = inflow_kernel(h, t, pin)
-        energy_kernel(e, s, e_in, dx, pe, out[1])
-        closure_kernel(e, g, e_in, dx, pc, out[2])
-        flow_kernel(h, g_flow, s, pf, q)
-        dh = out[0]
-        for c in range(n):
-            dh[c] = (q[c] - q[c + 1]) / dx
-        cell_kernel(dh, psrc, weights)
-        return out
-
-    return impl
+    return composition(*kernels).impl
 
 
 # --------------------------------------------------------------------------

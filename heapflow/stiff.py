@@ -76,11 +76,12 @@ class PersistentBDF(SolverBase):
 
         self._select_backend(state)
         model = getattr(self.pde, "model", None)
+        rhs: Any
         if model is not None and self.backend.name == "numba":
             # the memoised compiled composition itself: no per-run wrapper to compile (0.2 s a run)
             impl, args = model.compiled_parts()
 
-            def rhs(data: np.ndarray, t: float) -> np.ndarray:
+            def rhs(data: np.ndarray, t: float) -> Any:
                 return impl(data, t, *args)
 
         else:

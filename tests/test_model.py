@@ -236,3 +236,32 @@ def test_energy_jump_steady_faces_converge_to_the_numerical_profile() -> None:
         errors.append(np.max(np.abs(e - exact.solve(faces)["energy"])) / exact.drop_height)
     orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
     assert np.all(np.abs(orders - 2) < 0.05), orders  # measured 1.997, 1.992
+
+
+def test_compositions_are_generated_modules_cached_on_disk(tmp_path, monkeypatch):
+    """A composition is written once into the cache directory and gives the numpy rate (numba caches it there)."""
+    from heapflow import compiled
+
+    model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 20}))
+    monkeypatch.setenv("HEAPFLOW_CACHE_DIR", str(tmp_path))
+    made = compiled.composition.__wrapped__(*model.kernels)  # bypass the in-process memo
+    assert made.path is not None and made.path.parent == tmp_path and made.path.exists()
+    _, args = model.compiled_parts()
+    state = model.initial_state()
+    np.testing.assert_allclose(made.impl(state, 0.0, *args), model.evolution_rate(state), rtol=1e-13, atol=1e-18)
+    again = compiled.composition.__wrapped__(*model.kernels)
+    assert again.path == made.path, "the same composition maps to the same file"
+
+
+def test_an_unwritable_cache_falls_back_to_compiling_in_memory(tmp_path, monkeypatch):
+    from heapflow import compiled
+
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    monkeypatch.setenv("HEAPFLOW_CACHE_DIR", str(blocker / "cache"))
+    model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 20}))
+    made = compiled.composition.__wrapped__(*model.kernels)
+    assert made.path is None
+    _, args = model.compiled_parts()
+    state = model.initial_state()
+    np.testing.assert_allclose(made.impl(state, 0.0, *args), model.evolution_rate(state), rtol=1e-13, atol=1e-18)

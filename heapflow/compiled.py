@@ -1,0 +1,177 @@
+r"""Compiled compositions of the process kernels, cached on disk across processes.
+
+A model is a composition of process kernels chosen at run time (energy law,
+closure, inflow, edge, source).  numba caches a compiled function on disk only
+when it is defined in a file and calls the other compiled functions as module
+globals; a closure over kernels is compiled anew in every Python process (about
+1.9 s for the right-hand side and its Jacobian loop).  So each composition is
+written once, as a small generated module in the cache directory, and imported;
+numba then caches its functions beside it.
+
+The module defines
+
+* ``impl(state, t, dx, pe, pc, pf, pin, psrc, weights, pedge, q0)``: the right-hand
+  side (docs/model.md), face slopes, the flow law's fluxes, the energy and
+  closure rates and the flux divergence;
+* ``band(state, t, args, b, out)``: its Jacobian by coloured forward differences in
+  the interleaved ordering, ``out[b + i - j, j] = d rate_i / d y_j`` (see
+  :mod:`heapflow.jacobian`).
+
+The file's name hashes the composition and the source of :mod:`heapflow.processes`
+and of this module, so an edited kernel never meets a stale cache.  The directory
+is ``$HEAPFLOW_CACHE_DIR``, else ``$XDG_CACHE_HOME/heapflow`` (``~/.cache/heapflow``);
+where it cannot be written the same source is compiled in memory (per process).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import importlib.util
+import os
+import sys
+import tempfile
+from pathlib import Path
+from types import ModuleType, SimpleNamespace
+from typing import Any
+
+__all__ = ["cache_dir", "composition"]
+
+BODY = """\
+import math
+
+import numba as nb
+import numpy as np
+
+{imports}
+
+SQRT_EPS = math.sqrt(np.finfo(np.float64).eps)
+
+
+@nb.njit(cache={cache})
+def impl(state, t, dx, pe, pc, pf, pin, psrc, weights, pedge, q0):
+    h = state[0]
+    e = state[1]
+    g = state[2]
+    n = h.size
+    out = np.empty_like(state)
+    s = np.empty(n + 1)
+    q = np.empty(n + 1)
+    s[0] = 0.0
+    for f in range(1, n):
+        s[f] = (h[f - 1] - h[f]) / dx
+    q[0] = q0
+    g_flow = referred_kernel(e, g, pc)  # g as the flow sees it: g itself, or g delta_0 / delta(e)
+    q[n] = edge_kernel(h, g_flow, s, dx, pedge)  # also sets s[n]
+    e_in = inflow_kernel(h, t, pin)
+    energy_kernel(e, s, e_in, dx, pe, out[1])
+    closure_kernel(e, g, e_in, dx, pc, out[2])
+    flow_kernel(h, g_flow, s, pf, q)
+    dh = out[0]
+    for c in range(n):
+        dh[c] = (q[c] - q[c + 1]) / dx
+    cell_kernel(dh, psrc, weights)
+    return out
+
+
+@nb.njit(cache={cache})
+def band(state, t, args, b, out):
+    nf, n = state.shape
+    m = nf * n
+    work = state.copy()
+    f0 = impl(work, t, *args)
+    scale = np.empty(nf)
+    for k in range(nf):
+        big = 0.0
+        for c in range(n):
+            big = max(big, abs(state[k, c]))
+        scale[k] = big
+    colours = min(2 * b + 1, m)
+    steps = np.empty(m)
+    for col in range(colours):
+        for j in range(col, m, colours):
+            k, c = j % nf, j // nf
+            steps[j] = SQRT_EPS * max(abs(state[k, c]), scale[k], 1e-30)
+            work[k, c] = state[k, c] + steps[j]
+        f1 = impl(work, t, *args)
+        for j in range(col, m, colours):
+            k, c = j % nf, j // nf
+            work[k, c] = state[k, c]
+            for i in range(max(0, j - b), min(m - 1, j + b) + 1):
+                out[b + i - j, j] = (f1[i % nf, i // nf] - f0[i % nf, i // nf]) / steps[j]
+    # closed cell: the height rows of a column sum to zero; remove the round-off residue
+    # (an outflow's sum is not round-off and is kept)
+    for j in range(m):
+        total = 0.0
+        size = 0.0
+        for i in range(max(0, j - b), min(m - 1, j + b) + 1):
+            if i % nf == 0:
+                total += out[b + i - j, j]
+                size += abs(out[b + i - j, j])
+        if abs(total) <= 1e-6 * size:
+            own = nf * (j // nf)
+            out[b + own - j, j] -= total
+    return colours + 1
+"""
+
+#: The roles of the kernels, in the order :func:`composition` takes them.
+ROLES = ("energy_kernel", "closure_kernel", "referred_kernel", "inflow_kernel", "edge_kernel", "cell_kernel")
+
+
+def cache_dir() -> Path:
+    """Where generated compositions and numba's cache of them live."""
+    if "HEAPFLOW_CACHE_DIR" in os.environ:
+        return Path(os.environ["HEAPFLOW_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "heapflow"
+
+
+def _source(kernels: tuple[Any, ...], cache: bool) -> str:
+    from .processes import _flow_kernel
+
+    lines = []
+    for role, kernel in (*zip(ROLES, kernels, strict=True), ("flow_kernel", _flow_kernel)):
+        function = getattr(kernel, "py_func", kernel)
+        lines.append(f"from {function.__module__} import {function.__name__} as {role}")
+    return BODY.format(imports="\n".join(lines), cache=cache)
+
+
+def _fingerprint(source: str) -> str:
+    from . import processes
+
+    digest = hashlib.sha256(source.encode())
+    for file in (processes.__file__, __file__):
+        digest.update(Path(str(file)).read_bytes())
+    return digest.hexdigest()[:20]
+
+
+def _load(path: Path, name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # numba's cache finds the module's globals by its name
+    spec.loader.exec_module(module)
+    return module
+
+
+@functools.cache
+def composition(*kernels: Any) -> Any:
+    """The compiled ``impl`` and ``band`` for one combination of kernels (see the module docstring)."""
+    if len(kernels) != len(ROLES):
+        raise TypeError(f"composition takes the kernels {', '.join(ROLES)}")
+    source = _source(kernels, cache=True)
+    name = f"heapflow_composition_{_fingerprint(source)}"
+    directory = cache_dir()
+    path = directory / f"{name}.py"
+    try:
+        if not path.exists():
+            directory.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile("w", dir=directory, suffix=".tmp", delete=False) as tmp:
+                tmp.write("# generated by heapflow.compiled; safe to delete\n" + source)
+            os.replace(tmp.name, path)  # atomic: concurrent workers write the same text
+        module = _load(path, name)
+        return SimpleNamespace(impl=module.impl, band=module.band, path=path)
+    except OSError:  # cache directory not writable: compile in memory, per process
+        namespace: dict[str, Any] = {}
+        exec(compile(_source(kernels, cache=False), f"<{name}>", "exec"), namespace)
+        return SimpleNamespace(impl=namespace["impl"], band=namespace["band"], path=None)
