@@ -1,6 +1,6 @@
 """Compilation cost of a transient run: the first short run in a fresh process against the second.
 
-    python experiments/compile_cost.py
+python experiments/compile_cost.py
 """
 
 import time

@@ -45,7 +45,12 @@ import numpy as np
 
 {imports}
 
-SQRT_EPS = math.sqrt(np.finfo(np.float64).eps)
+# Relative step of the differences: far below sqrt(eps), because where the surface flows
+# its excess slope z sits inside the flow law's C1 ramp (z ~ W / D can be 1/20 of the
+# ramp's width), where F' changes by 100 % over z; a step of sqrt(eps) max|h| moved z by
+# several % of itself there.  1e-3 sqrt(eps) moves it by ~1e-4 of itself, while the
+# rounding of the rates stays ~1e-5 of the entries (docs/stability.md).
+STEP = 1e-3 * math.sqrt(np.finfo(np.float64).eps)
 
 
 @nb.njit(cache={cache})
@@ -91,8 +96,8 @@ def band(state, t, args, b, out):
     for col in range(colours):
         for j in range(col, m, colours):
             k, c = j % nf, j // nf
-            steps[j] = SQRT_EPS * max(abs(state[k, c]), scale[k], 1e-30)
-            work[k, c] = state[k, c] + steps[j]
+            work[k, c] = state[k, c] + STEP * max(abs(state[k, c]), scale[k], 1e-30)
+            steps[j] = work[k, c] - state[k, c]  # the step as represented
         f1 = impl(work, t, *args)
         for j in range(col, m, colours):
             k, c = j % nf, j // nf
@@ -108,7 +113,7 @@ def band(state, t, args, b, out):
             if i % nf == 0:
                 total += out[b + i - j, j]
                 size += abs(out[b + i - j, j])
-        if abs(total) <= 1e-6 * size:
+        if abs(total) <= 1e-3 * size:
             own = nf * (j // nf)
             out[b + own - j, j] -= total
     return colours + 1

@@ -7,13 +7,16 @@ share no row: 23 right-hand-side calls build it (Curtis, Powell and Reid 1974).
 The loop runs in numba, so a Jacobian of the default scene takes about a
 millisecond instead of scipy's ``num_jac`` overhead of several.
 
-Column ``j`` is perturbed by ``sqrt(eps) max(|y_j|, max|field|)``: the field's
-scale keeps the step meaningful where the value itself is zero (a bare floor).
+Column ``j`` is perturbed by ``1e-3 sqrt(eps) max(|y_j|, max|field|)``: the field's
+scale keeps the step meaningful where the value itself is zero (a bare floor), and
+the step is far below the usual ``sqrt(eps)`` because a flowing cell's excess slope
+lies inside the flow law's C1 ramp, where a larger step misjudged F' by several
+per cent (at D = 1 m2/s that made BDF 20 times slower than with scipy's ``num_jac``).
 
 Mass: the cell rates of the height are flux differences, so in a closed cell the
 columns of the height rows sum to zero exactly.  Finite differences leave a
 round-off residue there, which a Newton iteration would turn into a mass leak;
-the residue (where it is below ``1e-6`` of the column's size: an outflow is kept)
+the residue (where it is below ``1e-3`` of the column's size: an outflow is kept)
 is removed from the column's own height entry.
 
 :func:`make_jacobian` returns ``jac(t, y)`` in the layout py-pde's and scipy's

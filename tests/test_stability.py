@@ -132,9 +132,10 @@ def test_compiled_jacobian_matches_dense_differences(overrides):
 
     The reference uses central differences with steps of 1e-9 of each value, so its
     own error is round-off, ~1e-5 of the largest entry.  The compiled Jacobian is a
-    forward difference with steps sqrt(eps) max|field|; where the excess slope lies in
-    the flow law's C1 ramp (width 1e-4, curvature up to 4/1e-4) its truncation error is
-    F'' dz / 2 <= 2e4 * 1.5e-8 * max|g| / delta, about 2e-3 of the entry for these states.
+    forward difference with steps 1e-3 sqrt(eps) max|field|: where the excess slope lies
+    in the flow law's C1 ramp (curvature up to 4/1e-4) its truncation error is
+    F'' dz / 2 <= 2e4 * 1.5e-11 * max|g| / delta ~ 1e-6 of the entry, and its rounding
+    ~1e-5 of the largest entry.  Bound: 1e-4 of each entry plus 2e-5 of the largest.
     """
     model = HeapModel.from_scene(load_scene("lead-beads", overrides))
     rng = np.random.default_rng(3)
@@ -157,7 +158,7 @@ def test_compiled_jacobian_matches_dense_differences(overrides):
         down[j] -= step
         reference[:, j] = (f(up) - f(down)) / (2 * step)
     scale = np.abs(reference).max()
-    assert np.all(np.abs(got - reference) <= 3e-3 * np.abs(reference) + 1e-5 * scale)
+    assert np.all(np.abs(got - reference) <= 1e-4 * np.abs(reference) + 2e-5 * scale)
     assert counts["rhs_evaluations"] <= 24, "23 colours and one base evaluation"
     if "cell.boundary" not in overrides:
         # closed cell: the height rows' columns sum to zero (mass), to round-off
