@@ -65,7 +65,7 @@ def make_jacobian(model: Any) -> tuple[Any, dict[str, int]]:
 
     def jac(t: float, y: np.ndarray) -> sp.csc_matrix:
         state = np.ascontiguousarray(y, dtype=np.float64).reshape(nf, n)
-        counts["rhs_evaluations"] += band(state, float(t), args, b, out)
+        counts["rhs_evaluations"] += band(state, float(t), args, b, out, b, b)
         counts["jacobians"] += 1
         data = out[slot][order]
         return sp.csc_matrix((data, indices, indptr), shape=(m, m))

@@ -568,6 +568,8 @@ class Wall:
 
     name: ClassVar[str] = "wall"
     kernel: ClassVar[Any] = _wall_kernel
+    #: no grain leaves: the heap's volume grows exactly as the source feeds it
+    conserves_mass: ClassVar[bool] = True
 
     @property
     def params(self) -> np.ndarray:
@@ -590,6 +592,7 @@ class OpenEdge:
     flow: CriticalStateFlow
     name: ClassVar[str] = "open_edge"
     kernel: ClassVar[Any] = _open_kernel
+    conserves_mass: ClassVar[bool] = False
 
     @property
     def params(self) -> np.ndarray:

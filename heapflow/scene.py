@@ -90,6 +90,7 @@ SOLVERS = (
     "scipy",
     "scipy-sparse",
     "persistent-bdf",
+    "backward-euler-newton",
 )
 
 

@@ -1,13 +1,15 @@
 """Time steppers for the heap model, by the name ``numerics.solver`` gives.
 
-``"auto"`` is ``"persistent-bdf"`` (:mod:`heapflow.stiff`): scipy's BDF, an
-implicit multistep method for stiff problems, kept alive for the whole run,
-with the sparsity pattern of the model's Jacobian so that it is built by
-grouped finite differences from about twenty right-hand-side calls instead of
-one per unknown.  ``"scipy-sparse"`` is the same BDF through py-pde's
-ScipySolver (restarted at every interrupt), ``"scipy"`` py-pde's stock use
-(no pattern).  The other names are py-pde's own
-solvers; the explicit ones start from a step inside their stability limit.
+``"auto"`` is ``"backward-euler-newton"`` (:mod:`heapflow.implicit`): backward
+Euler with a damped Newton method on the model's banded Jacobian, adaptive, in
+one compiled loop that is not restarted at tracker interrupts.
+``"persistent-bdf"`` (:mod:`heapflow.stiff`) is scipy's BDF (variable order 1
+to 5) kept alive for the whole run, with the same compiled Jacobian; it is about
+three times slower on the default scenes and more accurate in the transient at a
+given tolerance.  ``"scipy-sparse"`` is BDF through py-pde's ScipySolver
+(restarted at every interrupt) with the Jacobian's sparsity pattern, ``"scipy"``
+py-pde's stock use (no pattern).  The other names are py-pde's own solvers; the
+explicit ones start from a step inside their stability limit.
 """
 
 from __future__ import annotations
@@ -78,7 +80,11 @@ def make_solver(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, floa
 
     name = scene.numerics.solver
     rtol, atol = scene.numerics.rtol, scene.numerics.atol
-    if name in ("auto", "persistent-bdf"):
+    if name in ("auto", "backward-euler-newton"):
+        from .implicit import BackwardEulerNewton
+
+        return BackwardEulerNewton(pde, rtol=rtol, atol=atol, max_steps=scene.numerics.max_steps), None
+    if name == "persistent-bdf":
         from .stiff import PersistentBDF
 
         return PersistentBDF(

@@ -62,7 +62,7 @@ class SnapshotTracker(TrackerBase):
         self.names = names
         self.sink = sink
         self.last_time: float | None = after  # a resumed run has its snapshots up to here already
-        self.closed = type(model.edge).__name__ == "Wall"
+        self.closed = bool(model.edge.conserves_mass)
         self._mass_ref: tuple[float, float] | None = None
 
     def handle(self, field: Any, t: float) -> None:

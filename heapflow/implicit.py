@@ -1,0 +1,591 @@
+r"""Backward Euler with a damped Newton method on the banded Jacobian, compiled: heapflow's stiff stepper.
+
+The heap model is stiff (the energy relaxes at ``v / delta``, 10^2 to 10^4 per
+second; the surface at ``D / dx^2``) while the heap rises at 10^-4 m/s, and its
+right-hand side switches: cells freeze and flow as the front moves, and the
+flow law's excess slope passes a C1 ramp.  :class:`BackwardEulerNewton`
+(registered with py-pde as ``"backward-euler-newton"``) integrates
+
+.. math::  z - y_n - h f(t_n + h, z) = 0, \qquad y_{n+1} = z,
+
+with, all in one compiled loop (:func:`integrate_template`):
+
+* Newton's method on :math:`I - h J`, ``J`` the model's banded Jacobian by coloured
+  finite differences (:mod:`heapflow.jacobian`; half bandwidth 11 in the interleaved
+  ordering ``(h_c, e_c, g_c)``), factorised by a banded LU with partial pivoting
+  (:func:`band_lu`, LAPACK's ``dgbtf2``); the factors are kept while the step changes
+  by less than a factor 1.3 and ``J`` while Newton contracts;
+* an Armijo line search on the scaled residual, so that Newton survives the switches,
+  and a new Jacobian at the iterate when it contracts slowly;
+* the local error ``h^2 y''/2 ~ (h/2) (f(z) - f(y_n))``, filtered by ``(I - h J)^{-1}``
+  (as in Hairer and Wanner's RADAU5, so that the stiff components do not reject every
+  step), in the weighted RMS norm of ``atol + rtol max(|y_n|, |z|)``; the step follows
+  ``h_new = h min(4, 0.9 / sqrt(err))``;
+* mass: in a closed cell every Newton update solves with a matrix whose height rows'
+  column sums are those of ``I`` (the Jacobian's mass fix) and is then made to carry
+  the residual's volume exactly (:func:`keep_mass`, against the solve's rounding), so
+  the heap's volume changes by exactly ``h W`` a step, to round-off;
+* no restart at tracker interrupts: the loop steps past the interrupt and hands py-pde
+  the linear interpolant of the last step (backward Euler's own dense output, which
+  keeps every linear invariant), then continues from where it was, so snapshots do not
+  change the trajectory.
+
+A profile translating rigidly, ``h = H(x) + v t`` with steady ``e`` and ``g``, has
+``f(z) = f(y_n)``: it is an exact fixed point of the scheme, whatever ``h``, so the
+steady shape carries no time-discretisation error and the steps grow to the output
+interval once the profile translates.  The method is first order in time; the
+transient's time error follows ``rtol`` (docs/performance.md).
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from typing import Any
+
+import numba as nb
+import numpy as np
+from pde.solvers.base import SolverBase
+
+from .stiff import StepperError
+
+__all__ = ["STATUS", "BackwardEulerNewton", "band_lu", "band_solve", "integrate_template"]
+
+#: Newton iterations before a step is given up (and retried at a quarter of the step).
+NEWTON_ITERATIONS = 25
+#: Halvings of the Newton step in the line search.
+LINE_SEARCH_HALVINGS = 12
+#: The factors of I - h J are kept while the step stays within this ratio of theirs.
+REFACTOR_RATIO = 1.3
+#: Newton stops when its (estimated) remaining correction is below this, in the error norm.
+NEWTON_TOL = 0.03
+
+#: Exit codes of the compiled loop, and what they mean.
+STATUS = {
+    0: "ok",
+    1: "the step size fell below 1e-14 t",
+    2: "the error estimate became non-finite (NaN or Inf in the state)",
+    3: "numerics.max_steps reached",
+}
+
+# slots of the loop's scalar memory
+T, TAU, T_PREV, H_PREV, H_LU, HAVE_PREV, FRESH, STARTED = range(8)
+N_SCALARS = 8
+#: counters of the loop (stalled: the line search failed after a fresh Jacobian)
+COUNTERS = (
+    "steps",
+    "newton_failures",
+    "rhs_evaluations",
+    "jacobians",
+    "factorisations",
+    "error_rejections",
+    "newton_not_finite",
+    "newton_stalled",
+    "newton_iterations",
+)
+N_COUNTERS = len(COUNTERS)
+
+
+# --------------------------------------------------------------------------
+# banded LU with partial pivoting, stored by columns: ab[j, kl + ku + i - j] = A[i, j]
+# --------------------------------------------------------------------------
+
+
+@nb.njit(cache=True)
+def band_lu(ab, kl, ku, ipiv):  # pragma: no cover - compiled
+    """Factorise in place the band matrix stored as ``ab[j, kl + ku + i - j] = A[i, j]``.
+
+    LAPACK's ``dgbtf2`` with the band transposed, so every inner loop runs along
+    contiguous memory.  ``ab`` has ``2 kl + ku + 1`` columns; the first ``kl`` take
+    the fill-in of the row exchanges.  Returns 0, or ``j + 1`` when column ``j`` has
+    no nonzero pivot.
+    """
+    n = ab.shape[0]
+    kv = kl + ku
+    ju = 0
+    info = 0
+    for j in range(n):
+        km = min(kl, n - 1 - j)
+        jp = 0
+        big = abs(ab[j, kv])
+        for r in range(1, km + 1):
+            v = abs(ab[j, kv + r])
+            if v > big:
+                big = v
+                jp = r
+        ipiv[j] = j + jp
+        if ab[j, kv + jp] == 0.0:
+            if info == 0:
+                info = j + 1
+            continue
+        ju = max(ju, min(j + ku + jp, n - 1))
+        if jp != 0:
+            for c in range(j, ju + 1):
+                a = ab[c, kv + j - c]
+                ab[c, kv + j - c] = ab[c, kv + j + jp - c]
+                ab[c, kv + j + jp - c] = a
+        piv = ab[j, kv]
+        for r in range(1, km + 1):
+            ab[j, kv + r] /= piv
+        for c in range(j + 1, ju + 1):
+            u = ab[c, kv + j - c]
+            if u != 0.0:
+                base = kv + j - c
+                for r in range(1, km + 1):
+                    ab[c, base + r] -= ab[j, kv + r] * u
+    return info
+
+
+@nb.njit(cache=True)
+def band_solve(ab, kl, ku, ipiv, b):  # pragma: no cover - compiled
+    """Solve ``A x = b`` in place with the factors from :func:`band_lu` (``dgbtrs``)."""
+    n = ab.shape[0]
+    kv = kl + ku
+    for j in range(n):
+        km = min(kl, n - 1 - j)
+        p = ipiv[j]
+        if p != j:
+            t = b[p]
+            b[p] = b[j]
+            b[j] = t
+        bj = b[j]
+        for r in range(1, km + 1):
+            b[j + r] -= ab[j, kv + r] * bj
+    for j in range(n - 1, -1, -1):
+        b[j] /= ab[j, kv]
+        bj = b[j]
+        lo = max(0, j - kv)
+        for i in range(lo, j):
+            b[i] -= ab[j, kv + i - j] * bj
+
+
+@nb.njit(cache=True)
+def factor_shifted(jac, b, h, ab, kl, ku, ipiv):  # pragma: no cover - compiled
+    """``ab <- LU(I - h J)``, ``J`` the band ``-ku <= i - j <= kl`` of ``jac[b + i - j, j]``; band_lu's info."""
+    m = jac.shape[1]
+    kv = kl + ku
+    ab[:, :] = 0.0
+    for j in range(m):
+        for i in range(max(0, j - ku), min(m - 1, j + kl) + 1):
+            ab[j, kv + i - j] = -h * jac[b + i - j, j]
+        ab[j, kv] += 1.0
+    return band_lu(ab, kl, ku, ipiv)
+
+
+@nb.njit(cache=True)
+def keep_mass(d, res, nf):  # pragma: no cover - compiled
+    """Make the Newton update's height components sum to ``-sum(res)`` over the height rows.
+
+    In a closed cell ``sum_h f = W`` exactly, so an update ``d`` with ``sum_h d = -sum_h R(z)``
+    keeps ``sum_h R = 0``: the volume grows by exactly ``h W`` a step.  The mass-exact Jacobian
+    gives that in exact arithmetic; the banded solve's rounding (``cond(I - h J) eps``, 1e-11 of
+    the volume at steps of a minute) does not, so the difference is spread over the height
+    components in proportion to their size.
+    """
+    target = 0.0
+    total = 0.0
+    size = 0.0
+    for i in range(0, d.size, nf):
+        target -= res[i]
+        total += d[i]
+        size += abs(d[i])
+    if size > 0.0:
+        excess = (target - total) / size
+        for i in range(0, d.size, nf):
+            d[i] += excess * abs(d[i])
+
+
+@nb.njit(cache=True)
+def interleave(state, y):  # pragma: no cover - compiled
+    """``y[nf c + k] = state[k, c]``: fields side by side cell by cell (the banded ordering)."""
+    nf, n = state.shape
+    for c in range(n):
+        for k in range(nf):
+            y[nf * c + k] = state[k, c]
+
+
+@nb.njit(cache=True)
+def deinterleave(y, state):  # pragma: no cover - compiled
+    """The inverse of :func:`interleave`."""
+    nf, n = state.shape
+    for c in range(n):
+        for k in range(nf):
+            state[k, c] = y[nf * c + k]
+
+
+@nb.njit(cache=True)
+def scaled_rms(v, y, z, rtol, atol):  # pragma: no cover - compiled
+    """``sqrt(mean((v / (atol + rtol max(|y|, |z|)))^2))``: the error norm."""
+    total = 0.0
+    for i in range(v.size):
+        sc = atol + rtol * max(abs(y[i]), abs(z[i]))
+        total += (v[i] / sc) ** 2
+    return math.sqrt(total / v.size)
+
+
+# --------------------------------------------------------------------------
+# the loop; its source is compiled inside each composition's generated module
+# (heapflow.compiled), where ``impl`` and ``band`` are that composition's
+# --------------------------------------------------------------------------
+
+impl: Any = None  # bound in the generated module: the composition's right-hand side
+band: Any = None  # bound in the generated module: its coloured banded Jacobian
+
+
+def integrate_template(  # noqa: C901
+    state, t_end, args, rtol, atol, max_steps, closed, mem, jac, ab, kl, ku, ipiv, scal, counters
+):
+    """Step backward Euler until ``t >= t_end``; write the state at ``t_end`` into ``state``.
+
+    ``mem`` holds (rows) the last accepted state ``y`` at ``scal[T]``, the one before
+    at ``scal[T_PREV]``, and ``f(y)``, in the interleaved ordering; ``jac`` the banded
+    Jacobian, ``ab``/``ipiv`` the factors of ``I - scal[H_LU] J``; ``scal`` the loop's
+    scalars (``scal[STARTED] = 0`` starts afresh from ``state`` at ``scal[T]`` with the
+    first step ``scal[TAU]``).  Returns a code of :data:`STATUS`.
+    """
+    nf, n = state.shape
+    m = nf * n
+    b = jac.shape[0] // 2
+    y = mem[0]
+    y_prev = mem[1]
+    fy = mem[2]
+    work = np.empty((nf, n))
+    z = np.empty(m)
+    fz = np.empty(m)
+    zt = np.empty(m)
+    ft = np.empty(m)
+    res = np.empty(m)
+    rest = np.empty(m)
+    d = np.empty(m)
+    t = scal[T]
+    tau = scal[TAU]
+    if scal[STARTED] == 0.0:
+        interleave(state, y)
+        deinterleave(y, work)
+        interleave(impl(work, t, *args), fy)
+        counters[2] += 1
+        counters[2] += band(work, t, args, b, jac, kl, ku)
+        counters[3] += 1
+        scal[T_PREV] = t
+        y_prev[:] = y
+        scal[H_PREV] = 0.0
+        scal[H_LU] = -1.0
+        scal[HAVE_PREV] = 0.0
+        scal[FRESH] = 1.0
+        scal[STARTED] = 1.0
+    h_lu = scal[H_LU]
+    fresh = scal[FRESH] != 0.0  # the Jacobian was taken at the present step's start
+    status = 0
+    while t < t_end:
+        if counters[0] >= max_steps:
+            status = 3
+            break
+        h = tau
+        if h < 1e-14 * max(1.0, abs(t)):
+            status = 1
+            break
+        if h_lu <= 0.0 or h > REFACTOR_RATIO * h_lu or h * REFACTOR_RATIO < h_lu:
+            factor_shifted(jac, b, h, ab, kl, ku, ipiv)
+            counters[4] += 1
+            h_lu = h
+        # Newton on R(z) = z - y - h f(z), from the linear extrapolation of the last two
+        # states (explicit Euler on the first step); both keep the mass exactly
+        if scal[HAVE_PREV] != 0.0:
+            ratio = h / scal[H_PREV]
+            for i in range(m):
+                z[i] = y[i] + ratio * (y[i] - y_prev[i])
+        else:
+            for i in range(m):
+                z[i] = y[i] + h * fy[i]
+        deinterleave(z, work)
+        interleave(impl(work, t + h, *args), fz)
+        counters[2] += 1
+        for i in range(m):
+            res[i] = z[i] - y[i] - h * fz[i]
+        rnorm = scaled_rms(res, y, z, rtol, atol)
+        converged = False
+        refreshed = False
+        dprev = -1.0
+        iterations = 0
+        for _it in range(NEWTON_ITERATIONS):
+            iterations += 1
+            counters[8] += 1
+            for i in range(m):
+                d[i] = -res[i]
+            band_solve(ab, kl, ku, ipiv, d)
+            if closed:
+                keep_mass(d, res, nf)
+            dnorm = scaled_rms(d, y, z, rtol, atol)
+            if not math.isfinite(dnorm):
+                counters[6] += 1
+                break
+            if dnorm <= NEWTON_TOL:
+                for i in range(m):
+                    z[i] += d[i]
+                deinterleave(z, work)
+                interleave(impl(work, t + h, *args), fz)
+                counters[2] += 1
+                converged = True
+                break
+            # backtracking on the scaled residual (Armijo)
+            alpha = 1.0
+            accepted = False
+            rtn = rnorm
+            for _ls in range(LINE_SEARCH_HALVINGS):
+                for i in range(m):
+                    zt[i] = z[i] + alpha * d[i]
+                deinterleave(zt, work)
+                interleave(impl(work, t + h, *args), ft)
+                counters[2] += 1
+                for i in range(m):
+                    rest[i] = zt[i] - y[i] - h * ft[i]
+                rtn = scaled_rms(rest, y, zt, rtol, atol)
+                if math.isfinite(rtn) and rtn <= (1.0 - 1e-4 * alpha) * rnorm:
+                    accepted = True
+                    break
+                alpha *= 0.5
+            if accepted:
+                z[:] = zt
+                fz[:] = ft
+                res[:] = rest
+                rnorm = rtn
+                if alpha * dnorm <= NEWTON_TOL:
+                    converged = True
+                    break
+                if alpha == 1.0 and dprev > 0.0 and dnorm < dprev:
+                    theta = dnorm / dprev
+                    if dnorm * theta / (1.0 - theta) <= NEWTON_TOL:
+                        converged = True
+                        break
+            elif dnorm <= 1.0:
+                # the residual cannot be reduced further and the correction is within the
+                # error tolerance: take it; the error test decides on the step
+                for i in range(m):
+                    z[i] += d[i]
+                deinterleave(z, work)
+                interleave(impl(work, t + h, *args), fz)
+                counters[2] += 1
+                converged = True
+                break
+            slow = (not accepted) or alpha < 1.0 or (dprev > 0.0 and dnorm > 0.5 * dprev)
+            dprev = dnorm * alpha
+            if slow:
+                if refreshed and not accepted:
+                    counters[7] += 1
+                    break
+                # a new Jacobian at the present iterate
+                deinterleave(z, work)
+                counters[2] += band(work, t + h, args, b, jac, kl, ku)
+                counters[3] += 1
+                factor_shifted(jac, b, h, ab, kl, ku, ipiv)
+                counters[4] += 1
+                h_lu = h
+                refreshed = True
+                fresh = False
+                dprev = -1.0
+        if not converged:
+            counters[1] += 1
+            tau = 0.25 * h
+            if not fresh:
+                deinterleave(y, work)
+                counters[2] += band(work, t, args, b, jac, kl, ku)
+                counters[3] += 1
+                fresh = True
+                h_lu = -1.0
+            continue
+        # local error h^2 y''/2 from the predictor: z - (linear extrapolation) ~ y'' h (h + h_prev) / 2
+        if scal[HAVE_PREV] != 0.0:
+            ratio = h / scal[H_PREV]
+            weight = h / (h + scal[H_PREV])
+            for i in range(m):
+                d[i] = weight * (z[i] - y[i] - ratio * (y[i] - y_prev[i]))
+        else:
+            # first step: h (f(z) - f(y)) / 2, filtered by (I - h J)^-1 against the stiff components
+            for i in range(m):
+                d[i] = 0.5 * h * (fz[i] - fy[i])
+            band_solve(ab, kl, ku, ipiv, d)
+        err = scaled_rms(d, y, z, rtol, atol)
+        if not math.isfinite(err):
+            status = 2
+            break
+        if err > 1.0:
+            counters[5] += 1
+            tau = h * max(0.2, 0.9 / math.sqrt(err))
+            continue
+        # accept
+        scal[T_PREV] = t
+        t = t + h
+        y_prev[:] = y
+        y[:] = z
+        fy[:] = fz
+        scal[H_PREV] = h
+        scal[HAVE_PREV] = 1.0
+        counters[0] += 1
+        fresh = False
+        grow = 4.0 if err < 0.0025 else min(4.0, 0.9 / math.sqrt(err))
+        tau = h * max(0.2, grow)
+    scal[T] = t
+    scal[TAU] = tau
+    scal[H_LU] = h_lu
+    scal[FRESH] = 1.0 if fresh else 0.0
+    # the state at t_end: the linear interpolant of the last step (backward Euler's dense output)
+    if status == 0 and t > t_end and t > scal[T_PREV]:
+        theta = (t_end - scal[T_PREV]) / (t - scal[T_PREV])
+        for i in range(m):
+            z[i] = y_prev[i] + theta * (y[i] - y_prev[i])
+        deinterleave(z, state)
+    else:
+        deinterleave(y, state)
+    return status
+
+
+def template_source() -> str:
+    """The loop's source, renamed ``integrate``, for the generated module of each composition."""
+    return inspect.getsource(integrate_template).replace("def integrate_template(", "def integrate(", 1)
+
+
+#: What the generated module imports from here for :func:`template_source`'s loop (numba
+#: freezes the constants; the module's fingerprint covers this file).
+TEMPLATE_IMPORTS = (
+    "band_solve deinterleave factor_shifted interleave keep_mass scaled_rms NEWTON_ITERATIONS LINE_SEARCH_HALVINGS "
+    "REFACTOR_RATIO NEWTON_TOL T TAU T_PREV H_PREV H_LU HAVE_PREV FRESH STARTED"
+).split()
+
+
+# --------------------------------------------------------------------------
+# py-pde
+# --------------------------------------------------------------------------
+
+
+def band_limits(model: Any, probes: int = 4, seed: int = 0) -> tuple[int, int]:
+    """``(kl, ku)``: the sub- and super-diagonals of the model's Jacobian in the interleaved ordering.
+
+    The coloured differences cover ``|i - j| <= 11`` (:data:`heapflow.jacobian.HALF_BAND`); the
+    rates of the default compositions reach ``-3 <= i - j <= 7``, and a narrower band makes the
+    LU with partial pivoting (fill-in ``kl + ku``) about three times cheaper.  Found by
+    differencing at random states where every face flows over a deep layer, so that every
+    dependence of the kernels is active, and never narrower than one cell each way
+    (tests/test_implicit.py checks it against the full band along runs of every variant).
+    """
+    from .compiled import composition
+    from .jacobian import HALF_BAND
+
+    _, args = model.compiled_parts()
+    band = composition(*model.kernels).band
+    base = model.initial_state()
+    nf, n = base.shape
+    b = min(HALF_BAND, nf * n - 1)
+    rng = np.random.default_rng(seed)
+    # a face's flux couples the heights on both sides: the band is at least one cell each way
+    lower, upper = nf, nf
+    offsets = np.arange(-b, b + 1)
+    for _ in range(probes):
+        # slope 1/2 over a deep layer with a critical slope near zero (g ~ 1e-9): every face
+        # flows, inside the flow law's linear part, and every dependence of the kernels is active
+        state = base.copy()
+        relief = 0.5 * model.domain.dx * n
+        state[0] = relief * (1.0 - np.linspace(0.0, 1.0, n)) * (1.0 + 0.1 * rng.random(n)) + 0.1 * relief
+        state[1] = (np.abs(base[1]) + 1e-3) * (0.5 + rng.random(n))
+        state[2] = 1e-9 * (0.5 + rng.random(n))
+        jac = np.zeros((2 * b + 1, nf * n))
+        band(state, 0.0, args, b, jac, b, b)
+        used = offsets[(jac != 0.0).any(axis=1)]
+        if used.size:
+            lower, upper = max(lower, int(used.max())), max(upper, int(-used.min()))
+    return min(lower, b), min(upper, b)
+
+
+class BackwardEulerNewton(SolverBase):
+    """heapflow's stiff stepper (``"backward-euler-newton"``); see the module docstring.
+
+    Args:
+        pde: a heapflow :class:`~heapflow.model.HeapPDE` (the loop needs the model's compiled
+            composition and its banded Jacobian).
+        rtol, atol: tolerances of the local error, relative and absolute (m for the height).
+        first_step: the first step (s).
+        max_steps: steps allowed in the whole run (None: no limit); more raise :class:`StepperError`.
+    """
+
+    name = "backward-euler-newton"
+
+    def __init__(
+        self,
+        pde: Any,
+        *,
+        rtol: float = 1e-6,
+        atol: float = 1e-9,
+        first_step: float = 1e-6,
+        max_steps: int | None = None,
+        backend: str = "numba",
+    ) -> None:
+        super().__init__(pde, backend=backend)
+        if not hasattr(pde, "model"):
+            raise TypeError("backward-euler-newton integrates heapflow's HeapPDE only (it needs the model's kernels)")
+        self.rtol, self.atol = float(rtol), float(atol)
+        self.first_step = float(first_step)
+        self.max_steps = max_steps
+
+    def make_stepper(self, state: Any, dt: float | None = None) -> Any:
+        from .compiled import composition
+        from .jacobian import HALF_BAND
+
+        model = self.pde.model  # type: ignore[attr-defined]
+        _, args = model.compiled_parts()
+        integrate = composition(*model.kernels).integrate
+        nf, n = state.data.shape
+        m = nf * n
+        b = min(HALF_BAND, m - 1)
+        mem = np.zeros((3, m))
+        jac = np.zeros((2 * b + 1, m))
+        kl, ku = band_limits(model)
+        ab = np.zeros((m, 2 * kl + ku + 1))
+        ipiv = np.zeros(m, dtype=np.int64)
+        scal = np.zeros(N_SCALARS)
+        counters = np.zeros(N_COUNTERS, dtype=np.int64)
+        max_steps = self.max_steps if self.max_steps is not None else np.iinfo(np.int64).max
+        closed = bool(model.edge.conserves_mass)
+        handed: dict[str, Any] = {"t": None, "y": None}
+        info = self.info
+        info.update(dt=dt, steps=0, restarts=0, dt_adaptive=True, stochastic=False, method=self.name)
+
+        def stepper(state_obj: Any, t_start: float, t_end: float) -> float:
+            data = state_obj.data
+            if handed["t"] != t_start or not np.array_equal(handed["y"], data):
+                # first call, or the state was changed from outside: start afresh from it
+                scal[:] = 0.0
+                scal[T] = t_start
+                scal[TAU] = dt if dt else self.first_step
+                info["restarts"] += 1
+            status = integrate(
+                data,
+                float(t_end),
+                args,
+                self.rtol,
+                self.atol,
+                max_steps,
+                closed,
+                mem,
+                jac,
+                ab,
+                kl,
+                ku,
+                ipiv,
+                scal,
+                counters,
+            )
+            info.update({name: int(counters[k]) for k, name in enumerate(COUNTERS)})
+            info["dt"] = float(scal[H_PREV])
+            if status == 3:
+                raise StepperError(
+                    f"numerics.max_steps: {self.max_steps} steps taken by t = {scal[T]:g} s "
+                    f"(step {scal[TAU]:.3g} s); the scene is stiffer than the solver gets through in that "
+                    "budget: raise numerics.max_steps, coarsen numerics.nx or loosen numerics.rtol"
+                )
+            if status != 0:
+                raise StepperError(f"backward Euler failed at t = {scal[T]:g} s: {STATUS[status]}")
+            if not np.all(np.isfinite(data)):
+                raise StepperError(f"the state became non-finite (NaN or Inf) by t = {t_end:g} s")
+            handed["t"], handed["y"] = t_end, data.copy()
+            return t_end
+
+        return stepper

@@ -1,0 +1,173 @@
+"""heapflow's compiled backward Euler (heapflow.implicit): its banded LU, its invariants and its answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.linalg as sla
+from pde.solvers import Controller
+from pde.trackers.base import TrackerBase
+
+from heapflow import load_scene, run
+from heapflow.implicit import BackwardEulerNewton, band_lu, band_solve
+from heapflow.model import HeapModel, HeapPDE
+from heapflow.stiff import PersistentBDF, StepperError
+from heapflow.trackers import SteadyTranslationTracker
+
+
+def _band_storage(a: np.ndarray, kl: int, ku: int) -> np.ndarray:
+    """``ab[j, kl + ku + i - j] = a[i, j]`` with room for the fill-in."""
+    n = a.shape[0]
+    ab = np.zeros((n, 2 * kl + ku + 1))
+    for j in range(n):
+        for i in range(max(0, j - ku), min(n, j + kl + 1)):
+            ab[j, kl + ku + i - j] = a[i, j]
+    return ab
+
+
+@pytest.mark.parametrize(("n", "kl", "ku"), [(1, 0, 0), (7, 2, 3), (40, 11, 11), (33, 5, 1), (12, 11, 11)])
+def test_band_lu_solves_like_dense_lapack(n: int, kl: int, ku: int) -> None:
+    """Random band matrices whose diagonal is small force row exchanges; the answer must match
+    LAPACK's dense solve to a few ulps of the condition number."""
+    rng = np.random.default_rng(n + 100 * kl + ku)
+    kl, ku = min(kl, n - 1), min(ku, n - 1)
+    a = rng.normal(size=(n, n))
+    a[np.triu_indices(n, ku + 1)] = 0.0
+    a[np.tril_indices(n, -kl - 1)] = 0.0
+    a[np.diag_indices(n)] *= 1e-3  # pivoting is needed
+    rhs = rng.normal(size=n)
+    ab = _band_storage(a, kl, ku)
+    ipiv = np.zeros(n, dtype=np.int64)
+    assert band_lu(ab, kl, ku, ipiv) == 0
+    x = rhs.copy()
+    band_solve(ab, kl, ku, ipiv, x)
+    expected = sla.solve(a, rhs)
+    tolerance = 1e3 * np.finfo(float).eps * np.linalg.cond(a) * np.linalg.norm(expected)
+    assert np.linalg.norm(x - expected) < tolerance
+
+
+def test_band_lu_reports_a_singular_matrix() -> None:
+    a = np.diag([1.0, 0.0, 2.0])
+    ipiv = np.zeros(3, dtype=np.int64)
+    assert band_lu(_band_storage(a, 1, 1), 1, 1, ipiv) == 2
+
+
+def _solve(scene_overrides: dict, solver_cls: type, t_end: float, interval: float | None = None, **kwargs):  # type: ignore[no-untyped-def]
+    scene = load_scene("lead-beads", scene_overrides)
+    model = HeapModel.from_scene(scene)
+    pde = HeapPDE(model)
+    solver = solver_cls(pde, **kwargs)
+    trackers = [] if interval is None else [SteadyTranslationTracker(model, interval, 1e-30)]
+    state = Controller(solver, t_range=t_end, tracker=trackers).run(pde.make_state())
+    return model, solver, state
+
+
+def test_interrupts_do_not_change_the_trajectory() -> None:
+    """The loop steps past an interrupt and hands out its linear interpolant: the steps taken,
+    and so the end state, are the same with one interrupt or with a hundred."""
+    _, coarse_solver, coarse = _solve({"numerics.nx": 20}, BackwardEulerNewton, 100.0)
+    _, fine_solver, fine = _solve({"numerics.nx": 20}, BackwardEulerNewton, 100.0, interval=1.0)
+    assert coarse_solver.info["restarts"] == fine_solver.info["restarts"] == 1
+    assert fine_solver.info["steps"] == coarse_solver.info["steps"]
+    np.testing.assert_array_equal(fine.data, coarse.data)
+
+
+VARIANTS = {
+    "centre-wall": {"numerics.nx": 30},
+    "side-open": {"numerics.nx": 9, "source.position": "side", "cell.boundary": "open"},
+    "radius-fixed": {"numerics.nx": 24, "source.radius": 0.02, "source.funnel": "fixed"},
+    "energy-jumps": {"numerics.nx": 24, "material.jump_law": "energy", "material.jump_growth": 0.2},
+    "tiny": {"numerics.nx": 6},
+}
+
+
+@pytest.mark.parametrize("overrides", list(VARIANTS.values()), ids=list(VARIANTS))
+def test_mass_balance(overrides: dict) -> None:
+    """Every Newton update solves with a matrix whose height rows' column sums are those of I:
+    in a closed cell the volume grows by exactly W t, to round-off: a few eps of the volume per
+    step (the sum of the update over the cells), bound 4 eps a step."""
+    if overrides.get("cell.boundary") == "open":
+        pytest.skip("grains leave at an open edge")
+    model, solver, state = _solve(overrides, BackwardEulerNewton, 600.0)
+    volume = state.data[0].sum() * model.domain.dx
+    bound = 4 * np.finfo(float).eps * solver.info["steps"]
+    assert abs(volume / (model.source_flux * 600.0) - 1) < bound
+
+
+@pytest.mark.parametrize("overrides", list(VARIANTS.values()), ids=list(VARIANTS))
+def test_band_limits_hold_along_a_run(overrides: dict) -> None:
+    """The narrow band that band_limits finds (and the LU and the colouring use) holds every
+    nonzero of the full 23-colour Jacobian at states along a run, and the narrow colouring
+    gives the same entries as the full one."""
+    from heapflow.compiled import composition
+    from heapflow.implicit import band_limits
+    from heapflow.jacobian import HALF_BAND
+
+    model = HeapModel.from_scene(load_scene("lead-beads", overrides))
+    kl, ku = band_limits(model)
+    _, args = model.compiled_parts()
+    band = composition(*model.kernels).band
+    states = []
+
+    class Keep(TrackerBase):
+        def handle(self, field, t):  # type: ignore[no-untyped-def]
+            states.append((t, field.data.copy()))
+
+    pde = HeapPDE(model)
+    Controller(BackwardEulerNewton(pde), t_range=300.0, tracker=[Keep(interrupts=30.0)]).run(pde.make_state())
+    nf, n = states[0][1].shape
+    b = min(HALF_BAND, nf * n - 1)
+    offsets = np.arange(-b, b + 1)[:, None]
+    for t, state in states:
+        full, narrow = np.zeros((2 * b + 1, nf * n)), np.zeros((2 * b + 1, nf * n))
+        band(state, t, args, b, full, b, b)
+        band(state, t, args, b, narrow, kl, ku)
+        inside = (offsets <= kl) & (offsets >= -ku)
+        assert not np.any((full != 0) & ~inside), f"an entry outside the band at t = {t}"
+        np.testing.assert_array_equal(narrow, np.where(inside, full, 0.0))
+
+
+def test_agrees_with_the_bdf_reference_in_the_transient() -> None:
+    """Backward Euler is first order: at rtol 1e-6 its global error in the transient (t = 200 s,
+    relief 2 cm) against BDF at rtol 1e-10 stays within 1e-4 of the relief, and it shrinks as the
+    tolerance does (factor >= 3 per decade: order one in rtol would give 10, the step control's
+    safety factors and the switches of the flow law less)."""
+    case = {"numerics.nx": 40}
+    _, _, reference = _solve(case, PersistentBDF, 200.0, rtol=1e-10, atol=1e-13)
+    ref = reference.data[0]
+    errors = []
+    for rtol in (1e-5, 1e-6):
+        _, _, state = _solve(case, BackwardEulerNewton, 200.0, rtol=rtol, atol=rtol * 1e-3)
+        errors.append(np.max(np.abs(state.data[0] - ref)) / np.ptp(ref))
+    assert errors[1] < 1e-4
+    assert errors[0] / errors[1] > 3
+
+
+def test_the_steady_shape_is_the_one_bdf_reaches() -> None:
+    """A rigidly translating profile is a fixed point of backward Euler, so the steady shape carries
+    no time error: it matches persistent BDF's to the steady test's own tolerance, although the steps
+    grow to the output interval and beyond."""
+    base = {"numerics.nx": 50}
+    be = run(load_scene("lead-beads", {**base, "numerics.solver": "backward-euler-newton"}))
+    bdf = run(load_scene("lead-beads", {**base, "numerics.solver": "persistent-bdf"}))
+    relief = float(np.ptp(bdf["steady_shape"]))
+    assert float(np.max(np.abs(be["steady_shape"] - bdf["steady_shape"]))) < 1e-5 * relief
+    assert float(be["translation_speed"]) == pytest.approx(float(bdf["translation_speed"]), rel=1e-6)
+
+
+def test_refuses_a_pde_that_is_not_heapflows() -> None:
+    from pde import DiffusionPDE
+
+    with pytest.raises(TypeError, match="HeapPDE only"):
+        BackwardEulerNewton(DiffusionPDE())
+
+
+def test_max_steps_names_the_key() -> None:
+    with pytest.raises(StepperError, match=r"numerics\.max_steps: 50 steps"):
+        _solve({"numerics.nx": 20}, BackwardEulerNewton, 100.0, max_steps=50)
+
+
+def test_registered_with_py_pde() -> None:
+    from pde.solvers.base import SolverBase
+
+    assert SolverBase.registered_solvers.count("backward-euler-newton") == 1
