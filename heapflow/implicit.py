@@ -1,40 +1,44 @@
-r"""Backward Euler with a damped Newton method on the banded Jacobian, compiled: heapflow's stiff stepper.
+r"""Variable-step BDF2 with a damped Newton method on the banded Jacobian, compiled: heapflow's stiff stepper.
 
 The heap model is stiff (the energy relaxes at ``v / delta``, 10^2 to 10^4 per
 second; the surface at ``D / dx^2``) while the heap rises at 10^-4 m/s, and its
 right-hand side switches: cells freeze and flow as the front moves, and the
-flow law's excess slope passes a C1 ramp.  :class:`BackwardEulerNewton`
-(registered with py-pde as ``"backward-euler-newton"``) integrates
+flow law's excess slope passes a C1 ramp.  :class:`BDF2Solver` (registered
+with py-pde as ``"bdf2"``) integrates, with ``w = h_n / h_{n-1}``,
 
-.. math::  z - y_n - h f(t_n + h, z) = 0, \qquad y_{n+1} = z,
+.. math::  z - \frac{(1+w)^2}{1+2w} y_n + \frac{w^2}{1+2w} y_{n-1}
+           = \frac{1+w}{1+2w} h_n f(t_n + h_n, z), \qquad y_{n+1} = z,
 
-with, all in one compiled loop (:func:`integrate_template`):
+(backward Euler, ``z - y_n = h f(z)``, for the first two steps), all in one compiled
+loop (:func:`integrate_template`), derived in docs/model.md ("Time stepping"):
 
-* Newton's method on :math:`I - h J`, ``J`` the model's banded Jacobian by coloured
-  finite differences (:mod:`heapflow.jacobian`; half bandwidth 11 in the interleaved
-  ordering ``(h_c, e_c, g_c)``), factorised by a banded LU with partial pivoting
-  (:func:`band_lu`, LAPACK's ``dgbtf2``); the factors are kept while the step changes
-  by less than a factor 1.3 and ``J`` while Newton contracts;
+* Newton's method on ``I - gamma J`` (``gamma`` the factor of ``f`` above), ``J`` the
+  model's banded Jacobian by coloured finite differences (:mod:`heapflow.jacobian`),
+  factorised by a banded LU with partial pivoting (:func:`band_lu`, LAPACK's
+  ``dgbtf2``) on the band the rates actually reach (:func:`band_limits`: 7 below and 3
+  above the diagonal in the interleaved ordering ``(h_c, e_c, g_c)``); the factors are
+  kept while ``gamma`` changes by less than a factor 1.3, ``J`` while Newton contracts;
 * an Armijo line search on the scaled residual, so that Newton survives the switches,
   and a new Jacobian at the iterate when it contracts slowly;
-* the local error ``h^2 y''/2 ~ (h/2) (f(z) - f(y_n))``, filtered by ``(I - h J)^{-1}``
-  (as in Hairer and Wanner's RADAU5, so that the stiff components do not reject every
-  step), in the weighted RMS norm of ``atol + rtol max(|y_n|, |z|)``; the step follows
-  ``h_new = h min(4, 0.9 / sqrt(err))``;
+* the local error from the predictor's miss: Newton starts from the parabola through
+  the last three states, and ``C (z - z_pred)`` with
+  ``C = h (h + h_1) / ((2h + h_1)(h + h_1 + h_2))`` estimates BDF2's ``h^3 y'''`` term
+  (``2/9`` at constant steps), in the weighted RMS norm of ``atol + rtol max(|y_n|, |z|)``;
+  the step follows ``h_new = h min(2, 0.9 err^(-1/3))`` (BDF2 is zero-stable for step
+  ratios below ``1 + sqrt 2``);
 * mass: in a closed cell every Newton update solves with a matrix whose height rows'
   column sums are those of ``I`` (the Jacobian's mass fix) and is then made to carry
-  the residual's volume exactly (:func:`keep_mass`, against the solve's rounding), so
-  the heap's volume changes by exactly ``h W`` a step, to round-off;
+  the residual's volume exactly (:func:`keep_mass`, against the solve's rounding); the
+  formula's weights sum to one and the predictor is exact on linear functions, so the
+  heap's volume grows by exactly ``h W`` a step, to round-off;
 * no restart at tracker interrupts: the loop steps past the interrupt and hands py-pde
-  the linear interpolant of the last step (backward Euler's own dense output, which
-  keeps every linear invariant), then continues from where it was, so snapshots do not
-  change the trajectory.
+  the interpolant of its last three states (quadratic, mass-exact), then continues
+  from where it was, so snapshots do not change the trajectory.
 
 A profile translating rigidly, ``h = H(x) + v t`` with steady ``e`` and ``g``, has
-``f(z) = f(y_n)``: it is an exact fixed point of the scheme, whatever ``h``, so the
-steady shape carries no time-discretisation error and the steps grow to the output
-interval once the profile translates.  The method is first order in time; the
-transient's time error follows ``rtol`` (docs/performance.md).
+``f = const``: it is an exact solution of the scheme whatever the steps, so the
+steady shape carries no time-discretisation error, and the steps grow to the output
+interval and beyond once the profile translates.
 """
 
 from __future__ import annotations
@@ -49,7 +53,7 @@ from pde.solvers.base import SolverBase
 
 from .stiff import StepperError
 
-__all__ = ["STATUS", "BackwardEulerNewton", "band_lu", "band_solve", "integrate_template"]
+__all__ = ["STATUS", "BDF2Solver", "band_lu", "band_solve", "integrate_template"]
 
 #: Newton iterations before a step is given up (and retried at a quarter of the step).
 NEWTON_ITERATIONS = 25
@@ -69,7 +73,7 @@ STATUS = {
 }
 
 # slots of the loop's scalar memory
-T, TAU, T_PREV, H_PREV, H_LU, HAVE_PREV, FRESH, STARTED = range(8)
+T, TAU, H_PREV, H_PREV2, GAMMA_LU, HISTORY, FRESH, STARTED = range(8)
 N_SCALARS = 8
 #: counters of the loop (stalled: the line search failed after a fresh Jacobian)
 COUNTERS = (
@@ -232,25 +236,28 @@ impl: Any = None  # bound in the generated module: the composition's right-hand 
 band: Any = None  # bound in the generated module: its coloured banded Jacobian
 
 
-def integrate_template(  # noqa: C901
+def integrate_template(
     state, t_end, args, rtol, atol, max_steps, closed, mem, jac, ab, kl, ku, ipiv, scal, counters
 ):
-    """Step backward Euler until ``t >= t_end``; write the state at ``t_end`` into ``state``.
+    """Step until ``t >= t_end``; write the state at ``t_end`` into ``state``; a code of :data:`STATUS`.
 
-    ``mem`` holds (rows) the last accepted state ``y`` at ``scal[T]``, the one before
-    at ``scal[T_PREV]``, and ``f(y)``, in the interleaved ordering; ``jac`` the banded
-    Jacobian, ``ab``/``ipiv`` the factors of ``I - scal[H_LU] J``; ``scal`` the loop's
-    scalars (``scal[STARTED] = 0`` starts afresh from ``state`` at ``scal[T]`` with the
-    first step ``scal[TAU]``).  Returns a code of :data:`STATUS`.
+    ``mem`` holds (rows) the last three accepted states, at ``scal[T]``, ``scal[T] - scal[H_PREV]``
+    and that ``- scal[H_PREV2]``, and ``f`` of the last, in the interleaved ordering; ``jac`` the
+    banded Jacobian, ``ab``/``ipiv`` the factors of ``I - scal[GAMMA_LU] J``; ``scal`` the loop's
+    scalars: ``scal[STARTED] = 0`` starts afresh from ``state`` at ``scal[T]`` with the first step
+    ``scal[TAU]``.  The method is backward Euler for the first two steps and BDF2 after.
     """
     nf, n = state.shape
     m = nf * n
     b = jac.shape[0] // 2
     y = mem[0]
-    y_prev = mem[1]
-    fy = mem[2]
+    y1 = mem[1]
+    y2 = mem[2]
+    fy = mem[3]
     work = np.empty((nf, n))
     z = np.empty(m)
+    zp = np.empty(m)
+    base = np.empty(m)
     fz = np.empty(m)
     zt = np.empty(m)
     ft = np.empty(m)
@@ -266,14 +273,15 @@ def integrate_template(  # noqa: C901
         counters[2] += 1
         counters[2] += band(work, t, args, b, jac, kl, ku)
         counters[3] += 1
-        scal[T_PREV] = t
-        y_prev[:] = y
+        y1[:] = y
+        y2[:] = y
         scal[H_PREV] = 0.0
-        scal[H_LU] = -1.0
-        scal[HAVE_PREV] = 0.0
+        scal[H_PREV2] = 0.0
+        scal[GAMMA_LU] = -1.0
+        scal[HISTORY] = 0.0
         scal[FRESH] = 1.0
         scal[STARTED] = 1.0
-    h_lu = scal[H_LU]
+    gamma_lu = scal[GAMMA_LU]
     fresh = scal[FRESH] != 0.0  # the Jacobian was taken at the present step's start
     status = 0
     while t < t_end:
@@ -284,31 +292,50 @@ def integrate_template(  # noqa: C901
         if h < 1e-14 * max(1.0, abs(t)):
             status = 1
             break
-        if h_lu <= 0.0 or h > REFACTOR_RATIO * h_lu or h * REFACTOR_RATIO < h_lu:
-            factor_shifted(jac, b, h, ab, kl, ku, ipiv)
-            counters[4] += 1
-            h_lu = h
-        # Newton on R(z) = z - y - h f(z), from the linear extrapolation of the last two
-        # states (explicit Euler on the first step); both keep the mass exactly
-        if scal[HAVE_PREV] != 0.0:
-            ratio = h / scal[H_PREV]
+        history = int(scal[HISTORY])
+        h1 = scal[H_PREV]
+        h2 = scal[H_PREV2]
+        # the formula  z - base = gamma f(t + h, z)  and the predictor zp (also Newton's start):
+        # BDF2 once two steps are behind (zp: the parabola through the last three states),
+        # backward Euler before (zp: the line through the last two, or explicit Euler)
+        if history >= 2:
+            w = h / h1
+            a1 = (1.0 + w) ** 2 / (1.0 + 2.0 * w)
+            a2 = w * w / (1.0 + 2.0 * w)
+            gamma = h * (1.0 + w) / (1.0 + 2.0 * w)
+            # Lagrange weights of t + h on the nodes t, t - h1, t - h1 - h2
+            l0 = (h + h1) * (h + h1 + h2) / (h1 * (h1 + h2))
+            l1 = -h * (h + h1 + h2) / (h1 * h2)
+            l2 = h * (h + h1) / ((h1 + h2) * h2)
             for i in range(m):
-                z[i] = y[i] + ratio * (y[i] - y_prev[i])
+                base[i] = a1 * y[i] - a2 * y1[i]
+                zp[i] = l0 * y[i] + l1 * y1[i] + l2 * y2[i]
         else:
+            gamma = h
             for i in range(m):
-                z[i] = y[i] + h * fy[i]
+                base[i] = y[i]
+            if history == 1:
+                for i in range(m):
+                    zp[i] = y[i] + (h / h1) * (y[i] - y1[i])
+            else:
+                for i in range(m):
+                    zp[i] = y[i] + h * fy[i]
+        if gamma_lu <= 0.0 or gamma > REFACTOR_RATIO * gamma_lu or gamma * REFACTOR_RATIO < gamma_lu:
+            factor_shifted(jac, b, gamma, ab, kl, ku, ipiv)
+            counters[4] += 1
+            gamma_lu = gamma
+        # Newton on R(z) = z - base - gamma f(z); every start and update keeps the mass exactly
+        z[:] = zp
         deinterleave(z, work)
         interleave(impl(work, t + h, *args), fz)
         counters[2] += 1
         for i in range(m):
-            res[i] = z[i] - y[i] - h * fz[i]
+            res[i] = z[i] - base[i] - gamma * fz[i]
         rnorm = scaled_rms(res, y, z, rtol, atol)
         converged = False
         refreshed = False
         dprev = -1.0
-        iterations = 0
         for _it in range(NEWTON_ITERATIONS):
-            iterations += 1
             counters[8] += 1
             for i in range(m):
                 d[i] = -res[i]
@@ -338,7 +365,7 @@ def integrate_template(  # noqa: C901
                 interleave(impl(work, t + h, *args), ft)
                 counters[2] += 1
                 for i in range(m):
-                    rest[i] = zt[i] - y[i] - h * ft[i]
+                    rest[i] = zt[i] - base[i] - gamma * ft[i]
                 rtn = scaled_rms(rest, y, zt, rtol, atol)
                 if math.isfinite(rtn) and rtn <= (1.0 - 1e-4 * alpha) * rnorm:
                     accepted = True
@@ -377,9 +404,9 @@ def integrate_template(  # noqa: C901
                 deinterleave(z, work)
                 counters[2] += band(work, t + h, args, b, jac, kl, ku)
                 counters[3] += 1
-                factor_shifted(jac, b, h, ab, kl, ku, ipiv)
+                factor_shifted(jac, b, gamma, ab, kl, ku, ipiv)
                 counters[4] += 1
-                h_lu = h
+                gamma_lu = gamma
                 refreshed = True
                 fresh = False
                 dprev = -1.0
@@ -391,48 +418,70 @@ def integrate_template(  # noqa: C901
                 counters[2] += band(work, t, args, b, jac, kl, ku)
                 counters[3] += 1
                 fresh = True
-                h_lu = -1.0
+                gamma_lu = -1.0
             continue
-        # local error h^2 y''/2 from the predictor: z - (linear extrapolation) ~ y'' h (h + h_prev) / 2
-        if scal[HAVE_PREV] != 0.0:
-            ratio = h / scal[H_PREV]
-            weight = h / (h + scal[H_PREV])
+        # local error from the predictor's miss (docs/model.md, "Time stepping"):
+        # BDF2: -h (h + h1) / ((2 h + h1)(h + h1 + h2)) (z - zp);  backward Euler: h / (h + h1) (z - zp)
+        if history >= 2:
+            c = h * (h + h1) / ((2.0 * h + h1) * (h + h1 + h2))
             for i in range(m):
-                d[i] = weight * (z[i] - y[i] - ratio * (y[i] - y_prev[i]))
+                d[i] = c * (z[i] - zp[i])
+            order = 2
+        elif history == 1:
+            c = h / (h + h1)
+            for i in range(m):
+                d[i] = c * (z[i] - zp[i])
+            order = 1
         else:
             # first step: h (f(z) - f(y)) / 2, filtered by (I - h J)^-1 against the stiff components
             for i in range(m):
                 d[i] = 0.5 * h * (fz[i] - fy[i])
             band_solve(ab, kl, ku, ipiv, d)
+            order = 1
         err = scaled_rms(d, y, z, rtol, atol)
         if not math.isfinite(err):
             status = 2
             break
         if err > 1.0:
             counters[5] += 1
-            tau = h * max(0.2, 0.9 / math.sqrt(err))
+            tau = h * max(0.2, 0.9 * err ** (-1.0 / (order + 1)))
             continue
         # accept
-        scal[T_PREV] = t
         t = t + h
-        y_prev[:] = y
+        y2[:] = y1
+        y1[:] = y
         y[:] = z
         fy[:] = fz
+        scal[H_PREV2] = h1
         scal[H_PREV] = h
-        scal[HAVE_PREV] = 1.0
+        scal[HISTORY] = min(history + 1, 2)
         counters[0] += 1
         fresh = False
-        grow = 4.0 if err < 0.0025 else min(4.0, 0.9 / math.sqrt(err))
+        # BDF2 is zero-stable for step ratios below 1 + sqrt(2): grow by at most 2 once it runs
+        cap = 2.0 if history + 1 >= 2 else 4.0
+        grow = cap if err < 1e-6 else min(cap, 0.9 * err ** (-1.0 / (order + 1)))
         tau = h * max(0.2, grow)
     scal[T] = t
     scal[TAU] = tau
-    scal[H_LU] = h_lu
+    scal[GAMMA_LU] = gamma_lu
     scal[FRESH] = 1.0 if fresh else 0.0
-    # the state at t_end: the linear interpolant of the last step (backward Euler's dense output)
-    if status == 0 and t > t_end and t > scal[T_PREV]:
-        theta = (t_end - scal[T_PREV]) / (t - scal[T_PREV])
-        for i in range(m):
-            z[i] = y_prev[i] + theta * (y[i] - y_prev[i])
+    # the state at t_end: the interpolant of the last steps (quadratic once three states are
+    # behind, else linear), which keeps the mass; the nodes are t, t - h1, t - h1 - h2
+    h1 = scal[H_PREV]
+    h2 = scal[H_PREV2]
+    history = int(scal[HISTORY])
+    if status == 0 and t > t_end and history >= 1:
+        s = t_end - t  # in (-h1, 0)
+        if history >= 2 and h2 > 0.0:
+            l0 = (s + h1) * (s + h1 + h2) / (h1 * (h1 + h2))
+            l1 = -s * (s + h1 + h2) / (h1 * h2)
+            l2 = s * (s + h1) / ((h1 + h2) * h2)
+            for i in range(m):
+                z[i] = l0 * y[i] + l1 * y1[i] + l2 * y2[i]
+        else:
+            theta = (s + h1) / h1
+            for i in range(m):
+                z[i] = y1[i] + theta * (y[i] - y1[i])
         deinterleave(z, state)
     else:
         deinterleave(y, state)
@@ -448,7 +497,7 @@ def template_source() -> str:
 #: freezes the constants; the module's fingerprint covers this file).
 TEMPLATE_IMPORTS = (
     "band_solve deinterleave factor_shifted interleave keep_mass scaled_rms NEWTON_ITERATIONS LINE_SEARCH_HALVINGS "
-    "REFACTOR_RATIO NEWTON_TOL T TAU T_PREV H_PREV H_LU HAVE_PREV FRESH STARTED"
+    "REFACTOR_RATIO NEWTON_TOL T TAU H_PREV H_PREV2 GAMMA_LU HISTORY FRESH STARTED"
 ).split()
 
 
@@ -495,8 +544,8 @@ def band_limits(model: Any, probes: int = 4, seed: int = 0) -> tuple[int, int]:
     return min(lower, b), min(upper, b)
 
 
-class BackwardEulerNewton(SolverBase):
-    """heapflow's stiff stepper (``"backward-euler-newton"``); see the module docstring.
+class BDF2Solver(SolverBase):
+    """heapflow's stiff stepper (``"bdf2"``); see the module docstring.
 
     Args:
         pde: a heapflow :class:`~heapflow.model.HeapPDE` (the loop needs the model's compiled
@@ -506,7 +555,7 @@ class BackwardEulerNewton(SolverBase):
         max_steps: steps allowed in the whole run (None: no limit); more raise :class:`StepperError`.
     """
 
-    name = "backward-euler-newton"
+    name = "bdf2"
 
     def __init__(
         self,
@@ -520,7 +569,7 @@ class BackwardEulerNewton(SolverBase):
     ) -> None:
         super().__init__(pde, backend=backend)
         if not hasattr(pde, "model"):
-            raise TypeError("backward-euler-newton integrates heapflow's HeapPDE only (it needs the model's kernels)")
+            raise TypeError("bdf2 integrates heapflow's HeapPDE only (it needs the model's kernels)")
         self.rtol, self.atol = float(rtol), float(atol)
         self.first_step = float(first_step)
         self.max_steps = max_steps
@@ -535,7 +584,7 @@ class BackwardEulerNewton(SolverBase):
         nf, n = state.data.shape
         m = nf * n
         b = min(HALF_BAND, m - 1)
-        mem = np.zeros((3, m))
+        mem = np.zeros((4, m))
         jac = np.zeros((2 * b + 1, m))
         kl, ku = band_limits(model)
         ab = np.zeros((m, 2 * kl + ku + 1))
@@ -582,7 +631,7 @@ class BackwardEulerNewton(SolverBase):
                     "budget: raise numerics.max_steps, coarsen numerics.nx or loosen numerics.rtol"
                 )
             if status != 0:
-                raise StepperError(f"backward Euler failed at t = {scal[T]:g} s: {STATUS[status]}")
+                raise StepperError(f"bdf2 failed at t = {scal[T]:g} s: {STATUS[status]}")
             if not np.all(np.isfinite(data)):
                 raise StepperError(f"the state became non-finite (NaN or Inf) by t = {t_end:g} s")
             handed["t"], handed["y"] = t_end, data.copy()

@@ -167,7 +167,7 @@ def run(
         "steady_state_reached": "yes" if "steady_time" in derived else "no",
         "solver": scene.numerics.solver
         if scene.numerics.solver != "auto"
-        else "auto (backward-euler-newton: compiled backward Euler, Newton on the banded Jacobian)",
+        else "auto (bdf2: compiled variable-step BDF2, Newton on the banded Jacobian)",
         "wall_time_seconds": f"{wall:.3f}",
         "rhs_evaluations": str(solver.info.get("rhs_evaluations", solver.info.get("steps", ""))),
         "model_processes": ", ".join(model.process_names),

@@ -90,7 +90,7 @@ SOLVERS = (
     "scipy",
     "scipy-sparse",
     "persistent-bdf",
-    "backward-euler-newton",
+    "bdf2",
 )
 
 

@@ -1,13 +1,12 @@
 """Time steppers for the heap model, by the name ``numerics.solver`` gives.
 
-``"auto"`` is ``"backward-euler-newton"`` (:mod:`heapflow.implicit`): backward
-Euler with a damped Newton method on the model's banded Jacobian, adaptive, in
-one compiled loop that is not restarted at tracker interrupts.
-``"persistent-bdf"`` (:mod:`heapflow.stiff`) is scipy's BDF (variable order 1
-to 5) kept alive for the whole run, with the same compiled Jacobian; it is about
-three times slower on the default scenes and more accurate in the transient at a
-given tolerance.  ``"scipy-sparse"`` is BDF through py-pde's ScipySolver
-(restarted at every interrupt) with the Jacobian's sparsity pattern, ``"scipy"``
+``"auto"`` is ``"bdf2"`` (:mod:`heapflow.implicit`): variable-step BDF2
+with a damped Newton method on the model's banded Jacobian, in one compiled
+loop that is not restarted at tracker interrupts.  ``"persistent-bdf"``
+(:mod:`heapflow.stiff`) is scipy's BDF (variable order 1 to 5) kept alive for
+the whole run, with the same compiled Jacobian, driven step by step from Python
+(about six times slower on the default scene; docs/performance.md).
+``"scipy-sparse"`` is BDF through py-pde's ScipySolver (restarted at every interrupt) with the Jacobian's sparsity pattern, ``"scipy"``
 py-pde's stock use (no pattern).  The other names are py-pde's own solvers; the
 explicit ones start from a step inside their stability limit.
 """
@@ -80,10 +79,10 @@ def make_solver(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, floa
 
     name = scene.numerics.solver
     rtol, atol = scene.numerics.rtol, scene.numerics.atol
-    if name in ("auto", "backward-euler-newton"):
-        from .implicit import BackwardEulerNewton
+    if name in ("auto", "bdf2"):
+        from .implicit import BDF2Solver
 
-        return BackwardEulerNewton(pde, rtol=rtol, atol=atol, max_steps=scene.numerics.max_steps), None
+        return BDF2Solver(pde, rtol=rtol, atol=atol, max_steps=scene.numerics.max_steps), None
     if name == "persistent-bdf":
         from .stiff import PersistentBDF
 

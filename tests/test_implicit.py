@@ -1,4 +1,4 @@
-"""heapflow's compiled backward Euler (heapflow.implicit): its banded LU, its invariants and its answers."""
+"""heapflow's compiled BDF2 stepper (heapflow.implicit): its banded LU, its invariants and its answers."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pde.solvers import Controller
 from pde.trackers.base import TrackerBase
 
 from heapflow import load_scene, run
-from heapflow.implicit import BackwardEulerNewton, band_lu, band_solve
+from heapflow.implicit import BDF2Solver, band_lu, band_solve
 from heapflow.model import HeapModel, HeapPDE
 from heapflow.stiff import PersistentBDF, StepperError
 from heapflow.trackers import SteadyTranslationTracker
@@ -65,8 +65,8 @@ def _solve(scene_overrides: dict, solver_cls: type, t_end: float, interval: floa
 def test_interrupts_do_not_change_the_trajectory() -> None:
     """The loop steps past an interrupt and hands out its linear interpolant: the steps taken,
     and so the end state, are the same with one interrupt or with a hundred."""
-    _, coarse_solver, coarse = _solve({"numerics.nx": 20}, BackwardEulerNewton, 100.0)
-    _, fine_solver, fine = _solve({"numerics.nx": 20}, BackwardEulerNewton, 100.0, interval=1.0)
+    _, coarse_solver, coarse = _solve({"numerics.nx": 20}, BDF2Solver, 100.0)
+    _, fine_solver, fine = _solve({"numerics.nx": 20}, BDF2Solver, 100.0, interval=1.0)
     assert coarse_solver.info["restarts"] == fine_solver.info["restarts"] == 1
     assert fine_solver.info["steps"] == coarse_solver.info["steps"]
     np.testing.assert_array_equal(fine.data, coarse.data)
@@ -88,7 +88,7 @@ def test_mass_balance(overrides: dict) -> None:
     step (the sum of the update over the cells), bound 4 eps a step."""
     if overrides.get("cell.boundary") == "open":
         pytest.skip("grains leave at an open edge")
-    model, solver, state = _solve(overrides, BackwardEulerNewton, 600.0)
+    model, solver, state = _solve(overrides, BDF2Solver, 600.0)
     volume = state.data[0].sum() * model.domain.dx
     bound = 4 * np.finfo(float).eps * solver.info["steps"]
     assert abs(volume / (model.source_flux * 600.0) - 1) < bound
@@ -114,7 +114,7 @@ def test_band_limits_hold_along_a_run(overrides: dict) -> None:
             states.append((t, field.data.copy()))
 
     pde = HeapPDE(model)
-    Controller(BackwardEulerNewton(pde), t_range=300.0, tracker=[Keep(interrupts=30.0)]).run(pde.make_state())
+    Controller(BDF2Solver(pde), t_range=300.0, tracker=[Keep(interrupts=30.0)]).run(pde.make_state())
     nf, n = states[0][1].shape
     b = min(HALF_BAND, nf * n - 1)
     offsets = np.arange(-b, b + 1)[:, None]
@@ -127,47 +127,48 @@ def test_band_limits_hold_along_a_run(overrides: dict) -> None:
         np.testing.assert_array_equal(narrow, np.where(inside, full, 0.0))
 
 
-def test_agrees_with_the_bdf_reference_in_the_transient() -> None:
-    """Backward Euler is first order: at rtol 1e-6 its global error in the transient (t = 200 s,
-    relief 2 cm) against BDF at rtol 1e-10 stays within 1e-4 of the relief, and it shrinks as the
-    tolerance does (factor >= 3 per decade: order one in rtol would give 10, the step control's
-    safety factors and the switches of the flow law less)."""
+def test_the_transient_error_follows_the_tolerance() -> None:
+    """Against scipy's BDF at rtol 1e-11 (its own error ~1e-12 of the relief), the height at
+    t = 200 s (a growing heap, relief 4.5 cm, the front mid-cell) has a global error proportional to
+    the tolerance: measured 3.7e-7, 5.3e-8, 5.3e-9 of the relief at rtol 1e-5, 1e-6, 1e-7
+    (err/rtol = 0.04 to 0.05).  Bounds: err < 0.2 rtol (a factor 4), and a decade of rtol buys at
+    least a factor 5 (measured 7 and 10)."""
     case = {"numerics.nx": 40}
-    _, _, reference = _solve(case, PersistentBDF, 200.0, rtol=1e-10, atol=1e-13)
+    _, _, reference = _solve(case, PersistentBDF, 200.0, rtol=1e-11, atol=1e-14)
     ref = reference.data[0]
     errors = []
-    for rtol in (1e-5, 1e-6):
-        _, _, state = _solve(case, BackwardEulerNewton, 200.0, rtol=rtol, atol=rtol * 1e-3)
+    for rtol in (1e-5, 1e-6, 1e-7):
+        _, _, state = _solve(case, BDF2Solver, 200.0, rtol=rtol, atol=rtol * 1e-3)
         errors.append(np.max(np.abs(state.data[0] - ref)) / np.ptp(ref))
-    assert errors[1] < 1e-4
-    assert errors[0] / errors[1] > 3
+        assert errors[-1] < 0.2 * rtol
+    assert errors[0] / errors[1] > 5 and errors[1] / errors[2] > 5
 
 
 def test_the_steady_shape_is_the_one_bdf_reaches() -> None:
-    """A rigidly translating profile is a fixed point of backward Euler, so the steady shape carries
+    """A rigidly translating profile is an exact solution of BDF2 (and of backward Euler), so the steady shape carries
     no time error: it matches persistent BDF's to the steady test's own tolerance, although the steps
     grow to the output interval and beyond."""
     base = {"numerics.nx": 50}
-    be = run(load_scene("lead-beads", {**base, "numerics.solver": "backward-euler-newton"}))
-    bdf = run(load_scene("lead-beads", {**base, "numerics.solver": "persistent-bdf"}))
-    relief = float(np.ptp(bdf["steady_shape"]))
-    assert float(np.max(np.abs(be["steady_shape"] - bdf["steady_shape"]))) < 1e-5 * relief
-    assert float(be["translation_speed"]) == pytest.approx(float(bdf["translation_speed"]), rel=1e-6)
+    ours = run(load_scene("lead-beads", {**base, "numerics.solver": "bdf2"}))
+    scipys = run(load_scene("lead-beads", {**base, "numerics.solver": "persistent-bdf"}))
+    relief = float(np.ptp(scipys["steady_shape"].values))
+    assert float(np.max(np.abs(ours["steady_shape"].values - scipys["steady_shape"].values))) < 1e-5 * relief
+    assert float(ours["translation_speed"]) == pytest.approx(float(scipys["translation_speed"]), rel=1e-6)
 
 
 def test_refuses_a_pde_that_is_not_heapflows() -> None:
     from pde import DiffusionPDE
 
     with pytest.raises(TypeError, match="HeapPDE only"):
-        BackwardEulerNewton(DiffusionPDE())
+        BDF2Solver(DiffusionPDE())
 
 
 def test_max_steps_names_the_key() -> None:
     with pytest.raises(StepperError, match=r"numerics\.max_steps: 50 steps"):
-        _solve({"numerics.nx": 20}, BackwardEulerNewton, 100.0, max_steps=50)
+        _solve({"numerics.nx": 20}, BDF2Solver, 100.0, max_steps=50)
 
 
 def test_registered_with_py_pde() -> None:
-    from pde.solvers.base import SolverBase
+    from pde.solvers.base import registered_solvers
 
-    assert SolverBase.registered_solvers.count("backward-euler-newton") == 1
+    assert registered_solvers()["bdf2"] is BDF2Solver
