@@ -6,8 +6,9 @@ loop that is not restarted at tracker interrupts.  ``"persistent-bdf"``
 (:mod:`heapflow.stiff`) is scipy's BDF (variable order 1 to 5) kept alive for
 the whole run, with the same compiled Jacobian, driven step by step from Python
 (about six times slower on the default scene; docs/performance.md).
-``"scipy-sparse"`` is BDF through py-pde's ScipySolver (restarted at every interrupt) with the Jacobian's sparsity pattern, ``"scipy"``
-py-pde's stock use (no pattern).  The other names are py-pde's own solvers; the
+``"scipy-sparse"`` is BDF through py-pde's ScipySolver (restarted at every
+interrupt) with the Jacobian's sparsity pattern, ``"scipy"`` py-pde's stock use
+(no pattern).  The other names are py-pde's own solvers; the
 explicit ones start from a step inside their stability limit.
 """
 
