@@ -6,7 +6,8 @@ cell to its steady state, all in this process on this machine.  Two errors of th
 steady shape, both max |difference| of the co-moving shapes over the relief:
 
 * ``error_reference``: against a converged reference of the same discrete
-  equations (same nx, heapflow's default solver at rtol 1e-10): the time
+  equations (same nx, scipy's variable-order BDF, ``persistent-bdf``, at rtol
+  1e-10, an integrator independent of the default ``bdf2``): the time
   integration's error alone;
 * ``error_analytic``: against the analytic quasi-static profile (the
   ``deviation_from_analytic`` of the run): discretisation in x plus the
@@ -17,7 +18,7 @@ first-order upwind, numpy, scipy BDF with a sparsity pattern) at the same nx, ru
 to t = 2000 s as the issue did.  Writes experiments/work_precision.nc and .png and
 prints a markdown table with the observed orders and the time ratios.
 
-    python experiments/work_precision.py            # about 10 minutes on 2 cores
+    python experiments/work_precision.py            # about 12 minutes on 2 cores
     python experiments/work_precision.py --quick    # nx 50 and 100 only
 """
 
@@ -37,7 +38,8 @@ HERE = Path(__file__).parent
 
 #: solver -> (resolutions, tolerances); explicit steppers are stiffness-bound, so only the coarse grids.
 PLAN = {
-    "auto": ((50, 100, 200), (1e-4, 1e-5, 1e-6, 1e-7, 1e-8)),
+    "auto": ((50, 100, 200, 400), (1e-4, 1e-5, 1e-6, 1e-7, 1e-8)),
+    "persistent-bdf": ((50, 100, 200), (1e-4, 1e-6, 1e-8)),
     "scipy-sparse": ((50, 100, 200), (1e-4, 1e-6)),
     "scipy": ((50, 100, 200), (1e-6,)),
     "runge-kutta": ((50, 100), (1e-4,)),
@@ -80,10 +82,12 @@ def main() -> None:
     references = {}
     for solver, (grids, tols) in PLAN.items():
         grids = tuple(n for n in grids if not args.quick or n <= 100)
+        if not grids:
+            continue
         timed_run(load_scene("lead-beads", {"numerics.solver": solver, "numerics.nx": 20, "numerics.t_end": 1.0}))
         for nx in grids:
             if nx not in references:
-                _, ref = timed_run(scene_for("auto", nx, 1e-10))
+                _, ref = timed_run(scene_for("persistent-bdf", nx, 1e-10))
                 if "steady_shape" in ref:
                     references[nx] = ref["steady_shape"]
             for rtol in tols:
@@ -146,6 +150,7 @@ def report(ds: xr.Dataset) -> None:
     nxs, errs = ds["nx"].values[auto], ds["error_analytic"].values[auto]
     orders = np.log(errs[:-1] / errs[1:]) / np.log(nxs[1:] / nxs[:-1])
     print("\nobserved order in nx (auto, rtol 1e-8, against the analytic profile):", np.round(orders, 2))
+    print("nx:", nxs, "errors:", errs)
     for nx in np.unique(ds["nx"].values[solver == "auto"]):
         sel = (solver == "auto") & (ds["nx"].values == nx)
         tol, err = ds["rtol"].values[sel], ds["error_reference"].values[sel]
@@ -155,8 +160,10 @@ def report(ds: xr.Dataset) -> None:
     default = (solver == "auto") & (ds["nx"].values == 200) & (ds["rtol"].values == 1e-6)
     if default.any():
         t_default = ds["wall_time"].values[default][0]
-        for other in ("mol-baseline", "scipy", "scipy-sparse"):
+        for other in ("mol-baseline", "scipy", "scipy-sparse", "persistent-bdf"):
             sel = (solver == other) & (ds["nx"].values == 200)
+            if other == "persistent-bdf":
+                sel &= ds["rtol"].values == 1e-6
             if sel.any():
                 print(f"{other} (nx 200) / default wall time: {ds['wall_time'].values[sel][0] / t_default:.2f}")
 

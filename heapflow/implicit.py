@@ -67,8 +67,8 @@ NEWTON_TOL = 0.03
 #: Exit codes of the compiled loop, and what they mean.
 STATUS = {
     0: "ok",
-    1: "the step size fell below 1e-14 t",
-    2: "the error estimate became non-finite (NaN or Inf in the state)",
+    1: "the step size fell below 1e-14 max(1 s, t): no step size passes the error test and Newton",
+    2: "the rates or their Jacobian are not finite (NaN or Inf) at the state reached, at every step size tried",
     3: "numerics.max_steps reached",
 }
 
@@ -236,9 +236,7 @@ impl: Any = None  # bound in the generated module: the composition's right-hand 
 band: Any = None  # bound in the generated module: its coloured banded Jacobian
 
 
-def integrate_template(
-    state, t_end, args, rtol, atol, max_steps, closed, mem, jac, ab, kl, ku, ipiv, scal, counters
-):
+def integrate_template(state, t_end, args, rtol, atol, max_steps, closed, mem, jac, ab, kl, ku, ipiv, scal, counters):
     """Step until ``t >= t_end``; write the state at ``t_end`` into ``state``; a code of :data:`STATUS`.
 
     ``mem`` holds (rows) the last three accepted states, at ``scal[T]``, ``scal[T] - scal[H_PREV]``
@@ -284,13 +282,14 @@ def integrate_template(
     gamma_lu = scal[GAMMA_LU]
     fresh = scal[FRESH] != 0.0  # the Jacobian was taken at the present step's start
     status = 0
+    not_finite = False  # the last Newton failure met NaN or Inf
     while t < t_end:
         if counters[0] >= max_steps:
             status = 3
             break
         h = tau
         if h < 1e-14 * max(1.0, abs(t)):
-            status = 1
+            status = 2 if not_finite else 1
             break
         history = int(scal[HISTORY])
         h1 = scal[H_PREV]
@@ -345,6 +344,7 @@ def integrate_template(
             dnorm = scaled_rms(d, y, z, rtol, atol)
             if not math.isfinite(dnorm):
                 counters[6] += 1
+                not_finite = True
                 break
             if dnorm <= NEWTON_TOL:
                 for i in range(m):
@@ -410,7 +410,9 @@ def integrate_template(
                 refreshed = True
                 fresh = False
                 dprev = -1.0
-        if not converged:
+        if converged:
+            not_finite = False
+        else:
             counters[1] += 1
             tau = 0.25 * h
             if not fresh:
@@ -631,7 +633,11 @@ class BDF2Solver(SolverBase):
                     "budget: raise numerics.max_steps, coarsen numerics.nx or loosen numerics.rtol"
                 )
             if status != 0:
-                raise StepperError(f"bdf2 failed at t = {scal[T]:g} s: {STATUS[status]}")
+                raise StepperError(
+                    f"bdf2 failed at t = {scal[T]:g} s: {STATUS[status]} ({info['error_rejections']} error "
+                    f"rejections, {info['newton_failures']} Newton failures so far); the scene is outside what "
+                    'the model can integrate, or try numerics.solver = "persistent-bdf"'
+                )
             if not np.all(np.isfinite(data)):
                 raise StepperError(f"the state became non-finite (NaN or Inf) by t = {t_end:g} s")
             handed["t"], handed["y"] = t_end, data.copy()

@@ -286,6 +286,7 @@ def test_failed_run_keeps_its_snapshots_and_says_why(tmp_path: Path, monkeypatch
 
 STEPPERS = [
     "auto",
+    "bdf2",
     "persistent-bdf",
     "scipy-sparse",
     "scipy",

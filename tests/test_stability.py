@@ -163,3 +163,18 @@ def test_compiled_jacobian_matches_dense_differences(overrides):
     if "cell.boundary" not in overrides:
         # closed cell: the height rows' columns sum to zero (mass), to round-off
         assert np.abs(got[:n].sum(axis=0)).max() <= 1e-12 * np.abs(got).max()
+
+
+def test_an_overflowing_scene_fails_with_the_cause_and_keeps_its_file(tmp_path):
+    """Grains dropped from 1e200 m: energies of 1e199 overflow the rates inside the compiled loop,
+    where numpy's warnings do not reach.  No step size passes, and the run says so (with the
+    counts) instead of hanging or writing NaN; the partial file is kept and says why."""
+    path = tmp_path / "overflow.nc"
+    scene = load_scene("lead-beads", {"numerics.nx": 20, "source.drop_height": 1e200})
+    with pytest.raises(RunError, match=r"bdf2 failed at t = 0 s: the step size fell below 1e-14 .* error rejections"):
+        run(scene, path)
+    assert not path.exists()
+    import xarray as xr
+
+    with xr.open_dataset(tmp_path / "overflow.nc.part") as back:
+        assert back.attrs["stop_reason"].startswith("failed at t = 0 s: bdf2 failed")
