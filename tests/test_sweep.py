@@ -23,8 +23,9 @@ from heapflow.variables import VARIABLES
 FAST = {"numerics.nx": 20}
 #: A genuine failure, fast: grains landing from Z0 = 1e200 m (a valid scene) overflow scipy's BDF's Newton
 #: matrix on the first step ("Factor is exactly singular", with numpy's overflow warning for the sweep to
-#: keep; the default compiled bdf2 fails too, silently: tests/test_stability.py); Z0 = 5 cm runs.  (py-pde's implicit Euler at
-#: Z0 = 100 m fails too, "did not converge", but compiling its stepper takes seconds on every worker.)
+#: keep; the default compiled bdf2 fails too, silently: tests/test_stability.py); Z0 = 5 cm runs.
+#: (py-pde's implicit Euler at Z0 = 100 m fails too, "did not converge", but compiling its stepper
+#: takes seconds on every worker.)
 FAILING = {"numerics.nx": 20, "numerics.t_end": 50.0, "numerics.solver": "persistent-bdf"}
 FAILING_VARY = {"source.drop_height": [0.05, 1e200]}
 
