@@ -3,7 +3,10 @@
 In one process, warm (one short run of each first, so numba compilation is not
 counted), interleaved, ``--repeat`` times each, median wall times:
 
-* ``default``: ``heapflow.run`` of the scene as it is (heapflow's ``auto`` solver);
+* ``default``: ``heapflow.run`` of the scene as it is (heapflow's ``auto`` solver, the
+  compiled ``bdf2``);
+* ``persistent-bdf``: the same with scipy's BDF kept across interrupts (the same
+  compiled Jacobian, stepped from Python; the default before ``bdf2``);
 * ``scipy``: the same scene with ``numerics.solver = "scipy"``, py-pde's stock
   ScipySolver (BDF, dense finite-difference Jacobian, restarted at every interrupt);
 * ``scipy-sparse``: the same with the Jacobian's sparsity pattern;
@@ -43,6 +46,7 @@ def main() -> None:
     scene = load_scene(args.scene, overrides)
     solvers = {
         "default": {},
+        "persistent-bdf": {"numerics.solver": "persistent-bdf"},
         "scipy-sparse": {"numerics.solver": "scipy-sparse"},
         "scipy": {"numerics.solver": "scipy"},
     }

@@ -11,6 +11,7 @@ writes its netCDF and reopens it.
 
     python experiments/stability_matrix.py            # the whole matrix, a few minutes
     python experiments/stability_matrix.py --fast     # the subset tests/test_stability.py runs
+    python experiments/stability_matrix.py --solver persistent-bdf   # the same cases with another solver
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ CASES: list[tuple[str, dict, bool]] = [
     ("Gamma tiny (1e-6)", {"material.gamma": 1e-6, "numerics.nx": 40}, False),
     ("Z0 = 0", {"source.drop_height": 0.0, "numerics.nx": 40}, True),
     ("Z0 = 10 m, far above the cell", {"source.drop_height": 10.0, "numerics.nx": 40}, True),
+    ("Z0 = 1e200 m (the rates overflow)", {"source.drop_height": 1e200, "numerics.nx": 40}, False),
     ("u near 0 (1e-9 m)", {"material.trap_energy": 1e-9, "numerics.nx": 40}, False),
     ("nx = 8", {"numerics.nx": 8}, True),
     ("nx = 10^4, to t = 1 s", {"numerics.nx": 10_000, "numerics.t_end": 1.0, "output.interval": 0.25}, False),
@@ -95,15 +97,17 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fast", action="store_true", help="only the subset the test runs")
     parser.add_argument("--only", default="", help="only the cases whose name contains this text")
+    parser.add_argument("--solver", default="", help="numerics.solver for every case that does not set one")
     args = parser.parse_args()
-    run_case({"numerics.nx": 20, "numerics.t_end": 1.0}, Path(tempfile.mkdtemp()))  # compile first
+    extra = {"numerics.solver": args.solver} if args.solver else {}
+    run_case({"numerics.nx": 20, "numerics.t_end": 1.0, **extra}, Path(tempfile.mkdtemp()))  # compile first
     print("| case | outcome | t reached (s) | wall (s) | mass balance | speed error | shape vs analytic | message |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for name, overrides, fast in CASES:
         if (args.fast and not fast) or args.only not in name:
             continue
         with tempfile.TemporaryDirectory() as tmp:
-            r = run_case(overrides, Path(tmp))
+            r = run_case({**extra, **overrides}, Path(tmp))
         message = r["message"].replace("|", "/")
         print(
             f"| {name} | {r['outcome']} | {r['t']:.4g} | {r['wall']:.2f} | {r['mass']:.1e} | {r['speed']:.1e} | "
