@@ -196,7 +196,7 @@ SCHEMA: dict[str, dict[str, KeySpec]] = {
             "steps the default solver may take in a run before it stops with an error (a guard against a hang)",
             "an integer with 1 <= max_steps <= 10**9",
             lambda v: 1 <= v <= 10**9,
-            default=200_000,
+            default=2_000_000,
         ),
         "dt": _num(
             "s",
