@@ -81,13 +81,14 @@ VARIANTS = {
 }
 
 
-@pytest.mark.parametrize("overrides", list(VARIANTS.values()), ids=list(VARIANTS))
+CLOSED = {name: over for name, over in VARIANTS.items() if over.get("cell.boundary") != "open"}
+
+
+@pytest.mark.parametrize("overrides", list(CLOSED.values()), ids=list(CLOSED))
 def test_mass_balance(overrides: dict) -> None:
     """Every Newton update solves with a matrix whose height rows' column sums are those of I:
     in a closed cell the volume grows by exactly W t, to round-off: a few eps of the volume per
-    step (the sum of the update over the cells), bound 4 eps a step."""
-    if overrides.get("cell.boundary") == "open":
-        pytest.skip("grains leave at an open edge")
+    step (the sum of the update over the cells), bound 4 eps a step.  (At an open edge grains leave.)"""
     model, solver, state = _solve(overrides, BDF2Solver, 600.0)
     volume = state.data[0].sum() * model.domain.dx
     bound = 4 * np.finfo(float).eps * solver.info["steps"]

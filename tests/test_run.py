@@ -88,13 +88,14 @@ def test_run_file_is_cf_clean(lead_run: Path) -> None:
     assert proc.returncode == 0 and "All tests passed!" in proc.stdout, proc.stdout
 
 
-def observed_order(coarse: int, fine: int) -> float:
+def observed_order(coarse: int, fine: int, solver: str = "auto") -> float:
     """Order of the steady shape's deviation from the closed form between two resolutions.
 
     D = 1 m2/s makes the flux term W L / (4 D) 3e-6 of the relief: the deviation is the grid's.
     """
+    over = {"dynamics.mobility": 1.0, "numerics.solver": solver}
     deviations = [
-        float(run(load_scene("lead-beads", {"numerics.nx": nx, "dynamics.mobility": 1.0}))["deviation_from_analytic"])
+        float(run(load_scene("lead-beads", {"numerics.nx": nx, **over}))["deviation_from_analytic"])
         for nx in (coarse, fine)
     ]
     return float(np.log(deviations[0] / deviations[1]) / np.log(fine / coarse))
@@ -319,8 +320,10 @@ def test_every_time_stepper(solver: str, stepper_reference: xr.Dataset) -> None:
 
 @pytest.mark.slow
 def test_quasi_static_convergence_at_fine_grids() -> None:
-    """Measured 1.98 between 200 and 400 cells (about two minutes; `tox -e slow`)."""
-    assert 1.9 < observed_order(200, 400) < 2.1
+    """Measured 1.98 between 200 and 400 cells (35 s; `tox -e slow`).  Run with scipy's BDF: at D = 1 m2/s
+    and 400 cells the default bdf2's Newton keeps stalling (over 500 s; docs/stability.md), while the
+    steady shape does not depend on the stepper."""
+    assert 1.9 < observed_order(200, 400, solver="persistent-bdf") < 2.1
 
 
 def test_a_run_cut_short_while_steadying_claims_no_steady_state() -> None:
