@@ -17,7 +17,7 @@ The module defines
   (``kl, ku <= b``) by ``kl + ku + 1`` coloured forward differences in the interleaved
   ordering, ``out[b + i - j, j] = d rate_i / d y_j`` (see
   :mod:`heapflow.jacobian`);
-* ``integrate(...)``: the compiled backward-Euler loop of :mod:`heapflow.implicit`
+* ``integrate(...)``: the compiled BDF2 loop of :mod:`heapflow.implicit`
   (its source, with this composition's ``impl`` and ``band``).
 
 The file's name hashes the composition and the source of :mod:`heapflow.processes`

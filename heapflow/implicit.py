@@ -218,6 +218,16 @@ def deinterleave(y, state):  # pragma: no cover - compiled
 
 
 @nb.njit(cache=True)
+def parabola_weights(s, h1, h2):  # pragma: no cover - compiled
+    """Weights of the states at ``t``, ``t - h1``, ``t - h1 - h2`` for the parabola through them at ``t + s``."""
+    return (
+        (s + h1) * (s + h1 + h2) / (h1 * (h1 + h2)),
+        -s * (s + h1 + h2) / (h1 * h2),
+        s * (s + h1) / ((h1 + h2) * h2),
+    )
+
+
+@nb.njit(cache=True)
 def scaled_rms(v, y, z, rtol, atol):  # pragma: no cover - compiled
     """``sqrt(mean((v / (atol + rtol max(|y|, |z|)))^2))``: the error norm."""
     total = 0.0
@@ -302,10 +312,7 @@ def integrate_template(state, t_end, args, rtol, atol, max_steps, closed, mem, j
             a1 = (1.0 + w) ** 2 / (1.0 + 2.0 * w)
             a2 = w * w / (1.0 + 2.0 * w)
             gamma = h * (1.0 + w) / (1.0 + 2.0 * w)
-            # Lagrange weights of t + h on the nodes t, t - h1, t - h1 - h2
-            l0 = (h + h1) * (h + h1 + h2) / (h1 * (h1 + h2))
-            l1 = -h * (h + h1 + h2) / (h1 * h2)
-            l2 = h * (h + h1) / ((h1 + h2) * h2)
+            l0, l1, l2 = parabola_weights(h, h1, h2)
             for i in range(m):
                 base[i] = a1 * y[i] - a2 * y1[i]
                 zp[i] = l0 * y[i] + l1 * y1[i] + l2 * y2[i]
@@ -346,19 +353,12 @@ def integrate_template(state, t_end, args, rtol, atol, max_steps, closed, mem, j
                 counters[6] += 1
                 not_finite = True
                 break
-            if dnorm <= NEWTON_TOL:
-                for i in range(m):
-                    z[i] += d[i]
-                deinterleave(z, work)
-                interleave(impl(work, t + h, *args), fz)
-                counters[2] += 1
-                converged = True
-                break
-            # backtracking on the scaled residual (Armijo)
+            # backtracking on the scaled residual (Armijo), unless the correction is already
+            # far below the error tolerance
             alpha = 1.0
             accepted = False
             rtn = rnorm
-            for _ls in range(LINE_SEARCH_HALVINGS):
+            for _ls in range(LINE_SEARCH_HALVINGS if dnorm > NEWTON_TOL else 0):
                 for i in range(m):
                     zt[i] = z[i] + alpha * d[i]
                 deinterleave(zt, work)
@@ -385,8 +385,8 @@ def integrate_template(state, t_end, args, rtol, atol, max_steps, closed, mem, j
                         converged = True
                         break
             elif dnorm <= 1.0:
-                # the residual cannot be reduced further and the correction is within the
-                # error tolerance: take it; the error test decides on the step
+                # the correction is far below the tolerance, or the residual cannot be reduced
+                # further and the correction is within it: take it; the error test decides
                 for i in range(m):
                     z[i] += d[i]
                 deinterleave(z, work)
@@ -424,16 +424,15 @@ def integrate_template(state, t_end, args, rtol, atol, max_steps, closed, mem, j
             continue
         # local error from the predictor's miss (docs/model.md, "Time stepping"):
         # BDF2: -h (h + h1) / ((2 h + h1)(h + h1 + h2)) (z - zp);  backward Euler: h / (h + h1) (z - zp)
-        if history >= 2:
-            c = h * (h + h1) / ((2.0 * h + h1) * (h + h1 + h2))
+        if history >= 1:
+            if history >= 2:
+                c = h * (h + h1) / ((2.0 * h + h1) * (h + h1 + h2))
+                order = 2
+            else:
+                c = h / (h + h1)
+                order = 1
             for i in range(m):
                 d[i] = c * (z[i] - zp[i])
-            order = 2
-        elif history == 1:
-            c = h / (h + h1)
-            for i in range(m):
-                d[i] = c * (z[i] - zp[i])
-            order = 1
         else:
             # first step: h (f(z) - f(y)) / 2, filtered by (I - h J)^-1 against the stiff components
             for i in range(m):
@@ -475,9 +474,7 @@ def integrate_template(state, t_end, args, rtol, atol, max_steps, closed, mem, j
     if status == 0 and t > t_end and history >= 1:
         s = t_end - t  # in (-h1, 0)
         if history >= 2 and h2 > 0.0:
-            l0 = (s + h1) * (s + h1 + h2) / (h1 * (h1 + h2))
-            l1 = -s * (s + h1 + h2) / (h1 * h2)
-            l2 = s * (s + h1) / ((h1 + h2) * h2)
+            l0, l1, l2 = parabola_weights(s, h1, h2)
             for i in range(m):
                 z[i] = l0 * y[i] + l1 * y1[i] + l2 * y2[i]
         else:
@@ -498,8 +495,9 @@ def template_source() -> str:
 #: What the generated module imports from here for :func:`template_source`'s loop (numba
 #: freezes the constants; the module's fingerprint covers this file).
 TEMPLATE_IMPORTS = (
-    "band_solve deinterleave factor_shifted interleave keep_mass scaled_rms NEWTON_ITERATIONS LINE_SEARCH_HALVINGS "
-    "REFACTOR_RATIO NEWTON_TOL T TAU H_PREV H_PREV2 GAMMA_LU HISTORY FRESH STARTED"
+    "band_solve deinterleave factor_shifted interleave keep_mass parabola_weights scaled_rms "
+    "NEWTON_ITERATIONS LINE_SEARCH_HALVINGS REFACTOR_RATIO NEWTON_TOL "
+    "T TAU H_PREV H_PREV2 GAMMA_LU HISTORY FRESH STARTED"
 ).split()
 
 
