@@ -51,7 +51,7 @@ import numba as nb
 import numpy as np
 from pde.solvers.base import SolverBase
 
-from .stiff import StepperError
+from .stiff import StepperError, step_budget_exceeded
 
 __all__ = ["STATUS", "BDF2Solver", "band_lu", "band_solve", "integrate_template"]
 
@@ -625,11 +625,7 @@ class BDF2Solver(SolverBase):
             info.update({name: int(counters[k]) for k, name in enumerate(COUNTERS)})
             info["dt"] = float(scal[H_PREV])
             if status == 3:
-                raise StepperError(
-                    f"numerics.max_steps: {self.max_steps} steps taken by t = {scal[T]:g} s "
-                    f"(step {scal[TAU]:.3g} s); the scene is stiffer than the solver gets through in that "
-                    "budget: raise numerics.max_steps, coarsen numerics.nx or loosen numerics.rtol"
-                )
+                raise step_budget_exceeded(self.max_steps, scal[T], scal[TAU])
             if status != 0:
                 raise StepperError(
                     f"bdf2 failed at t = {scal[T]:g} s: {STATUS[status]} ({info['error_rejections']} error "

@@ -23,11 +23,20 @@ from typing import Any
 import numpy as np
 from pde.solvers.base import SolverBase
 
-__all__ = ["PersistentBDF", "StepperError"]
+__all__ = ["PersistentBDF", "StepperError", "step_budget_exceeded"]
 
 
 class StepperError(RuntimeError):
     """The integrator failed (step size too small, or the state became non-finite)."""
+
+
+def step_budget_exceeded(max_steps: int | None, t: float, step: float) -> StepperError:
+    """The error of a stepper that has used up ``numerics.max_steps`` by time ``t`` (s)."""
+    return StepperError(
+        f"numerics.max_steps: {max_steps} steps taken by t = {t:g} s (step {step:.3g} s); the scene is stiffer "
+        "than the solver gets through in that budget: raise numerics.max_steps, coarsen numerics.nx or loosen "
+        "numerics.rtol"
+    )
 
 
 class PersistentBDF(SolverBase):
@@ -119,11 +128,7 @@ class PersistentBDF(SolverBase):
                 if bdf.status == "failed":
                     raise StepperError(f"BDF failed at t = {bdf.t:g} s: {message}")
                 if self.max_steps is not None and info["steps"] >= self.max_steps:
-                    raise StepperError(
-                        f"numerics.max_steps: {self.max_steps} steps taken by t = {bdf.t:g} s "
-                        f"(step {bdf.step_size:.3g} s); the scene is stiffer than the solver gets through in that "
-                        "budget: raise numerics.max_steps, coarsen numerics.nx or loosen numerics.rtol"
-                    )
+                    raise step_budget_exceeded(self.max_steps, bdf.t, bdf.step_size)
             y = bdf.dense_output()(t_end) if bdf.t > t_end else bdf.y.copy()
             if not np.all(np.isfinite(y)):
                 raise StepperError(f"the state became non-finite (NaN or Inf) by t = {t_end:g} s")
