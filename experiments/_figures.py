@@ -91,7 +91,7 @@ def report(name: str, data: xr.Dataset) -> str:
 
 
 def figure_profiles(data: xr.Dataset, title: str, path: Path, extra: xr.DataArray | None = None) -> None:
-    from heapflow.fitting import paper_form
+    from heapflow.analysis.fitting import paper_form
 
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))

@@ -23,7 +23,7 @@ import numpy as np
 import xarray as xr
 
 from heapflow import load_scene, run, steady_profile
-from heapflow.automaton import Automaton
+from heapflow.engines.automaton import Automaton
 
 
 def stationary_slope(r: float, u: float, delta: float, columns: int, grains: int) -> float:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import time
 
 from heapflow import load_scene
-from heapflow.automaton import Automaton, pour
+from heapflow.engines.automaton import Automaton, pour
 
 CASES = {
     "side pour, open edge, Z0 = u (a long run down the slope)": {

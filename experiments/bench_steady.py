@@ -18,7 +18,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from heapflow import SteadyModel, load_scene
-from heapflow.grid import CellGrid
+from heapflow.model.grid import CellGrid
 
 
 def best_of(fn, repeat: int) -> float:

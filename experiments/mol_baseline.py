@@ -22,8 +22,7 @@ import scipy.sparse as sp
 from scipy.integrate import solve_ivp
 
 from heapflow import load_scene
-from heapflow.analysis import shape_deviation
-from heapflow.steady import steady_profile
+from heapflow.analysis import shape_deviation, steady_profile
 
 
 def _softplus_max(z: np.ndarray, eps: float) -> np.ndarray:

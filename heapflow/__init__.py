@@ -8,18 +8,11 @@ shape of granular heaps".  Data flow in one direction: a scene
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("heapflow")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree
-    __version__ = "0+unknown"
-
-from .fitting import detect_dip, fit_profile
-from .output import OutputFileError, open_output, scene_of, write_netcdf
-from .runner import RunError, run
+from .analysis import detect_dip, fit_profile, steady_profile
+from .driver import RunError, run
+from .io import OutputFileError, __version__, open_output, scene_of, write_netcdf
+from .model import EnergyJumpModel, SteadyModel, steady_model
 from .scene import Scene, SceneError, builtin_scenes, load_scene
-from .steady import EnergyJumpModel, SteadyModel, steady_model, steady_profile
 from .sweep import sweep
 
 __all__ = [

@@ -40,7 +40,7 @@ def _scene_args(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from .io import __version__
 
     parser = _Parser(prog="heapflow", description="Granular heap growth in a Hele-Shaw cell.")
     parser.add_argument("--version", action="version", version=f"heapflow {__version__}")
@@ -119,15 +119,15 @@ def _cmd_scenes(args: argparse.Namespace) -> int:
 
 def _stamp(ds: Any, args: argparse.Namespace) -> Any:
     """Record the command as typed in the file's history."""
-    from .output import history_line
+    from .io import history_line
 
     ds.attrs["history"] = history_line(" ".join(["heapflow", *args.argv]))
     return ds
 
 
 def _cmd_steady(args: argparse.Namespace) -> int:
-    from .output import OutputFileError, write_netcdf
-    from .steady import steady_profile
+    from .analysis import steady_profile
+    from .io import OutputFileError, write_netcdf
 
     scene = _load(args)
     path = Path(args.output) if args.output else _default_output(scene, "-steady")
@@ -139,8 +139,8 @@ def _cmd_steady(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .output import history_line
-    from .runner import run
+    from .driver import run
+    from .io import history_line
 
     scene = _load(args)
     path = Path(args.output) if args.output else _default_output(scene, "")
@@ -165,7 +165,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from .output import history_line
+    from .io import history_line
     from .scene import SceneError, parse_override
     from .sweep import parse_vary, store_path, sweep
 
@@ -214,7 +214,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-    from .output import open_output, scene_of
+    from .io import open_output, scene_of
 
     with open_output(args.file) as ds:
         print(summary(ds, scene_of(ds)))
@@ -222,8 +222,8 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
-    from .fitting import fit_profile
-    from .output import OutputFileError, open_output
+    from .analysis import fit_profile
+    from .io import OutputFileError, open_output
 
     if not (args.exclude >= 0 and args.exclude < float("inf")):
         raise OutputFileError(f"--exclude: got {args.exclude!r}; allowed: a distance >= 0 in m")
@@ -253,8 +253,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from .output import OutputFileError
-    from .plotting import plot_file
+    from .analysis.plotting import plot_file
+    from .io import OutputFileError
 
     out = Path(args.output) if args.output else Path(args.file).with_suffix(".png")
     if out.suffix.lower() != ".png":
@@ -317,8 +317,8 @@ def summary(ds: Any, scene: Any) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``heapflow`` console script."""
-    from .output import OutputFileError
-    from .runner import RunError
+    from .driver import RunError
+    from .io import OutputFileError
     from .scene import SceneError
     from .sweep import SweepError
 

@@ -7,7 +7,7 @@ import pytest
 import xarray as xr
 
 from heapflow import load_scene, run
-from heapflow.automaton import NOISE, Automaton
+from heapflow.engines.automaton import NOISE, Automaton
 
 
 def hand_automaton(

@@ -87,7 +87,7 @@ def test_run_quiet_writes_default_file(tmp_path: Path) -> None:
 
 
 def test_scene_file_path(tmp_path: Path) -> None:
-    text = (Path(__file__).parents[1] / "heapflow" / "scenes" / "glass-beads.toml").read_text()
+    text = (Path(__file__).parents[1] / "heapflow" / "scene" / "builtin" / "glass-beads.toml").read_text()
     scene = tmp_path / "mine.toml"
     scene.write_text(text)
     proc = heapflow("steady", str(scene), "-o", str(tmp_path / "m.nc"))

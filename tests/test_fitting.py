@@ -11,7 +11,7 @@ import pytest
 import xarray as xr
 
 from heapflow import SteadyModel, detect_dip, fit_profile, load_scene, steady_profile
-from heapflow.fitting import paper_form
+from heapflow.analysis.fitting import paper_form
 
 X = np.linspace(0.0005, 0.1995, 200)
 

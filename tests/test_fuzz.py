@@ -101,7 +101,7 @@ def test_cli_accepts_or_refuses_in_one_line(overrides: dict) -> None:
     assert len(lines) == 1 and lines[0].startswith("heapflow: error: "), proc.stderr
 
 
-LEAD_TOML = (__import__("pathlib").Path(__file__).parents[1] / "heapflow" / "scenes" / "lead-beads.toml").read_text()
+LEAD_TOML = (__import__("pathlib").Path(__file__).parents[1] / "heapflow" / "scene" / "builtin" / "lead-beads.toml").read_text()
 
 
 @settings(

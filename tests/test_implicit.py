@@ -9,10 +9,13 @@ from pde.solvers import Controller
 from pde.trackers.base import TrackerBase
 
 from heapflow import load_scene, run
-from heapflow.implicit import BDF2Solver, band_lu, band_solve
-from heapflow.model import HeapModel, HeapPDE
-from heapflow.stiff import PersistentBDF, StepperError
-from heapflow.trackers import SteadyTranslationTracker
+from heapflow.engines.pde import HeapPDE
+from heapflow.engines.pde.bdf2 import BDF2Solver
+from heapflow.engines.pde.persistent_bdf import PersistentBDF
+from heapflow.engines.pde.trackers import SteadyTranslationTracker
+from heapflow.model import HeapModel
+from heapflow.numerics.banded import band_lu, band_solve
+from heapflow.numerics.errors import StepperError
 
 
 def _band_storage(a: np.ndarray, kl: int, ku: int) -> np.ndarray:
@@ -100,13 +103,12 @@ def test_band_limits_hold_along_a_run(overrides: dict) -> None:
     """The narrow band that band_limits finds (and the LU and the colouring use) holds every
     nonzero of the full 23-colour Jacobian at states along a run, and the narrow colouring
     gives the same entries as the full one."""
-    from heapflow.compiled import composition
-    from heapflow.implicit import band_limits
-    from heapflow.jacobian import HALF_BAND
+    from heapflow.numerics.compiled import composition
+    from heapflow.numerics.jacobian import HALF_BAND, band_limits
 
     model = HeapModel.from_scene(load_scene("lead-beads", overrides))
     kl, ku = band_limits(model)
-    _, args = model.compiled_parts()
+    args = model.compiled_args()
     band = composition(*model.kernels).band
     states = []
 

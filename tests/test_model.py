@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 
 from heapflow import load_scene
-from heapflow.model import HeapModel, HeapPDE
-from heapflow.processes import DistributedSource, smooth_ramp, smooth_step
+from heapflow.engines.pde import HeapPDE
+from heapflow.model import HeapModel
+from heapflow.model.processes import DistributedSource, smooth_ramp, smooth_step
+from heapflow.numerics.compiled import make_evolution_rate
 
 VARIANTS = {
     "lead": ("lead-beads", {}),
@@ -53,7 +55,7 @@ def random_state(model: HeapModel, seed: int = 0) -> np.ndarray:
 def test_numba_and_numpy_right_hand_sides_agree(case: str) -> None:
     """Same arithmetic in both: agreement to a few ulps of each rate's scale."""
     model = model_of(case)
-    rhs = model.make_evolution_rate()
+    rhs = make_evolution_rate(model)
     for seed in range(3):
         state = random_state(model, seed)
         for t in (0.0, 17.0):
@@ -240,13 +242,13 @@ def test_energy_jump_steady_faces_converge_to_the_numerical_profile() -> None:
 
 def test_compositions_are_generated_modules_cached_on_disk(tmp_path, monkeypatch):
     """A composition is written once into the cache directory and gives the numpy rate (numba caches it there)."""
-    from heapflow import compiled
+    from heapflow.numerics import compiled
 
     model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 20}))
     monkeypatch.setenv("HEAPFLOW_CACHE_DIR", str(tmp_path))
     made = compiled.composition.__wrapped__(*model.kernels)  # bypass the in-process memo
     assert made.path is not None and made.path.parent == tmp_path and made.path.exists()
-    _, args = model.compiled_parts()
+    args = model.compiled_args()
     state = model.initial_state()
     np.testing.assert_allclose(made.impl(state, 0.0, *args), model.evolution_rate(state), rtol=1e-13, atol=1e-18)
     again = compiled.composition.__wrapped__(*model.kernels)
@@ -254,7 +256,7 @@ def test_compositions_are_generated_modules_cached_on_disk(tmp_path, monkeypatch
 
 
 def test_an_unwritable_cache_falls_back_to_compiling_in_memory(tmp_path, monkeypatch):
-    from heapflow import compiled
+    from heapflow.numerics import compiled
 
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
@@ -262,6 +264,6 @@ def test_an_unwritable_cache_falls_back_to_compiling_in_memory(tmp_path, monkeyp
     model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 20}))
     made = compiled.composition.__wrapped__(*model.kernels)
     assert made.path is None
-    _, args = model.compiled_parts()
+    args = model.compiled_args()
     state = model.initial_state()
     np.testing.assert_allclose(made.impl(state, 0.0, *args), model.evolution_rate(state), rtol=1e-13, atol=1e-18)

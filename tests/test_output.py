@@ -12,8 +12,8 @@ import pytest
 import xarray as xr
 
 from heapflow import OutputFileError, load_scene, open_output, scene_of, steady_profile, write_netcdf
-from heapflow.output import annotate
-from heapflow.variables import VARIABLES
+from heapflow.io import annotate
+from heapflow.io.variables import VARIABLES
 
 SCENE_CASES = {
     "lead": ("lead-beads", {}),

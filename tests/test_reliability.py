@@ -162,7 +162,8 @@ def test_a_run_too_large_to_write_is_refused_before_it_starts(tmp_path: Path) ->
 
 
 def test_the_memory_guard_uses_what_the_machine_has(monkeypatch: pytest.MonkeyPatch) -> None:
-    from heapflow import SceneError, resources
+    from heapflow import SceneError
+    from heapflow.scene import resources
 
     monkeypatch.setattr(resources, "available_memory", lambda: 40_000_000)
     scene = load_scene("lead-beads")  # 2001 snapshots x 902 values x 8 bytes = 14 MB, under half of 40 MB
@@ -176,7 +177,7 @@ def test_a_record_cut_short_does_not_count(tmp_path: Path) -> None:
     --resume stop before that record (found by the kill test above, once in several runs)."""
     import netCDF4
 
-    from heapflow.output import complete_records
+    from heapflow.io import complete_records
 
     path = tmp_path / "run.nc"
     proc = start_run(tmp_path)

@@ -11,7 +11,7 @@ import pytest
 import xarray as xr
 
 from heapflow import RunError, load_scene, run
-from heapflow.variables import VARIABLES
+from heapflow.io.variables import VARIABLES
 
 
 @pytest.fixture(scope="module")
@@ -244,7 +244,7 @@ def test_file_holds_only_requested_variables(tmp_path: Path) -> None:
 
 
 def test_interrupted_run_keeps_its_snapshots(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from heapflow import trackers
+    from heapflow.engines.pde import trackers
 
     original = trackers.SnapshotTracker.handle
     calls = {"n": 0}
@@ -265,7 +265,7 @@ def test_interrupted_run_keeps_its_snapshots(tmp_path: Path, monkeypatch: pytest
 
 
 def test_failed_run_keeps_its_snapshots_and_says_why(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from heapflow import trackers
+    from heapflow.engines.pde import trackers
 
     original = trackers.SnapshotTracker.handle
     calls = {"n": 0}
@@ -338,9 +338,10 @@ def test_persistent_bdf_does_not_restart_at_interrupts() -> None:
     """One integrator for the whole run, however many snapshots py-pde asks for."""
     from pde.solvers import Controller
 
-    from heapflow.model import HeapModel, HeapPDE
-    from heapflow.solvers import jacobian_sparsity
-    from heapflow.stiff import PersistentBDF
+    from heapflow.engines.pde import HeapPDE
+    from heapflow.engines.pde.persistent_bdf import PersistentBDF
+    from heapflow.model import HeapModel
+    from heapflow.numerics.jacobian import jacobian_sparsity
 
     scene = load_scene("lead-beads", {"numerics.nx": 20})
     model = HeapModel.from_scene(scene)
@@ -350,7 +351,7 @@ def test_persistent_bdf_does_not_restart_at_interrupts() -> None:
     state = Controller(solver, t_range=100.0, tracker=[]).run(state)
     fine = pde.make_state()
     fine_solver = PersistentBDF(pde, sparsity=jacobian_sparsity(model))
-    from heapflow.trackers import SteadyTranslationTracker
+    from heapflow.engines.pde.trackers import SteadyTranslationTracker
 
     fine = Controller(fine_solver, t_range=100.0, tracker=[SteadyTranslationTracker(model, 1.0, 1e-30)]).run(fine)
     assert solver.info["restarts"] == 1 and fine_solver.info["restarts"] == 1

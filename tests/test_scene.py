@@ -177,7 +177,7 @@ def _write(tmp_path: Path, text: str) -> Path:
     return path
 
 
-LEAD_TOML = (Path(__file__).parents[1] / "heapflow" / "scenes" / "lead-beads.toml").read_text()
+LEAD_TOML = (Path(__file__).parents[1] / "heapflow" / "scene" / "builtin" / "lead-beads.toml").read_text()
 
 
 @pytest.mark.parametrize(

@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 from heapflow import RunError, SceneError, load_scene, run
-from heapflow.jacobian import make_jacobian
+from heapflow.engines.pde.solvers import explicit_step_limit
+from heapflow.engines.pde.trackers import MASS_TOLERANCE, ConservationError, SnapshotTracker
 from heapflow.model import HeapModel
+from heapflow.numerics.jacobian import make_jacobian
 from heapflow.scene import SCHEMA
-from heapflow.solvers import explicit_step_limit
-from heapflow.trackers import MASS_TOLERANCE, ConservationError, SnapshotTracker
 
 ROOT = Path(__file__).resolve().parents[1]
 HEAPFLOW = (sys.executable, "-m", "heapflow")

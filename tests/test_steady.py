@@ -160,7 +160,7 @@ def test_series_switch_is_seamless(sign: int) -> None:
     The quotient loses log10(1/(q s)) = 2 digits there, so they agree to ~1e-14.
     Real (sign 1) and complex (sign -1) sides of the degenerate point.
     """
-    from heapflow import steady
+    from heapflow.model import steady
 
     r = 0.5
     m = model(r, degenerate_gamma(r) * (1 - sign * 1e-6))  # |q| ~ 3.5e-4

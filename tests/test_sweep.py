@@ -16,8 +16,8 @@ import pytest
 import xarray as xr
 
 from heapflow import OutputFileError, SceneError, load_scene, run
+from heapflow.io.variables import VARIABLES
 from heapflow.sweep import RESULTS, STATUS, combine, parse_vary, plan, store_path, sweep
-from heapflow.variables import VARIABLES
 
 #: Fast members: 20 cells reach the steady state in about 0.6 s of one core.
 FAST = {"numerics.nx": 20}

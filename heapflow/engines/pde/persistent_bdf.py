@@ -23,20 +23,11 @@ from typing import Any
 import numpy as np
 from pde.solvers.base import SolverBase
 
-__all__ = ["PersistentBDF", "StepperError", "step_budget_exceeded"]
+from ...numerics.compiled import compiled_parts
+from ...numerics.errors import StepperError, step_budget_exceeded
+from ...numerics.jacobian import make_jacobian
 
-
-class StepperError(RuntimeError):
-    """The integrator failed (step size too small, or the state became non-finite)."""
-
-
-def step_budget_exceeded(max_steps: int | None, t: float, step: float) -> StepperError:
-    """The error of a stepper that has used up ``numerics.max_steps`` by time ``t`` (s)."""
-    return StepperError(
-        f"numerics.max_steps: {max_steps} steps taken by t = {t:g} s (step {step:.3g} s); the scene is stiffer "
-        "than the solver gets through in that budget: raise numerics.max_steps, coarsen numerics.nx or loosen "
-        "numerics.rtol"
-    )
+__all__ = ["PersistentBDF"]
 
 
 class PersistentBDF(SolverBase):
@@ -49,7 +40,7 @@ class PersistentBDF(SolverBase):
             when the Jacobian is left to scipy's grouped finite differences.
         max_steps: steps allowed in the whole run (None: no limit); more raise :class:`StepperError`.
         compiled_jacobian: for a heapflow PDE, build the Jacobian with the compiled coloured
-            finite differences of :mod:`heapflow.jacobian` (mass-exact) instead of scipy's ``num_jac``.
+            finite differences of :mod:`heapflow.numerics.jacobian` (mass-exact) instead of scipy's ``num_jac``.
         backend: py-pde backend for the right-hand side ("numba" by default).
     """
 
@@ -73,11 +64,9 @@ class PersistentBDF(SolverBase):
         self.max_steps = max_steps
 
     def _jacobian(self) -> tuple[Any, dict[str, int]]:
-        """The model's compiled Jacobian (:mod:`heapflow.jacobian`) when the PDE is heapflow's, else None."""
+        """The model's compiled Jacobian (:mod:`heapflow.numerics.jacobian`) when the PDE is heapflow's, else None."""
         if not self.compiled_jacobian or not hasattr(self.pde, "model"):
             return None, {}
-        from .jacobian import make_jacobian
-
         return make_jacobian(self.pde.model)
 
     def make_stepper(self, state: Any, dt: float | None = None) -> Any:
@@ -88,7 +77,7 @@ class PersistentBDF(SolverBase):
         rhs: Any
         if model is not None and self.backend.name == "numba":
             # the memoised compiled composition itself: no per-run wrapper to compile (0.2 s a run)
-            impl, args = model.compiled_parts()
+            impl, args = compiled_parts(model)
 
             def rhs(data: np.ndarray, t: float) -> Any:
                 return impl(data, t, *args)

@@ -18,7 +18,7 @@ import numpy as np
 from pde.trackers.base import FinishedSimulation, TrackerBase
 
 if TYPE_CHECKING:
-    from .model import HeapModel
+    from ...model import HeapModel
 
 __all__ = [
     "ConservationError",

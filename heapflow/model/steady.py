@@ -43,9 +43,9 @@ from scipy import special
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike, NDArray
 
-    from .scene import Scene
+    from ..scene import Scene
 
-__all__ = ["EnergyJumpModel", "SteadyModel", "steady_model", "steady_profile"]
+__all__ = ["EnergyJumpModel", "SteadyModel", "steady_model"]
 
 #: Below this |q| s the difference quotient b of the integrated exponential is
 #: summed as a series; there the direct quotient would lose up to
@@ -312,29 +312,3 @@ def steady_model(scene: Scene) -> SteadyModel:
     if scene.material.jump_law == "energy":
         return EnergyJumpModel.from_scene(scene)
     return SteadyModel.from_scene(scene)
-
-
-def steady_profile(scene: Scene):  # -> xarray.Dataset (imported lazily by callers)
-    """The steady profile of ``scene`` on its cell, as an xarray Dataset.
-
-    For ``material.jump_law = "constant"`` the closed form; for ``"energy"`` the
-    numerical solution of :class:`EnergyJumpModel` (the attribute ``steady_solution``
-    says which).
-
-    Variables: ``height`` (m, relative to the surface at the source),
-    ``energy`` (m) and ``slope`` (downhill slope away from the source) on ``x``,
-    with the coordinate ``distance``; scalars ``theta_c``, ``xi_plus``,
-    ``xi_minus``, the eigenvalues' real and imaginary parts, and (complex regime
-    only) ``wavelength``.  The source is treated as a point: the closed form
-    knows no funnel radius.
-    """
-    from . import output
-    from .grid import CellGrid
-    from .resources import check_resources
-
-    check_resources(scene, "steady")
-
-    grid = CellGrid.from_scene(scene)
-    model = steady_model(scene)
-    fields = model.solve(grid.distance)
-    return output.steady_dataset(scene, grid, model, fields)

@@ -1,20 +1,10 @@
-"""Datasets and netCDF files: the CF-clean output layer.
-
-Every output is an :class:`xarray.Dataset` whose variables are declared in
-:mod:`heapflow.variables`; :func:`annotate` gives each one ``units``,
-``long_name`` and ``comment``, and :func:`global_attributes` records the
-conventions, the history, the heapflow version and the complete scene (as
-TOML), so that a file alone reproduces its run.  ``docs/output.md`` documents
-the schema.
-"""
+"""Snapshots streamed during a run: to a growing netCDF file that survives a kill, or to memory."""
 
 from __future__ import annotations
 
 import contextlib
-import datetime as _dt
 import os
 import signal
-import tempfile
 import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -22,174 +12,12 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import xarray as xr
 
-from .variables import VARIABLES
+from .netcdf import OutputFileError, annotate, complete_records, declared_attributes, partial_path, write_netcdf
 
 if TYPE_CHECKING:
-    from .grid import CellGrid
-    from .scene import Scene
-    from .steady import SteadyModel
+    from ..model.grid import CellGrid
 
-__all__ = [
-    "OutputFileError",
-    "annotate",
-    "global_attributes",
-    "open_output",
-    "scene_of",
-    "steady_dataset",
-    "write_netcdf",
-]
-
-CONVENTIONS = "CF-1.11"
-REFERENCE = (
-    'Y. Grasselli, H. J. Herrmann, G. Oron, S. Zapperi, "Effect of impact energy on the shape of granular heaps"'
-)
-
-
-class OutputFileError(ValueError):
-    """A file that is missing, unreadable, corrupt or not written by heapflow."""
-
-
-def _version() -> str:
-    from . import __version__
-
-    return __version__
-
-
-def history_line(command: str) -> str:
-    """One CF history entry: UTC time stamp and the command that made the data."""
-    now = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-    return f"{now} {command}"
-
-
-def global_attributes(scene: Scene, title: str, product: str) -> dict[str, str]:
-    """CF global attributes for a file made from ``scene`` (history names the Python call;
-    the command line replaces it with the command as typed)."""
-    return {
-        "Conventions": CONVENTIONS,
-        "title": title,
-        "institution": "heapflow",
-        "source": f"heapflow {_version()}",
-        "history": history_line(f"heapflow.{product}(load_scene({scene.name!r}))"),
-        "references": REFERENCE,
-        "product": product,
-        "scene_name": scene.name,
-        "scene": scene.to_toml(),
-    }
-
-
-def declared_attributes(name: str) -> dict[str, str]:
-    """units, long_name and comment of a variable from the registry; KeyError if it is not declared."""
-    try:
-        decl = VARIABLES[name]
-    except KeyError:
-        raise KeyError(f"variable {name!r} is not declared in heapflow.variables.VARIABLES") from None
-    return {"units": decl.units, "long_name": decl.long_name, "comment": decl.comment}
-
-
-def annotate(ds: xr.Dataset) -> xr.Dataset:
-    """Copy units, long_name and comment of every variable from the registry.
-
-    Raises ``KeyError`` for a variable that :mod:`heapflow.variables` does not declare.
-    """
-    for name in list(ds.variables):
-        ds[name].attrs.update(declared_attributes(str(name)))
-    return ds
-
-
-def _select_fields(scene: Scene, fields: dict[str, Any]) -> dict[str, Any]:
-    return {name: fields[name] for name in scene.output.variables if name in fields}
-
-
-def steady_dataset(scene: Scene, grid: CellGrid, model: SteadyModel, fields: dict[str, np.ndarray]) -> xr.Dataset:
-    """Dataset of the analytic steady profile (see :func:`heapflow.steady_profile`)."""
-    coords = {"x": ("x", grid.x), "distance": ("x", grid.distance)}
-    data: dict[str, Any] = {name: ("x", values) for name, values in _select_fields(scene, fields).items()}
-    lam_plus, lam_minus = model.eigenvalues
-    data.update(
-        theta_c=model.theta_c,
-        xi_plus=model.xi_plus,
-        xi_minus=model.xi_minus,
-        eigenvalue_plus_real=lam_plus.real,
-        eigenvalue_plus_imag=lam_plus.imag,
-        eigenvalue_minus_real=lam_minus.real,
-        eigenvalue_minus_imag=lam_minus.imag,
-    )
-    if model.wavelength is not None:
-        data["wavelength"] = model.wavelength
-    ds = xr.Dataset(data, coords=coords)
-    ds.attrs.update(global_attributes(scene, f"heapflow analytic steady profile: {scene.name}", "steady_profile"))
-    ds.attrs["regime"] = model.regime
-    if scene.material.jump_law == "energy":
-        ds.attrs["steady_solution"] = (
-            "numerical: solve_ivp DOP853 of the ODEs with delta(e) = jump_length + jump_growth * e; "
-            "theta_c, eigenvalues and decay lengths are the far field's, with delta(u)"
-        )
-    else:
-        ds.attrs["steady_solution"] = "closed form"
-    return annotate(ds)
-
-
-def _encoding(ds: xr.Dataset) -> dict[str, dict[str, Any]]:
-    enc: dict[str, dict[str, Any]] = {}
-    for name in ds.variables:
-        enc[str(name)] = {"_FillValue": None}
-    return enc
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def write_netcdf(ds: xr.Dataset, path: str | os.PathLike[str]) -> Path:
-    """Write ``ds`` to a netCDF4 file; the file appears complete or not at all.
-
-    The data go to a temporary file in the same folder that is renamed into
-    place, so an interrupted write never leaves a truncated file at ``path``.
-    """
-    target = Path(path)
-    folder = target.parent if str(target.parent) else Path(".")
-    if not folder.is_dir():
-        raise OutputFileError(f"output {str(target)!r}: folder {str(folder)!r} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".part", dir=folder)
-    os.close(fd)
-    try:
-        ds.to_netcdf(tmp, format="NETCDF4", engine="netcdf4", encoding=_encoding(ds))
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp made it 0600; give it a normal file's mode
-        os.replace(tmp, target)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return target
-
-
-def open_output(path: str | os.PathLike[str]) -> xr.Dataset:
-    """Open a heapflow netCDF file, with a one-line error for anything else."""
-    p = Path(path)
-    if not p.is_file():
-        raise OutputFileError(f"file {str(p)!r}: not found")
-    try:
-        ds = xr.open_dataset(p, engine="netcdf4")
-    except Exception as exc:  # netCDF4 raises OSError, ValueError, RuntimeError...
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise OutputFileError(f"file {str(p)!r}: not a readable netCDF file ({first})") from None
-    if "scene" not in ds.attrs or not str(ds.attrs.get("source", "")).startswith("heapflow"):
-        ds.close()
-        raise OutputFileError(f"file {str(p)!r}: not a heapflow file (no 'scene' and 'source' attributes)")
-    if "t" in ds.dims:  # a partial file of a killed run may end in a record cut short
-        complete = complete_records(ds["t"].values)
-        if complete < ds.sizes["t"]:
-            ds = ds.isel(t=slice(0, complete))
-    return ds
-
-
-def scene_of(ds: xr.Dataset) -> Scene:
-    """The scene recorded in a heapflow Dataset's ``scene`` attribute."""
-    from .scene import scene_from_toml
-
-    return scene_from_toml(str(ds.attrs["scene"]), name=str(ds.attrs.get("scene_name", "<file>")))
-
+__all__ = ["TIME_SERIES", "SnapshotFile", "SnapshotMemory", "finish_run"]
 
 # --------------------------------------------------------------------------
 # time series: snapshots streamed during a run
@@ -383,22 +211,6 @@ def finish_run(
         ds[name] = (dims, values)
     ds.attrs.update(attrs)
     return annotate(ds)
-
-
-def complete_records(times: Any) -> int:
-    """How many leading records of a partial file are complete: their times finite, below the
-    netCDF fill value and increasing."""
-    t: np.ndarray = np.ma.filled(np.ma.asarray(times, dtype=float), np.nan)
-    ok = np.isfinite(t) & (np.abs(t) < 1e30)
-    if t.size > 1:
-        ok[1:] &= np.diff(t) > 0
-    bad = np.flatnonzero(~ok)
-    return int(bad[0]) if bad.size else int(t.size)
-
-
-def partial_path(path: Path) -> Path:
-    """Where a run writes until it ends: ``FILE.nc.part``."""
-    return path.with_name(path.name + ".part")
 
 
 class SnapshotMemory:

@@ -5,7 +5,7 @@ A scene is a TOML file with the sections ``[material]``, ``[source]``, ``[cell]`
 ``description``).  SI units throughout (m, s); energies per unit weight are
 heights in m, as in the paper after dividing by ``m g``.
 
-Built-in scenes ship in ``heapflow/scenes/*.toml`` and are named by their file
+Built-in scenes ship in ``heapflow/scene/builtin/*.toml`` and are named by their file
 stem.  Every key is declared once in :data:`SCHEMA` with its type, its allowed
 values, its unit and a description; unknown keys are errors, so that a typo
 never passes silently.
@@ -547,7 +547,7 @@ def parse_override(text: str) -> tuple[str, Any]:
 def builtin_scenes() -> dict[str, str]:
     """Built-in scene names mapped to their titles."""
     out = {}
-    for entry in sorted(resources.files("heapflow.scenes").iterdir(), key=lambda p: p.name):
+    for entry in sorted(resources.files("heapflow.scene.builtin").iterdir(), key=lambda p: p.name):
         if entry.name.endswith(".toml"):
             data = tomllib.loads(entry.read_text(encoding="utf-8"))
             out[entry.name[: -len(".toml")]] = str(data.get("title", ""))
@@ -557,7 +557,7 @@ def builtin_scenes() -> dict[str, str]:
 def _read_source(name_or_path: str | Path) -> tuple[str, str, str]:
     """Return (name, origin, text) of a built-in scene or a TOML file."""
     text_name = str(name_or_path)
-    builtin = resources.files("heapflow.scenes").joinpath(f"{text_name}.toml")
+    builtin = resources.files("heapflow.scene.builtin").joinpath(f"{text_name}.toml")
     if isinstance(name_or_path, str) and "/" not in text_name and not text_name.endswith(".toml"):
         if builtin.is_file():
             return text_name, f"built-in scene {text_name}", builtin.read_text(encoding="utf-8")

@@ -51,8 +51,8 @@ def plot_fit(ax: Any, profile: xr.DataArray, fit: xr.Dataset) -> None:
 def plot_file(path: str | Path, out: str | Path, snapshots: int = 8) -> Path:
     """Write a PNG: the height profiles at ``snapshots`` times, and the steady shape (or the last
     profile) with the paper's form fitted to it."""
+    from ..io import open_output
     from .fitting import fit_profile
-    from .output import open_output
 
     plt = _pyplot()
     with open_output(path) as ds:

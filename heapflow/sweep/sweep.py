@@ -31,8 +31,20 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import xarray as xr
 
-from .output import OutputFileError, declared_attributes, global_attributes, history_line, write_netcdf
-from .scene import SCHEMA, TOP_LEVEL, KeySpec, Scene, SceneError, _coerce, load_scene, parse_override
+from ..driver import run
+from ..io import OutputFileError, declared_attributes, global_attributes, history_line, write_netcdf
+from ..scene import (
+    SCHEMA,
+    TOP_LEVEL,
+    KeySpec,
+    Scene,
+    SceneError,
+    check_resources,
+    load_scene,
+    parse_override,
+    scene_from_toml,
+)
+from ..scene.scene import _coerce
 
 if TYPE_CHECKING:
     from distributed import Client
@@ -153,8 +165,6 @@ class Member:
 def plan(scene: Scene, vary: Mapping[str, Sequence[Any]]) -> tuple[dict[str, list[Any]], list[Member]]:
     """The checked values and every member of the sweep, each member's scene validated and its
     resources checked (as :func:`heapflow.run` will), so that a bad member is refused before any run."""
-    from .resources import check_resources
-
     values = _check_vary(vary)
     keys = list(values)
     shape = tuple(len(values[k]) for k in keys)
@@ -177,9 +187,6 @@ def run_member(scene_toml: str, name: str, path: str | None) -> dict[str, Any]:
 
     The scene travels as TOML text; ``path``, when given, receives the member's full run file.
     """
-    from .runner import run
-    from .scene import scene_from_toml
-
     started = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:  # kept with the member, not printed by its worker
         warnings.simplefilter("always")

@@ -20,15 +20,23 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import xarray as xr
+from pde.solvers import Controller
 from pde.trackers.base import TrackerBase
 
-from .analysis import fit_translation, mass_balance_error, shape_deviation
-from .model import HeapModel, HeapPDE
-from .output import OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
-from .resources import check_resources
-from .solvers import check_explicit_step, make_solver
-from .steady import steady_profile
-from .trackers import FunnelTracker, ProgressTracker, SnapshotTracker, SteadyTranslationTracker
+from .analysis import fit_translation, mass_balance_error, shape_deviation, steady_profile
+from .engines.automaton import Automaton, downhill_slope
+from .engines.pde import (
+    FunnelTracker,
+    HeapPDE,
+    ProgressTracker,
+    SnapshotTracker,
+    SteadyTranslationTracker,
+    check_explicit_step,
+    make_solver,
+)
+from .io import OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
+from .model import CellGrid, HeapModel
+from .scene import check_resources
 
 if TYPE_CHECKING:
     from .scene import Scene
@@ -95,13 +103,9 @@ def run(
     """
     check_resources(scene, "run")
     if scene.engine == "automaton":
-        from .automaton import run_automaton
-
         if resume:
             raise OutputFileError("--resume: automaton runs are not resumable (they take seconds); run again")
         return run_automaton(scene, path, progress=progress, history=history, overwrite=overwrite)
-    from pde.solvers import Controller
-
     model = HeapModel.from_scene(scene)
     check_explicit_step(model, scene)  # before any file is touched
     pde = HeapPDE(model)
@@ -220,3 +224,93 @@ class _HistoryTracker(TrackerBase):
 
     def handle(self, field: Any, t: float) -> None:
         self.history.add(t, field.data)
+
+
+def run_automaton(
+    scene: Scene,
+    path: str | os.PathLike[str] | None = None,
+    *,
+    progress: bool = False,
+    history: str | None = None,
+    overwrite: bool = False,
+) -> xr.Dataset:
+    """Run the automaton of ``scene``: snapshots every ``automaton.snapshot_every`` grains.
+
+    Time is the grain count turned into seconds through the flux,
+    ``t = grains * delta^2 / W``.  The derived results come from the same
+    analysis as the PDE's, over the last half of the snapshots.
+    """
+    auto = Automaton.from_scene(scene)
+    delta = scene.material.jump_length
+    grid = CellGrid(
+        width=auto.columns * delta,
+        nx=auto.columns,
+        source_x=0.5 * auto.columns * delta if scene.source.position == "center" else 0.0,
+    )
+    names = tuple(n for n in scene.output.variables if n in ("height", "slope"))
+    unavailable = [n for n in scene.output.variables if n not in names]
+    attrs = global_attributes(scene, f"heapflow automaton run: {scene.name}", "run")
+    if history:
+        attrs["history"] = history
+    sink: Any = SnapshotFile(path, attrs, grid, names, overwrite=overwrite) if path else SnapshotMemory(names)
+    grain_time = delta * delta / scene.source.flux
+    every = scene.automaton.snapshot_every
+    total = scene.automaton.grains
+    n_snap = total // every
+    window: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=max(2, (n_snap + 2) // 2))
+    times, areas = [], []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=total, unit="grain", desc="heapflow automaton", disable=None, mininterval=0.5)
+
+    def snapshot() -> None:
+        t = auto.poured * grain_time
+        h = auto.height()
+        fields = {"height": h}
+        if "slope" in names:
+            fields["slope"] = downhill_slope(h, grid)
+        sink.append(t, fields)
+        times.append(t)
+        areas.append(float(h.sum() * delta))
+        window.append((t, h.copy()))
+
+    started = time.perf_counter()
+    reason = f"poured automaton.grains = {total} grains"
+    try:
+        snapshot()
+        while auto.poured + every <= total:
+            auto.pour(every)
+            snapshot()
+            if bar is not None:
+                bar.update(every)
+    except KeyboardInterrupt:
+        reason = f"User interrupted simulation after {auto.poured} grains"
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - started
+    derived: dict[str, tuple[tuple[str, ...], Any]] = {}
+    if scene.cell.boundary == "walls":
+        derived["mass_balance_error"] = ((), mass_balance_error(times, areas, scene.source.flux))
+    if len(window) >= 2:
+        heights = xr.DataArray(
+            np.array([w[1] for w in window]), dims=("t", "x"), coords={"t": [w[0] for w in window], "x": grid.x}
+        )
+        fit = fit_translation(heights)
+        derived["translation_speed"] = ((), fit.speed)
+        derived["steady_shape"] = (("x",), fit.shape.values)
+        derived["translation_residual"] = ((), fit.residual)
+    run_attrs = {
+        "stop_reason": reason,
+        "engine": "automaton",
+        "steady_window": f"the last half of the snapshots, t >= {window[0][0]:g} s",
+        "grains_poured": str(auto.poured),
+        "grain_jumps": str(auto.jumps),
+        "grains_out": str(auto.outflow),
+        "wall_time_seconds": f"{wall:.3f}",
+    }
+    if unavailable:
+        run_attrs["unavailable_variables"] = ", ".join(unavailable)
+    return finish_run(sink, grid, derived, {**attrs, **run_attrs})

@@ -10,9 +10,9 @@ critical slope variable on the faces downstream of them (see
 :mod:`heapflow.processes`).
 
 Two implementations of the same right-hand side: :meth:`HeapModel.evolution_rate`
-in numpy, readable, and :meth:`HeapModel.make_evolution_rate`, a numba function
-composed from the processes' compiled kernels; a test checks that they agree.
-:class:`HeapPDE` hands either to py-pde.
+in numpy, readable, and :func:`heapflow.numerics.compiled.make_evolution_rate`, a numba function
+composed from the processes' compiled kernels (:attr:`HeapModel.kernels`); a test checks that they agree.
+:class:`heapflow.engines.pde.pde.HeapPDE` hands either to py-pde.
 """
 
 from __future__ import annotations
@@ -20,7 +20,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-import numba as nb
 import numpy as np
 
 from .grid import CellGrid
@@ -41,9 +40,9 @@ from .processes import (
 if TYPE_CHECKING:
     from numpy.typing import NDArray
 
-    from .scene import Scene
+    from ..scene import Scene
 
-__all__ = ["Domain", "HeapModel", "HeapPDE"]
+__all__ = ["FIELDS", "Domain", "HeapModel"]
 
 FIELDS = ("height", "energy", "critical_slope")
 
@@ -181,15 +180,13 @@ class HeapModel:
             type(self.source).cell_kernel,
         )
 
-    def compiled_parts(self) -> tuple[Any, tuple[Any, ...]]:
-        """``(impl, args)`` with ``impl(state, t, *args)`` the compiled right-hand side.
+    def compiled_args(self) -> tuple[Any, ...]:
+        """This model's parameters, in the order the compiled right-hand side takes them after ``(state, t)``.
 
-        ``impl`` is compiled once per combination of kernels and cached on disk
-        (:mod:`heapflow.compiled`); ``args`` holds this model's parameters.
-        Compiled integrators call it directly.
+        :func:`heapflow.numerics.compiled.compiled_parts` pairs them with the composition of
+        :attr:`kernels`.
         """
-        impl = _compose(*self.kernels)
-        args = (
+        return (
             float(self.domain.dx),
             self.energy.params,
             self.closure.params,
@@ -200,17 +197,6 @@ class HeapModel:
             self.edge.params,
             float(self.source.face_flux),
         )
-        return impl, args
-
-    def make_evolution_rate(self) -> Any:
-        """A numba-compiled ``rhs(state, t)`` equal to :meth:`evolution_rate` (wraps :meth:`compiled_parts`)."""
-        impl, (dx, pe, pc, pf, pin, psrc, weights, pedge, q0) = self.compiled_parts()
-
-        @nb.njit
-        def rhs(state, t):  # pragma: no cover - compiled
-            return impl(state, t, dx, pe, pc, pf, pin, psrc, weights, pedge, q0)
-
-        return rhs
 
     # -- state and output ----------------------------------------------------------
 
@@ -253,65 +239,3 @@ class HeapModel:
             s, _ = self.face_slopes(h, self.closure.referred(e, g))
             out["slope"] = self.domain.to_cell(0.5 * (s[1:] + s[:-1]))
         return out
-
-
-def _compose(*kernels: Any) -> Any:
-    """The compiled right-hand side for one combination of process kernels (:mod:`heapflow.compiled`)."""
-    from .compiled import composition
-
-    return composition(*kernels).impl
-
-
-# --------------------------------------------------------------------------
-# py-pde
-# --------------------------------------------------------------------------
-
-
-def _pde_base() -> type:
-    from pde.pdes.base import PDEBase
-
-    return PDEBase
-
-
-class HeapPDE(_pde_base()):  # type: ignore[misc]
-    """py-pde face of a :class:`HeapModel`: a PDE over a FieldCollection (height, energy, critical_slope).
-
-    py-pde's numpy backend calls :meth:`evolution_rate`; its numba backend
-    compiles :meth:`make_evolution_rate`.
-    """
-
-    explicit_time_dependence = True
-    complex_valued = False
-
-    def __init__(self, model: HeapModel) -> None:
-        super().__init__()
-        self.model = model
-
-    def make_state(self, data: NDArray[np.float64] | None = None) -> Any:
-        """A py-pde FieldCollection holding the model state (the initial state by default)."""
-        from pde import CartesianGrid, FieldCollection, ScalarField
-
-        grid = CartesianGrid([(0.0, self.model.domain.length)], self.model.domain.n)
-        values = self.model.initial_state() if data is None else data
-        return FieldCollection([ScalarField(grid, values[i], label=name) for i, name in enumerate(FIELDS)])
-
-    def evolution_rate(self, state: Any, t: float = 0.0) -> Any:
-        rate = state.copy()
-        rate.data[:] = self.model.evolution_rate(state.data, t)
-        return rate
-
-    def jacobian_sparsity(self) -> Any:
-        """Structural nonzeros of the Jacobian, for implicit steppers (:func:`heapflow.solvers.jacobian_sparsity`)."""
-        from .solvers import jacobian_sparsity
-
-        return jacobian_sparsity(self.model)
-
-    def make_evolution_rate(self, state: Any, backend: Any) -> Any:
-        if getattr(backend, "name", str(backend)) == "numba":
-            return self.model.make_evolution_rate()
-        model = self.model
-
-        def rhs(state_data: NDArray[np.float64], t: float) -> NDArray[np.float64]:
-            return model.evolution_rate(state_data, t)
-
-        return rhs

@@ -1,6 +1,6 @@
 r"""The heap model's Jacobian ``d(rate)/d(state)``, by compiled coloured finite differences.
 
-Every rate depends on cells at most three apart (:func:`heapflow.solvers.jacobian_sparsity`),
+Every rate depends on cells at most three apart (:func:`jacobian_sparsity`),
 so in the interleaved ordering ``(h_c, e_c, g_c)`` the Jacobian is banded with
 ``b = 11`` sub- and super-diagonals and ``2 b + 1 = 23`` groups of columns that
 share no row: 23 right-hand-side calls build it (Curtis, Powell and Reid 1974).
@@ -31,10 +31,24 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["HALF_BAND", "make_jacobian"]
+from .compiled import composition
+
+__all__ = ["HALF_BAND", "band_limits", "jacobian_sparsity", "make_jacobian"]
 
 #: Half bandwidth in the interleaved ordering: three fields, rates reach cells at most three apart.
 HALF_BAND = 3 * 3 + 2
+
+
+def jacobian_sparsity(model: Any) -> sp.csr_matrix:
+    """Structural nonzeros of d(rate)/d(state): every block couples cells at most three apart.
+
+    (Face slopes reach one cell each way, the energy and closure one face
+    upstream, and the wall's linear extrapolation two cells back.)
+    """
+    n = model.domain.n
+    offsets = [k for k in range(-3, 4) if abs(k) < n]
+    band = sp.diags([np.ones(n - abs(k)) for k in offsets], offsets)
+    return sp.bmat([[band] * 3] * 3).tocsr()
 
 
 def make_jacobian(model: Any) -> tuple[Any, dict[str, int]]:
@@ -42,9 +56,7 @@ def make_jacobian(model: Any) -> tuple[Any, dict[str, int]]:
 
     ``counts["rhs_evaluations"]`` adds up the right-hand-side calls spent on it.
     """
-    from .compiled import composition
-
-    _, args = model.compiled_parts()
+    args = model.compiled_args()
     band = composition(*model.kernels).band
     nf, n = 3, model.domain.n
     m = nf * n
@@ -71,3 +83,38 @@ def make_jacobian(model: Any) -> tuple[Any, dict[str, int]]:
         return sp.csc_matrix((data, indices, indptr), shape=(m, m))
 
     return jac, counts
+
+
+def band_limits(model: Any, probes: int = 4, seed: int = 0) -> tuple[int, int]:
+    """``(kl, ku)``: the sub- and super-diagonals of the model's Jacobian in the interleaved ordering.
+
+    The coloured differences cover ``|i - j| <= 11`` (:data:`heapflow.jacobian.HALF_BAND`); the
+    rates of the default compositions reach ``-3 <= i - j <= 7``, and a narrower band makes the
+    LU with partial pivoting (fill-in ``kl + ku``) about three times cheaper.  Found by
+    differencing at random states where every face flows over a deep layer, so that every
+    dependence of the kernels is active, and never narrower than one cell each way
+    (tests/test_implicit.py checks it against the full band along runs of every variant).
+    """
+    args = model.compiled_args()
+    band = composition(*model.kernels).band
+    base = model.initial_state()
+    nf, n = base.shape
+    b = min(HALF_BAND, nf * n - 1)
+    rng = np.random.default_rng(seed)
+    # a face's flux couples the heights on both sides: the band is at least one cell each way
+    lower, upper = nf, nf
+    offsets = np.arange(-b, b + 1)
+    for _ in range(probes):
+        # slope 1/2 over a deep layer with a critical slope near zero (g ~ 1e-9): every face
+        # flows, inside the flow law's linear part, and every dependence of the kernels is active
+        state = base.copy()
+        relief = 0.5 * model.domain.dx * n
+        state[0] = relief * (1.0 - np.linspace(0.0, 1.0, n)) * (1.0 + 0.1 * rng.random(n)) + 0.1 * relief
+        state[1] = (np.abs(base[1]) + 1e-3) * (0.5 + rng.random(n))
+        state[2] = 1e-9 * (0.5 + rng.random(n))
+        jac = np.zeros((2 * b + 1, nf * n))
+        band(state, 0.0, args, b, jac, b, b)
+        used = offsets[(jac != 0.0).any(axis=1)]
+        if used.size:
+            lower, upper = max(lower, int(used.max())), max(upper, int(-used.min()))
+    return min(lower, b), min(upper, b)

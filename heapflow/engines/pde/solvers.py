@@ -16,26 +16,20 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
-import scipy.sparse as sp
+from pde.solvers import ScipySolver
+from pde.solvers.base import SolverBase
+
+from ...numerics.jacobian import jacobian_sparsity
+from ...scene import SceneError
+from .bdf2 import BDF2Solver
+from .persistent_bdf import PersistentBDF
 
 if TYPE_CHECKING:
-    from .model import HeapModel, HeapPDE
-    from .scene import Scene
+    from ...model import HeapModel
+    from ...scene import Scene
+    from .pde import HeapPDE
 
-__all__ = ["EXPLICIT", "check_explicit_step", "explicit_step_limit", "jacobian_sparsity", "make_solver"]
-
-
-def jacobian_sparsity(model: HeapModel) -> sp.csr_matrix:
-    """Structural nonzeros of d(rate)/d(state): every block couples cells at most three apart.
-
-    (Face slopes reach one cell each way, the energy and closure one face
-    upstream, and the wall's linear extrapolation two cells back.)
-    """
-    n = model.domain.n
-    offsets = [k for k in range(-3, 4) if abs(k) < n]
-    band = sp.diags([np.ones(n - abs(k)) for k in offsets], offsets)
-    return sp.bmat([[band] * 3] * 3).tocsr()
+__all__ = ["EXPLICIT", "check_explicit_step", "explicit_step_limit", "make_solver"]
 
 
 def explicit_step_limit(model: HeapModel) -> float:
@@ -57,8 +51,6 @@ EXPLICIT = ("euler", "runge-kutta", "adams-bashforth")
 
 def check_explicit_step(model: HeapModel, scene: Scene) -> float:
     """``numerics.dt`` for an explicit stepper, refused (SceneError) above its stability limit; 0 if unset."""
-    from .scene import SceneError
-
     dt = scene.numerics.dt
     if scene.numerics.solver not in EXPLICIT or dt == 0:
         return 0.0
@@ -75,18 +67,11 @@ def check_explicit_step(model: HeapModel, scene: Scene) -> float:
 
 def make_solver(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, float | None]:
     """The py-pde solver for the scene, and the initial step to hand to the controller."""
-    from pde.solvers import ScipySolver
-    from pde.solvers.base import SolverBase
-
     name = scene.numerics.solver
     rtol, atol = scene.numerics.rtol, scene.numerics.atol
     if name in ("auto", "bdf2"):
-        from .implicit import BDF2Solver
-
         return BDF2Solver(pde, rtol=rtol, atol=atol, max_steps=scene.numerics.max_steps), None
     if name == "persistent-bdf":
-        from .stiff import PersistentBDF
-
         return PersistentBDF(
             pde, rtol=rtol, atol=atol, sparsity=jacobian_sparsity(model), max_steps=scene.numerics.max_steps
         ), None

@@ -38,7 +38,13 @@ from pathlib import Path
 from types import ModuleType, SimpleNamespace
 from typing import Any
 
-__all__ = ["cache_dir", "composition"]
+import numba as nb
+
+from ..model import processes
+from ..model.processes import _flow_kernel
+from . import banded, bdf2
+
+__all__ = ["cache_dir", "compiled_parts", "composition", "make_evolution_rate"]
 
 BODY = """\
 import math
@@ -140,27 +146,21 @@ def cache_dir() -> Path:
 
 
 def _source(kernels: tuple[Any, ...], cache: bool) -> str:
-    from .processes import _flow_kernel
-
     lines = []
     for role, kernel in (*zip(ROLES, kernels, strict=True), ("flow_kernel", _flow_kernel)):
         function = getattr(kernel, "py_func", kernel)
         lines.append(f"from {function.__module__} import {function.__name__} as {role}")
-    from . import implicit
-
     return BODY.format(
         imports="\n".join(lines),
-        imports_implicit=f"from heapflow.implicit import {', '.join(implicit.TEMPLATE_IMPORTS)}",
-        integrate=f"@nb.njit(cache={cache})\n" + implicit.template_source(),
+        imports_implicit=f"from heapflow.numerics.bdf2 import {', '.join(bdf2.TEMPLATE_IMPORTS)}",
+        integrate=f"@nb.njit(cache={cache})\n" + bdf2.template_source(),
         cache=cache,
     )
 
 
 def _fingerprint(source: str) -> str:
-    from . import implicit, processes
-
     digest = hashlib.sha256(source.encode())
-    for file in (processes.__file__, implicit.__file__, __file__):
+    for file in (processes.__file__, bdf2.__file__, banded.__file__, __file__):
         digest.update(Path(str(file)).read_bytes())
     return digest.hexdigest()[:20]
 
@@ -197,3 +197,24 @@ def composition(*kernels: Any) -> Any:
         return SimpleNamespace(
             impl=namespace["impl"], band=namespace["band"], integrate=namespace["integrate"], path=None
         )
+
+
+def compiled_parts(model: Any) -> tuple[Any, tuple[Any, ...]]:
+    """``(impl, args)`` with ``impl(state, t, *args)`` the model's compiled right-hand side.
+
+    ``impl`` is compiled once per combination of kernels and cached on disk; ``args``
+    holds the model's parameters (:meth:`heapflow.model.HeapModel.compiled_args`).
+    Compiled integrators call it directly.
+    """
+    return composition(*model.kernels).impl, model.compiled_args()
+
+
+def make_evolution_rate(model: Any) -> Any:
+    """A numba-compiled ``rhs(state, t)`` equal to ``model.evolution_rate`` (wraps :func:`compiled_parts`)."""
+    impl, (dx, pe, pc, pf, pin, psrc, weights, pedge, q0) = compiled_parts(model)
+
+    @nb.njit
+    def rhs(state, t):  # pragma: no cover - compiled
+        return impl(state, t, dx, pe, pc, pf, pin, psrc, weights, pedge, q0)
+
+    return rhs

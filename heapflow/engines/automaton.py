@@ -43,20 +43,16 @@ run is a deterministic function of ``automaton.seed`` and can be continued.
 
 from __future__ import annotations
 
-import collections
-import os
-import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numba as nb
 import numpy as np
-import xarray as xr
 
 if TYPE_CHECKING:
-    from .scene import Scene
+    from ..scene import Scene
 
-__all__ = ["Automaton", "run_automaton"]
+__all__ = ["Automaton", "downhill_slope"]
 
 NOISE = {"none": 0, "threshold": 1, "jump": 2}
 
@@ -182,101 +178,7 @@ class Automaton:
         return self.heights * self.step
 
 
-def run_automaton(
-    scene: Scene,
-    path: str | os.PathLike[str] | None = None,
-    *,
-    progress: bool = False,
-    history: str | None = None,
-    overwrite: bool = False,
-) -> xr.Dataset:
-    """Run the automaton of ``scene``: snapshots every ``automaton.snapshot_every`` grains.
-
-    Time is the grain count turned into seconds through the flux,
-    ``t = grains * delta^2 / W``.  The derived results come from the same
-    analysis as the PDE's, over the last half of the snapshots.
-    """
-    from .analysis import fit_translation, mass_balance_error
-    from .grid import CellGrid
-    from .output import SnapshotFile, SnapshotMemory, finish_run, global_attributes
-
-    auto = Automaton.from_scene(scene)
-    delta = scene.material.jump_length
-    grid = CellGrid(
-        width=auto.columns * delta,
-        nx=auto.columns,
-        source_x=0.5 * auto.columns * delta if scene.source.position == "center" else 0.0,
-    )
-    names = tuple(n for n in scene.output.variables if n in ("height", "slope"))
-    unavailable = [n for n in scene.output.variables if n not in names]
-    attrs = global_attributes(scene, f"heapflow automaton run: {scene.name}", "run")
-    if history:
-        attrs["history"] = history
-    sink: Any = SnapshotFile(path, attrs, grid, names, overwrite=overwrite) if path else SnapshotMemory(names)
-    grain_time = delta * delta / scene.source.flux
-    every = scene.automaton.snapshot_every
-    total = scene.automaton.grains
-    n_snap = total // every
-    window: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=max(2, (n_snap + 2) // 2))
-    times, areas = [], []
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=total, unit="grain", desc="heapflow automaton", disable=None, mininterval=0.5)
-
-    def snapshot() -> None:
-        t = auto.poured * grain_time
-        h = auto.height()
-        fields = {"height": h}
-        if "slope" in names:
-            fields["slope"] = _downhill_slope(h, grid)
-        sink.append(t, fields)
-        times.append(t)
-        areas.append(float(h.sum() * delta))
-        window.append((t, h.copy()))
-
-    started = time.perf_counter()
-    reason = f"poured automaton.grains = {total} grains"
-    try:
-        snapshot()
-        while auto.poured + every <= total:
-            auto.pour(every)
-            snapshot()
-            if bar is not None:
-                bar.update(every)
-    except KeyboardInterrupt:
-        reason = f"User interrupted simulation after {auto.poured} grains"
-    finally:
-        if bar is not None:
-            bar.close()
-    wall = time.perf_counter() - started
-    derived: dict[str, tuple[tuple[str, ...], Any]] = {}
-    if scene.cell.boundary == "walls":
-        derived["mass_balance_error"] = ((), mass_balance_error(times, areas, scene.source.flux))
-    if len(window) >= 2:
-        heights = xr.DataArray(
-            np.array([w[1] for w in window]), dims=("t", "x"), coords={"t": [w[0] for w in window], "x": grid.x}
-        )
-        fit = fit_translation(heights)
-        derived["translation_speed"] = ((), fit.speed)
-        derived["steady_shape"] = (("x",), fit.shape.values)
-        derived["translation_residual"] = ((), fit.residual)
-    run_attrs = {
-        "stop_reason": reason,
-        "engine": "automaton",
-        "steady_window": f"the last half of the snapshots, t >= {window[0][0]:g} s",
-        "grains_poured": str(auto.poured),
-        "grain_jumps": str(auto.jumps),
-        "grains_out": str(auto.outflow),
-        "wall_time_seconds": f"{wall:.3f}",
-    }
-    if unavailable:
-        run_attrs["unavailable_variables"] = ", ".join(unavailable)
-    return finish_run(sink, grid, derived, {**attrs, **run_attrs})
-
-
-def _downhill_slope(h: np.ndarray, grid: Any) -> np.ndarray:
+def downhill_slope(h: np.ndarray, grid: Any) -> np.ndarray:
     """-dh/d(distance) by central differences (one-sided at the ends)."""
     slope = -np.gradient(h, grid.x)
     return np.where(grid.x < grid.source_x, -slope, slope)

@@ -3,8 +3,8 @@ r"""Variable-step BDF2 with a damped Newton method on the banded Jacobian, compi
 The heap model is stiff (the energy relaxes at ``v / delta``, 10^2 to 10^4 per
 second; the surface at ``D / dx^2``) while the heap rises at 10^-4 m/s, and its
 right-hand side switches: cells freeze and flow as the front moves, and the
-flow law's excess slope passes a C1 ramp.  :class:`BDF2Solver` (registered
-with py-pde as ``"bdf2"``) integrates, with ``w = h_n / h_{n-1}``,
+flow law's excess slope passes a C1 ramp.  :class:`heapflow.engines.pde.bdf2.BDF2Solver` (registered
+with py-pde as ``"bdf2"``) runs it; it integrates, with ``w = h_n / h_{n-1}``,
 
 .. math::  z - \frac{(1+w)^2}{1+2w} y_n + \frac{w^2}{1+2w} y_{n-1}
            = \frac{1+w}{1+2w} h_n f(t_n + h_n, z), \qquad y_{n+1} = z,
@@ -49,11 +49,10 @@ from typing import Any
 
 import numba as nb
 import numpy as np
-from pde.solvers.base import SolverBase
 
-from .stiff import StepperError, step_budget_exceeded
+from .banded import band_solve, factor_shifted
 
-__all__ = ["STATUS", "BDF2Solver", "band_lu", "band_solve", "integrate_template"]
+__all__ = ["COUNTERS", "STATUS", "integrate_template", "template_source"]
 
 #: Newton iterations before a step is given up (and retried at a quarter of the step).
 NEWTON_ITERATIONS = 25
@@ -88,92 +87,6 @@ COUNTERS = (
     "newton_iterations",
 )
 N_COUNTERS = len(COUNTERS)
-
-
-# --------------------------------------------------------------------------
-# banded LU with partial pivoting, stored by columns: ab[j, kl + ku + i - j] = A[i, j]
-# --------------------------------------------------------------------------
-
-
-@nb.njit(cache=True)
-def band_lu(ab, kl, ku, ipiv):  # pragma: no cover - compiled
-    """Factorise in place the band matrix stored as ``ab[j, kl + ku + i - j] = A[i, j]``.
-
-    LAPACK's ``dgbtf2`` with the band transposed, so every inner loop runs along
-    contiguous memory.  ``ab`` has ``2 kl + ku + 1`` columns; the first ``kl`` take
-    the fill-in of the row exchanges.  Returns 0, or ``j + 1`` when column ``j`` has
-    no nonzero pivot.
-    """
-    n = ab.shape[0]
-    kv = kl + ku
-    ju = 0
-    info = 0
-    for j in range(n):
-        km = min(kl, n - 1 - j)
-        jp = 0
-        big = abs(ab[j, kv])
-        for r in range(1, km + 1):
-            v = abs(ab[j, kv + r])
-            if v > big:
-                big = v
-                jp = r
-        ipiv[j] = j + jp
-        if ab[j, kv + jp] == 0.0:
-            if info == 0:
-                info = j + 1
-            continue
-        ju = max(ju, min(j + ku + jp, n - 1))
-        if jp != 0:
-            for c in range(j, ju + 1):
-                a = ab[c, kv + j - c]
-                ab[c, kv + j - c] = ab[c, kv + j + jp - c]
-                ab[c, kv + j + jp - c] = a
-        piv = ab[j, kv]
-        for r in range(1, km + 1):
-            ab[j, kv + r] /= piv
-        for c in range(j + 1, ju + 1):
-            u = ab[c, kv + j - c]
-            if u != 0.0:
-                base = kv + j - c
-                for r in range(1, km + 1):
-                    ab[c, base + r] -= ab[j, kv + r] * u
-    return info
-
-
-@nb.njit(cache=True)
-def band_solve(ab, kl, ku, ipiv, b):  # pragma: no cover - compiled
-    """Solve ``A x = b`` in place with the factors from :func:`band_lu` (``dgbtrs``)."""
-    n = ab.shape[0]
-    kv = kl + ku
-    for j in range(n):
-        km = min(kl, n - 1 - j)
-        p = ipiv[j]
-        if p != j:
-            t = b[p]
-            b[p] = b[j]
-            b[j] = t
-        bj = b[j]
-        for r in range(1, km + 1):
-            b[j + r] -= ab[j, kv + r] * bj
-    for j in range(n - 1, -1, -1):
-        b[j] /= ab[j, kv]
-        bj = b[j]
-        lo = max(0, j - kv)
-        for i in range(lo, j):
-            b[i] -= ab[j, kv + i - j] * bj
-
-
-@nb.njit(cache=True)
-def factor_shifted(jac, b, h, ab, kl, ku, ipiv):  # pragma: no cover - compiled
-    """``ab <- LU(I - h J)``, ``J`` the band ``-ku <= i - j <= kl`` of ``jac[b + i - j, j]``; band_lu's info."""
-    m = jac.shape[1]
-    kv = kl + ku
-    ab[:, :] = 0.0
-    for j in range(m):
-        for i in range(max(0, j - ku), min(m - 1, j + kl) + 1):
-            ab[j, kv + i - j] = -h * jac[b + i - j, j]
-        ab[j, kv] += 1.0
-    return band_lu(ab, kl, ku, ipiv)
 
 
 @nb.njit(cache=True)
@@ -499,142 +412,3 @@ TEMPLATE_IMPORTS = (
     "NEWTON_ITERATIONS LINE_SEARCH_HALVINGS REFACTOR_RATIO NEWTON_TOL "
     "T TAU H_PREV H_PREV2 GAMMA_LU HISTORY FRESH STARTED"
 ).split()
-
-
-# --------------------------------------------------------------------------
-# py-pde
-# --------------------------------------------------------------------------
-
-
-def band_limits(model: Any, probes: int = 4, seed: int = 0) -> tuple[int, int]:
-    """``(kl, ku)``: the sub- and super-diagonals of the model's Jacobian in the interleaved ordering.
-
-    The coloured differences cover ``|i - j| <= 11`` (:data:`heapflow.jacobian.HALF_BAND`); the
-    rates of the default compositions reach ``-3 <= i - j <= 7``, and a narrower band makes the
-    LU with partial pivoting (fill-in ``kl + ku``) about three times cheaper.  Found by
-    differencing at random states where every face flows over a deep layer, so that every
-    dependence of the kernels is active, and never narrower than one cell each way
-    (tests/test_implicit.py checks it against the full band along runs of every variant).
-    """
-    from .compiled import composition
-    from .jacobian import HALF_BAND
-
-    _, args = model.compiled_parts()
-    band = composition(*model.kernels).band
-    base = model.initial_state()
-    nf, n = base.shape
-    b = min(HALF_BAND, nf * n - 1)
-    rng = np.random.default_rng(seed)
-    # a face's flux couples the heights on both sides: the band is at least one cell each way
-    lower, upper = nf, nf
-    offsets = np.arange(-b, b + 1)
-    for _ in range(probes):
-        # slope 1/2 over a deep layer with a critical slope near zero (g ~ 1e-9): every face
-        # flows, inside the flow law's linear part, and every dependence of the kernels is active
-        state = base.copy()
-        relief = 0.5 * model.domain.dx * n
-        state[0] = relief * (1.0 - np.linspace(0.0, 1.0, n)) * (1.0 + 0.1 * rng.random(n)) + 0.1 * relief
-        state[1] = (np.abs(base[1]) + 1e-3) * (0.5 + rng.random(n))
-        state[2] = 1e-9 * (0.5 + rng.random(n))
-        jac = np.zeros((2 * b + 1, nf * n))
-        band(state, 0.0, args, b, jac, b, b)
-        used = offsets[(jac != 0.0).any(axis=1)]
-        if used.size:
-            lower, upper = max(lower, int(used.max())), max(upper, int(-used.min()))
-    return min(lower, b), min(upper, b)
-
-
-class BDF2Solver(SolverBase):
-    """heapflow's stiff stepper (``"bdf2"``); see the module docstring.
-
-    Args:
-        pde: a heapflow :class:`~heapflow.model.HeapPDE` (the loop needs the model's compiled
-            composition and its banded Jacobian).
-        rtol, atol: tolerances of the local error, relative and absolute (m for the height).
-        first_step: the first step (s).
-        max_steps: steps allowed in the whole run (None: no limit); more raise :class:`StepperError`.
-    """
-
-    name = "bdf2"
-
-    def __init__(
-        self,
-        pde: Any,
-        *,
-        rtol: float = 1e-6,
-        atol: float = 1e-9,
-        first_step: float = 1e-6,
-        max_steps: int | None = None,
-        backend: str = "numba",
-    ) -> None:
-        super().__init__(pde, backend=backend)
-        if not hasattr(pde, "model"):
-            raise TypeError("bdf2 integrates heapflow's HeapPDE only (it needs the model's kernels)")
-        self.rtol, self.atol = float(rtol), float(atol)
-        self.first_step = float(first_step)
-        self.max_steps = max_steps
-
-    def make_stepper(self, state: Any, dt: float | None = None) -> Any:
-        from .compiled import composition
-        from .jacobian import HALF_BAND
-
-        model = self.pde.model  # type: ignore[attr-defined]
-        _, args = model.compiled_parts()
-        integrate = composition(*model.kernels).integrate
-        nf, n = state.data.shape
-        m = nf * n
-        b = min(HALF_BAND, m - 1)
-        mem = np.zeros((4, m))
-        jac = np.zeros((2 * b + 1, m))
-        kl, ku = band_limits(model)
-        ab = np.zeros((m, 2 * kl + ku + 1))
-        ipiv = np.zeros(m, dtype=np.int64)
-        scal = np.zeros(N_SCALARS)
-        counters = np.zeros(N_COUNTERS, dtype=np.int64)
-        max_steps = self.max_steps if self.max_steps is not None else np.iinfo(np.int64).max
-        closed = bool(model.edge.conserves_mass)
-        handed: dict[str, Any] = {"t": None, "y": None}
-        info = self.info
-        info.update(dt=dt, steps=0, restarts=0, dt_adaptive=True, stochastic=False, method=self.name)
-
-        def stepper(state_obj: Any, t_start: float, t_end: float) -> float:
-            data = state_obj.data
-            if handed["t"] != t_start or not np.array_equal(handed["y"], data):
-                # first call, or the state was changed from outside: start afresh from it
-                scal[:] = 0.0
-                scal[T] = t_start
-                scal[TAU] = dt if dt else self.first_step
-                info["restarts"] += 1
-            status = integrate(
-                data,
-                float(t_end),
-                args,
-                self.rtol,
-                self.atol,
-                max_steps,
-                closed,
-                mem,
-                jac,
-                ab,
-                kl,
-                ku,
-                ipiv,
-                scal,
-                counters,
-            )
-            info.update({name: int(counters[k]) for k, name in enumerate(COUNTERS)})
-            info["dt"] = float(scal[H_PREV])
-            if status == 3:
-                raise step_budget_exceeded(self.max_steps, scal[T], scal[TAU])
-            if status != 0:
-                raise StepperError(
-                    f"bdf2 failed at t = {scal[T]:g} s: {STATUS[status]} ({info['error_rejections']} error "
-                    f"rejections, {info['newton_failures']} Newton failures so far); the scene is outside what "
-                    'the model can integrate, or try numerics.solver = "persistent-bdf"'
-                )
-            if not np.all(np.isfinite(data)):
-                raise StepperError(f"the state became non-finite (NaN or Inf) by t = {t_end:g} s")
-            handed["t"], handed["y"] = t_end, data.copy()
-            return t_end
-
-        return stepper

@@ -1,0 +1,21 @@
+"""Analysis of what the engines computed: the translating state, profile fits, the steady profile's Dataset.
+
+``heapflow.analysis.plotting`` (the only module that imports matplotlib) is not imported here.
+"""
+
+from .fitting import detect_dip, fit_profile, paper_form
+from .steady import steady_dataset, steady_profile
+from .translation import Translation, comoving_shape, fit_translation, mass_balance_error, shape_deviation
+
+__all__ = [
+    "Translation",
+    "comoving_shape",
+    "detect_dip",
+    "fit_profile",
+    "fit_translation",
+    "mass_balance_error",
+    "paper_form",
+    "shape_deviation",
+    "steady_dataset",
+    "steady_profile",
+]

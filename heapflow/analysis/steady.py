@@ -1,0 +1,73 @@
+"""The analytic steady profile of a scene as a Dataset: the closed form (or the energy-law ODEs) on the cell's grid."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import xarray as xr
+
+from ..io.netcdf import annotate, global_attributes
+from ..model.grid import CellGrid
+from ..model.steady import SteadyModel, steady_model
+from ..scene.resources import check_resources
+
+if TYPE_CHECKING:
+    from ..scene import Scene
+
+__all__ = ["steady_dataset", "steady_profile"]
+
+
+def _select_fields(scene: Scene, fields: dict[str, Any]) -> dict[str, Any]:
+    return {name: fields[name] for name in scene.output.variables if name in fields}
+
+
+def steady_dataset(scene: Scene, grid: CellGrid, model: SteadyModel, fields: dict[str, np.ndarray]) -> xr.Dataset:
+    """Dataset of the analytic steady profile (see :func:`heapflow.steady_profile`)."""
+    coords = {"x": ("x", grid.x), "distance": ("x", grid.distance)}
+    data: dict[str, Any] = {name: ("x", values) for name, values in _select_fields(scene, fields).items()}
+    lam_plus, lam_minus = model.eigenvalues
+    data.update(
+        theta_c=model.theta_c,
+        xi_plus=model.xi_plus,
+        xi_minus=model.xi_minus,
+        eigenvalue_plus_real=lam_plus.real,
+        eigenvalue_plus_imag=lam_plus.imag,
+        eigenvalue_minus_real=lam_minus.real,
+        eigenvalue_minus_imag=lam_minus.imag,
+    )
+    if model.wavelength is not None:
+        data["wavelength"] = model.wavelength
+    ds = xr.Dataset(data, coords=coords)
+    ds.attrs.update(global_attributes(scene, f"heapflow analytic steady profile: {scene.name}", "steady_profile"))
+    ds.attrs["regime"] = model.regime
+    if scene.material.jump_law == "energy":
+        ds.attrs["steady_solution"] = (
+            "numerical: solve_ivp DOP853 of the ODEs with delta(e) = jump_length + jump_growth * e; "
+            "theta_c, eigenvalues and decay lengths are the far field's, with delta(u)"
+        )
+    else:
+        ds.attrs["steady_solution"] = "closed form"
+    return annotate(ds)
+
+
+def steady_profile(scene: Scene) -> xr.Dataset:
+    """The steady profile of ``scene`` on its cell, as an xarray Dataset.
+
+    For ``material.jump_law = "constant"`` the closed form; for ``"energy"`` the
+    numerical solution of :class:`EnergyJumpModel` (the attribute ``steady_solution``
+    says which).
+
+    Variables: ``height`` (m, relative to the surface at the source),
+    ``energy`` (m) and ``slope`` (downhill slope away from the source) on ``x``,
+    with the coordinate ``distance``; scalars ``theta_c``, ``xi_plus``,
+    ``xi_minus``, the eigenvalues' real and imaginary parts, and (complex regime
+    only) ``wavelength``.  The source is treated as a point: the closed form
+    knows no funnel radius.
+    """
+    check_resources(scene, "steady")
+
+    grid = CellGrid.from_scene(scene)
+    model = steady_model(scene)
+    fields = model.solve(grid.distance)
+    return steady_dataset(scene, grid, model, fields)

@@ -1,0 +1,20 @@
+"""The transient model on py-pde: the PDE, its trackers, and the time steppers by ``numerics.solver``.
+
+The only part of heapflow that imports py-pde.
+"""
+
+from .pde import HeapPDE
+from .solvers import EXPLICIT, check_explicit_step, explicit_step_limit, make_solver
+from .trackers import FunnelTracker, ProgressTracker, SnapshotTracker, SteadyTranslationTracker
+
+__all__ = [
+    "EXPLICIT",
+    "FunnelTracker",
+    "HeapPDE",
+    "ProgressTracker",
+    "SnapshotTracker",
+    "SteadyTranslationTracker",
+    "check_explicit_step",
+    "explicit_step_limit",
+    "make_solver",
+]

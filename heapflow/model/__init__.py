@@ -1,0 +1,10 @@
+"""The model's mathematics: the grid, the processes and their kernels, the heap model and the steady model.
+
+Knows the scene layer only.
+"""
+
+from .grid import CellGrid
+from .heap import FIELDS, Domain, HeapModel
+from .steady import EnergyJumpModel, SteadyModel, steady_model
+
+__all__ = ["FIELDS", "CellGrid", "Domain", "EnergyJumpModel", "HeapModel", "SteadyModel", "steady_model"]
