@@ -1,0 +1,105 @@
+"""The dask.distributed side of a sweep: a LocalCluster or an existing scheduler, members as futures."""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from ..io import write_netcdf
+from .member import run_member
+from .plan import Member, SweepError
+from .store import (
+    _create_store,
+    _member_dataset,
+    _member_file,
+    _run_file,
+)
+
+if TYPE_CHECKING:
+    from distributed import Client
+
+
+def _client(workers: int | None, scheduler: str | None, n_members: int) -> tuple[Client, Any]:
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        try:
+            return Client(scheduler, timeout="10s"), None
+        except (OSError, ValueError, TypeError) as exc:
+            raise SweepError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+    n = workers if workers is not None else max(1, min(os.cpu_count() or 1, n_members))
+    cluster = LocalCluster(
+        n_workers=n,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+    )
+    try:
+        return Client(cluster), cluster
+    except BaseException:
+        cluster.close()
+        raise
+
+
+def _run_members(
+    todo: list[Member],
+    results: dict[int, dict[str, Any]],
+    store: Path | None,
+    identity: dict[str, Any],
+    *,
+    workers: int | None,
+    scheduler: str | None,
+    progress: bool,
+    snapshots: bool,
+    already: int,
+    total: int,
+) -> None:
+    from distributed import as_completed
+    from tqdm.auto import tqdm
+
+    client, cluster = _client(workers, scheduler, len(todo))
+    if store is not None:  # once the cluster is there: a sweep that cannot start leaves nothing behind
+        try:
+            _create_store(store, identity)
+        except BaseException:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+            raise
+    bar = tqdm(
+        total=total,
+        initial=already,
+        unit="member",
+        desc="heapflow sweep",
+        disable=None if progress else True,
+        mininterval=0.5,
+    )
+    try:
+        futures = {}
+        for member in todo:
+            run_path = str(_run_file(store, member)) if snapshots and store is not None else None
+            future = client.submit(run_member, member.scene.to_toml(), member.scene.name, run_path, pure=False)
+            futures[future] = member
+        for future in as_completed(futures):
+            member = futures[future]
+            try:
+                result = future.result()
+            except Exception as exc:  # the worker died, or the task could not run
+                result = {"status": "failed", "message": f"{type(exc).__name__}: {exc}", "wall": math.nan}
+            if result["status"] == "interrupted":
+                continue  # still pending: a rerun runs it
+            results[member.flat] = result
+            if store is not None:
+                write_netcdf(_member_dataset(member, result), _member_file(store, member))
+            bar.update(1)
+            if result["status"] == "failed" and not bar.disable:
+                bar.write(f"heapflow sweep: member {member.label()} failed: {result['message']}")
+    finally:
+        bar.close()
+        client.close()
+        if cluster is not None:
+            cluster.close()

@@ -1,0 +1,142 @@
+"""What a sweep runs: the ``--vary`` grammar, its checks against the scene schema, and the members."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..scene import (
+    SCHEMA,
+    TOP_LEVEL,
+    KeySpec,
+    Scene,
+    SceneError,
+    check_resources,
+    parse_override,
+)
+from ..scene.scene import _coerce
+
+RESULTS = (
+    "translation_speed",
+    "steady_time",
+    "translation_residual",
+    "mass_balance_error",
+    "deviation_from_analytic",
+)
+
+#: The ``status`` flag of a member: its values and their meanings.
+STATUS = {"pending": 0, "done": 1, "failed": 2}
+
+#: Keys a sweep cannot vary (free text, or a list).
+_NOT_VARIED = ("title", "description", "output.variables")
+
+
+class SweepError(ValueError):
+    """A sweep that cannot start: bad workers or scheduler, or an unreachable cluster."""
+
+
+def dimension_name(key: str) -> str:
+    """The sweep dimension of a scene key: dots turned into underscores."""
+    return key.replace(".", "_")
+
+
+def _spec(key: str) -> KeySpec:
+    section, _, name = key.partition(".")
+    if key in _NOT_VARIED:
+        raise SceneError(key, "cannot be varied in a sweep; vary a number or a choice of the scene instead")
+    if not name:
+        if section in TOP_LEVEL:
+            return TOP_LEVEL[section]
+        raise SceneError(key, "a key to vary must be dotted, e.g. source.drop_height (or engine)")
+    if section not in SCHEMA:
+        raise SceneError(key, "unknown section; allowed: " + ", ".join(SCHEMA))
+    if name not in SCHEMA[section]:
+        raise SceneError(key, f"unknown key; allowed keys in [{section}]: " + ", ".join(SCHEMA[section]))
+    return SCHEMA[section][name]
+
+
+def _range(key: str, spec: KeySpec, text: str) -> list[Any]:
+    """``start:stop:count``: count values from start to stop, both included."""
+    parts = text.split(":")
+    form = f"got {text!r}; a range is start:stop:count (count values, both ends included)"
+    if len(parts) != 3:
+        raise SceneError(key, form)
+    bounds = [parse_override(f"v={p}")[1] for p in parts]
+    start, stop, count = bounds
+    numeric = all(isinstance(b, (int, float)) and not isinstance(b, bool) for b in (start, stop))
+    if not numeric or isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 10**6:
+        raise SceneError(key, form + " with numbers start, stop and an integer count >= 1")
+    values = [float(v) for v in np.linspace(float(start), float(stop), count)] if count > 1 else [float(start)]
+    if spec.kind == "int":
+        if not all(v.is_integer() for v in values):
+            shown = ", ".join(f"{v:g}" for v in values[:4]) + (", ..." if count > 4 else "")
+            raise SceneError(key, f"range {text} gives {shown}, not all integers; allowed: {spec.allowed}")
+        return [int(v) for v in values]
+    return values
+
+
+def parse_vary(text: str) -> tuple[str, list[Any]]:
+    """Parse a command-line ``KEY=v1,v2,...`` or ``KEY=start:stop:count`` into the key and its values.
+
+    Each value is read like ``--set`` reads one (as TOML, else a bare string) and
+    checked against the key's declaration; the range form is for numeric keys.
+    """
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key or not raw.strip():
+        raise SceneError(
+            text, "--vary must look like KEY=v1,v2,... or KEY=start:stop:count, e.g. source.drop_height=0.01:0.14:14"
+        )
+    spec = _spec(key)
+    raw = raw.strip()
+    if spec.kind in ("float", "int") and ":" in raw and "," not in raw:
+        return key, _range(key, spec, raw)
+    return key, [parse_override(f"{key}={item}")[1] for item in raw.split(",")]
+
+
+def _check_vary(vary: Mapping[str, Sequence[Any]]) -> dict[str, list[Any]]:
+    """Each key declared and variable, each value valid for its key, no value twice."""
+    if not vary:
+        raise SceneError("--vary", "nothing to vary; give at least one KEY=v1,v2,...")
+    out: dict[str, list[Any]] = {}
+    for key, values in vary.items():
+        spec = _spec(str(key))
+        if isinstance(values, (str, bytes)) or not isinstance(values, Sequence | np.ndarray) or len(values) == 0:
+            raise SceneError(str(key), f"got {values!r}; give a non-empty list of values, each {spec.allowed}")
+        checked = [_coerce(str(key), spec, v.item() if isinstance(v, np.generic) else v) for v in values]
+        if len(set(checked)) != len(checked):
+            repeated = sorted({v for v in checked if checked.count(v) > 1}, key=str)
+            raise SceneError(str(key), f"value {repeated[0]!r} given twice; each value of a varied key once")
+        out[str(key)] = checked
+    return out
+
+
+@dataclass(frozen=True)
+class Member:
+    """One member of a sweep: its position along the sweep dimensions and its scene."""
+
+    index: tuple[int, ...]
+    flat: int
+    overrides: dict[str, Any]
+    scene: Scene
+
+    def label(self) -> str:
+        return ", ".join(f"{dimension_name(k)}={v!r}" for k, v in self.overrides.items())
+
+
+def plan(scene: Scene, vary: Mapping[str, Sequence[Any]]) -> tuple[dict[str, list[Any]], list[Member]]:
+    """The checked values and every member of the sweep, each member's scene validated and its
+    resources checked (as :func:`heapflow.run` will), so that a bad member is refused before any run."""
+    values = _check_vary(vary)
+    keys = list(values)
+    shape = tuple(len(values[k]) for k in keys)
+    members = []
+    for flat, index in enumerate(np.ndindex(*shape)):
+        overrides = {k: values[k][i] for k, i in zip(keys, index, strict=True)}
+        member = scene.with_overrides(overrides)
+        check_resources(member, "run")
+        members.append(Member(tuple(int(i) for i in index), flat, overrides, member))
+    return values, members

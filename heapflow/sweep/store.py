@@ -1,0 +1,151 @@
+"""The member store ``PATH.members/``: one file per finished member, so that a rerun skips them."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import xarray as xr
+
+from ..io import OutputFileError, declared_attributes, global_attributes
+from ..scene import (
+    Scene,
+)
+from .plan import RESULTS, Member
+
+#: The store's record of which sweep it belongs to.
+_MANIFEST = "sweep.json"
+
+
+# --------------------------------------------------------------------------
+# the member store: one small file per finished member
+# --------------------------------------------------------------------------
+
+
+def store_path(path: Path) -> Path:
+    """Where the members of a sweep written to ``path`` are kept until it is complete."""
+    return path.with_name(path.name + ".members")
+
+
+def _member_file(store: Path, member: Member) -> Path:
+    return store / f"member-{member.flat:06d}.nc"
+
+
+def _run_file(store: Path, member: Member) -> Path:
+    return store / f"run-{member.flat:06d}.nc"
+
+
+def _identity(scene: Scene, values: Mapping[str, list[Any]]) -> dict[str, Any]:
+    return {"scene": scene.to_toml(), "vary": [[k, v] for k, v in values.items()]}
+
+
+def _member_dataset(member: Member, result: dict[str, Any]) -> xr.Dataset:
+    data: dict[str, Any] = {name: ((), result.get(name, math.nan)) for name in RESULTS}
+    coords: dict[str, Any] = {}
+    if result.get("x") is not None:
+        coords = {"x": ("x", result["x"]), "distance": ("x", result["distance"])}
+        if result.get("steady_shape") is not None:
+            data["steady_shape"] = ("x", result["steady_shape"])
+    ds = xr.Dataset(data, coords=coords)
+    for name in ds.variables:
+        ds[name].attrs.update(declared_attributes(str(name)))
+    ds.attrs.update(global_attributes(member.scene, f"heapflow sweep member {member.flat}", "sweep_member"))
+    ds.attrs.update(
+        status=result["status"],
+        message=result["message"],
+        stop_reason=result.get("stop_reason", ""),
+        wall_time_seconds=repr(float(result["wall"])),
+    )
+    return ds
+
+
+def _read_member(store: Path, member: Member) -> dict[str, Any] | None:
+    """A finished member's result from the store, or None (not there, or made for another scene)."""
+    file = _member_file(store, member)
+    if not file.is_file():
+        return None
+    try:
+        ds = xr.load_dataset(file, engine="netcdf4")
+    except Exception:  # a file that cannot be read is run again
+        return None
+    if ds.attrs.get("scene") != member.scene.to_toml():
+        return None
+    out: dict[str, Any] = {
+        "status": str(ds.attrs["status"]),
+        "message": str(ds.attrs.get("message", "")),
+        "stop_reason": str(ds.attrs.get("stop_reason", "")),
+        "wall": float(ds.attrs.get("wall_time_seconds", "nan")),
+        "x": ds["x"].values if "x" in ds else None,
+        "distance": ds["distance"].values if "distance" in ds else None,
+        "steady_shape": ds["steady_shape"].values if "steady_shape" in ds else None,
+    }
+    for result in RESULTS:
+        out[result] = float(ds[result])
+    return out
+
+
+def _prepare(path: Path, identity: dict[str, Any], overwrite: bool) -> tuple[Path, xr.Dataset | None]:
+    """Make the member store ready; return it, and the finished output when there is nothing to do."""
+    store = store_path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise OutputFileError(f"output {str(path)!r}: folder {str(folder)!r} does not exist")
+    if overwrite:
+        path.unlink(missing_ok=True)
+        _remove_store(store)
+    manifest = store / _MANIFEST
+    if store.is_dir() and manifest.is_file():
+        try:
+            stored = json.loads(manifest.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            stored = None
+        if stored != identity:
+            raise OutputFileError(
+                f"output {str(path)!r}: {str(store)!r} holds the members of another sweep (scene or --vary differ); "
+                "give that sweep to continue it, or pass --overwrite to start again"
+            )
+        return store, None
+    if path.exists():
+        try:
+            done = xr.load_dataset(path, engine="netcdf4")
+        except Exception as exc:
+            raise OutputFileError(f"output {str(path)!r}: exists and is not a readable sweep file ({exc})") from None
+        same = done.attrs.get("product") == "sweep" and done.attrs.get("scene") == identity["scene"]
+        if not same or json.loads(str(done.attrs.get("sweep_vary", "null"))) != identity["vary"]:
+            raise OutputFileError(
+                f"output {str(path)!r}: exists and holds another sweep or file; pass --overwrite to replace it"
+            )
+        if int(done.attrs.get("members_done", -1)) == int(done["status"].size):
+            return store, done
+        raise OutputFileError(
+            f"output {str(path)!r}: some members are not done and their store {str(store)!r} is gone; "
+            "pass --overwrite to run the sweep again"
+        )
+    return store, None
+
+
+def _create_store(store: Path, identity: dict[str, Any]) -> None:
+    """Make the member store with its manifest (what sweep it belongs to), unless it is there."""
+    manifest = store / _MANIFEST
+    if manifest.is_file():
+        return
+    store.mkdir(exist_ok=True)
+    tmp = manifest.with_suffix(".json.part")
+    tmp.write_text(json.dumps(identity), encoding="utf-8")
+    os.replace(tmp, manifest)
+
+
+def _remove_store(store: Path) -> None:
+    """Remove a member store: only the files a sweep writes there."""
+    if not store.is_dir():
+        return
+    for pattern in ("member-*.nc", "run-*.nc", "run-*.nc.part", ".member-*.part", ".run-*.part", _MANIFEST):
+        for file in store.glob(pattern):
+            file.unlink()
+    with_others = any(store.iterdir())
+    if not with_others:
+        store.rmdir()
