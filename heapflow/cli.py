@@ -139,7 +139,7 @@ def _cmd_steady(args: argparse.Namespace) -> int:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .driver import run
+    from .driver import INTERRUPTED, run
     from .io import history_line
 
     scene = _load(args)
@@ -152,7 +152,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         resume=args.resume,
     )
-    if ds.attrs["stop_reason"].startswith("interrupted"):
+    if ds.attrs["stop_reason"].startswith(INTERRUPTED):  # any engine's
         print(
             f"heapflow: interrupted at t = {float(ds['t'][-1]):g} s; {ds.sizes['t']} snapshots kept in {path}.part; "
             "continue with --resume",

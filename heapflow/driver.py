@@ -1,11 +1,17 @@
-"""A transient run: scene -> assembled model -> py-pde solver and trackers -> Dataset / netCDF.
+"""A run of any engine: scene -> engine (by name) -> snapshots -> Dataset / netCDF.
 
-:func:`run` streams snapshots every ``output.interval`` of simulated time (to
-the netCDF file when a path is given), stops when the profile translates
-rigidly (or at ``numerics.t_end``, or when a fixed funnel is buried), and then
-adds the derived results: ``translation_speed``, ``steady_shape``,
-``steady_time``, the fit residual, the mass balance (closed cells) and the
-deviation from the analytic profile, with ``stop_reason`` as an attribute.
+:func:`run` finds the engine of ``scene.engine`` (:data:`heapflow.engines.ENGINES`),
+streams the snapshots it emits to the netCDF file when a path is given (else to
+memory), and when it stops (steady, ``numerics.t_end``, a buried funnel, all grains
+poured, interrupted, failed) adds the derived results: ``translation_speed``,
+``steady_shape``, ``steady_time``, the fit residual, the mass balance (closed cells) and
+the deviation from the analytic profile, with ``stop_reason`` as an attribute.
+
+The driver owns what is the same for every engine: the output sink, resume, SIGTERM as
+Ctrl-C, the progress bar, the history (the area under the height at every snapshot and
+the last few profiles) and the finish.  An interrupted run is interrupted whatever the
+engine: ``stop_reason`` starts with "interrupted", the partial file is kept with that
+reason, and ``heapflow run`` exits with 130.
 """
 
 from __future__ import annotations
@@ -20,28 +26,21 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import xarray as xr
-from pde.solvers import Controller
-from pde.trackers.base import TrackerBase
 
 from .analysis import fit_translation, mass_balance_error, shape_deviation, steady_profile
-from .engines.automaton import Automaton, downhill_slope
-from .engines.pde import (
-    FunnelTracker,
-    HeapPDE,
-    ProgressTracker,
-    SnapshotTracker,
-    SteadyTranslationTracker,
-    check_explicit_step,
-    make_solver,
-)
+from .engines import EngineError, ResumeError, make_engine
 from .io import OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
-from .model import CellGrid, HeapModel
 from .scene import check_resources
 
 if TYPE_CHECKING:
+    from .engines import Engine, Outcome, Snapshot
+    from .model import CellGrid
     from .scene import Scene
 
-__all__ = ["RunError", "run"]
+__all__ = ["INTERRUPTED", "RunError", "run"]
+
+#: How the stop reason of an interrupted run starts, for every engine (the CLI and the sweep test for it).
+INTERRUPTED = "interrupted"
 
 
 class RunError(RuntimeError):
@@ -52,31 +51,24 @@ class _History:
     """What the derived results need, whatever output.variables says: the area under the
     height at every snapshot, and the last few full heights (the steady window)."""
 
-    def __init__(self, model: HeapModel, keep: int) -> None:
-        self.model = model
+    def __init__(self, grid: CellGrid, dx: float, keep: int) -> None:
+        self.grid = grid
+        self.dx = dx
         self.times: list[float] = []
         self.area: list[float] = []
         self.window: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=keep)
 
-    def add(self, t: float, data: np.ndarray) -> None:
-        if self.times and t <= self.times[-1]:
+    def add(self, snap: Snapshot) -> None:
+        if self.times and snap.t <= self.times[-1]:
             return  # already recorded (the first interrupt of a resumed run)
-        h = self.model.domain.to_cell(data[0])
-        self.times.append(float(t))
-        self.area.append(float(h.sum() * self.model.domain.grid.dx))
-        self.window.append((float(t), h.copy()))
+        h = snap.height
+        self.times.append(float(snap.t))
+        self.area.append(float(h.sum() * self.dx))
+        self.window.append((float(snap.t), h.copy()))
 
     def heights(self) -> xr.DataArray:
-        grid = self.model.domain.grid
         t = np.array([w[0] for w in self.window])
-        return xr.DataArray(np.array([w[1] for w in self.window]), dims=("t", "x"), coords={"t": t, "x": grid.x})
-
-
-def _output_names(scene: Scene) -> tuple[str, ...]:
-    names = tuple(scene.output.variables)
-    if scene.source.funnel == "fixed":
-        names += ("drop_height",)
-    return names
+        return xr.DataArray(np.array([w[1] for w in self.window]), dims=("t", "x"), coords={"t": t, "x": self.grid.x})
 
 
 def run(
@@ -91,99 +83,103 @@ def run(
     """Run ``scene`` and return its Dataset (written to ``path`` if given).
 
     The engine is the scene's: the transient PDE model (default) or, with
-    ``engine = "automaton"``, the lattice automaton (:mod:`heapflow.automaton`).
+    ``engine = "automaton"``, the lattice automaton (:mod:`heapflow.engines.automaton`).
     With a path, snapshots stream to ``path + ".part"``, which becomes ``path``
     when the run ends; an existing file is refused unless ``overwrite``.  A run
     interrupted (Ctrl-C, SIGTERM) keeps the partial file and returns what it
-    holds; ``resume=True`` continues it from its last snapshot.
+    holds, with a ``stop_reason`` starting with "interrupted"; ``resume=True``
+    continues it from its last snapshot (engines that can: the pde engine).
     ``progress`` draws a progress bar; ``history`` replaces the file's history entry
     (the command line passes the command as typed).
-    Raises :class:`RunError` when the solver fails or the state turns
+    Raises :class:`RunError` when the engine fails or the state turns
     non-finite; the partial file then holds every snapshot written before, and says why.
     """
     check_resources(scene, "run")
-    if scene.engine == "automaton":
-        if resume:
-            raise OutputFileError("--resume: automaton runs are not resumable (they take seconds); run again")
-        return run_automaton(scene, path, progress=progress, history=history, overwrite=overwrite)
-    model = HeapModel.from_scene(scene)
-    check_explicit_step(model, scene)  # before any file is touched
-    pde = HeapPDE(model)
-    grid = model.domain.grid
-    names = _output_names(scene)
-    attrs = global_attributes(scene, f"heapflow run: {scene.name}", "run")
+    engine = make_engine(scene)  # the pde engine checks an explicit step here, before any file is touched
+    if resume and not engine.resumable:
+        raise OutputFileError(f"--resume: {engine.name} runs are not resumable; run again")
+    attrs = global_attributes(scene, f"{engine.title}: {scene.name}", "run")
     if history:
         attrs["history"] = history
-    interval, t_end = scene.output.interval, scene.numerics.t_end
-    steady = SteadyTranslationTracker(model, interval, scene.numerics.steady_tol)
-    recorded = _History(model, keep=steady.confirm + 1)
-    t_start, initial = 0.0, model.initial_state()
+    recorded = _History(engine.grid, engine.dx, keep=engine.window)
     sink: SnapshotFile | SnapshotMemory
     if path is not None and resume:
         sink = SnapshotFile.reopen(path, scene.to_toml())
         times = np.asarray(sink.nc["t"][: sink.count], dtype=float)  # the complete records only
         states = np.asarray(sink.nc["model_state"][: sink.count], dtype=float)
-        for t, state_data in zip(times, states, strict=True):
-            recorded.add(float(t), state_data)
-            steady.observe(float(t), state_data[0])
-        t_start, initial = float(times[-1]), states[-1]
-        if t_start >= t_end:
+        try:
+            for snap in engine.restore(times, states):
+                recorded.add(snap)
+        except ResumeError as exc:
             sink.abandon(str(sink.nc.getncattr("stop_reason")))
-            raise OutputFileError(f"--resume: the run already reached numerics.t_end = {t_end:g} s")
+            raise OutputFileError(f"--resume: {exc}") from None
     elif path is not None:
-        sink = SnapshotFile(path, attrs, grid, names, state_shape=initial.shape, overwrite=overwrite)
+        sink = SnapshotFile(path, attrs, engine.grid, engine.names, state_shape=engine.state_shape, overwrite=overwrite)
     else:
-        sink = SnapshotMemory(names)
-    state = pde.make_state(initial)
-    snapshots = SnapshotTracker(model, names, sink.append, interval, after=t_start if resume else None)
-    trackers: list[Any] = [snapshots, _HistoryTracker(recorded, interval)]
-    if progress:
-        trackers.append(ProgressTracker(t_end, interval))
-    if scene.source.funnel == "fixed":
-        trackers.append(FunnelTracker(model, interval))
-    trackers.append(steady)
-    solver, dt = make_solver(pde, model, scene)
-    controller = Controller(solver, t_range=(t_start, t_end), tracker=trackers)
+        sink = SnapshotMemory(engine.names)
+    bar = _progress_bar(engine) if progress else None
+
+    def emit(snap: Snapshot) -> None:
+        count = sink.count
+        try:
+            sink.append(snap.t, snap.fields, snap.state)
+        finally:  # a Ctrl-C held while the record was written is raised after it: the record counts
+            if sink.count > count:
+                recorded.add(snap)
+                if bar is not None:
+                    bar.update(snap.progress - bar.n)
+
     started = time.perf_counter()
     try:
         with _sigterm_as_interrupt():
-            controller.run(state, dt=dt)
-    except Exception as exc:
-        reason = f"failed at t = {controller.diagnostics.get('last_tracker_time', float('nan')):g} s: {exc}"
+            outcome = engine.run(emit)
+    except EngineError as exc:
         kept = ""
         if isinstance(sink, SnapshotFile):
-            part = sink.abandon(reason)
+            part = sink.abandon(str(exc))
             kept = f"; {sink.count} snapshots kept in {part}"
-        raise RunError(reason + kept) from exc
-    except BaseException:  # interrupted outside py-pde's stepping loop (e.g. while compiling)
+        raise RunError(f"{exc}{kept}") from (exc.__cause__ or exc)  # the engine's own failure, as before
+    except BaseException as exc:  # interrupted outside the engine's loop (e.g. while compiling), or a bug
         if isinstance(sink, SnapshotFile):
-            sink.abandon("interrupted")
+            sink.abandon(INTERRUPTED if isinstance(exc, KeyboardInterrupt) else f"failed: {type(exc).__name__}: {exc}")
         raise
+    finally:
+        if bar is not None:
+            bar.close()
     wall = time.perf_counter() - started
-    reason = str(controller.info.get("stop_reason", "unknown"))
-    if reason == "User interrupted simulation":
-        reason = "interrupted (Ctrl-C or SIGTERM); continue with --resume"
+    reason = _interrupted_reason(engine, outcome) if outcome.interrupted else outcome.reason
+    if outcome.interrupted and sink.count == 0:  # nothing to return: interrupted as if before the start
         if isinstance(sink, SnapshotFile):
-            return xr.load_dataset(sink.abandon(reason), engine="netcdf4")
-    derived = _derived(scene, model, recorded, steady)
-    run_attrs = {
-        "stop_reason": reason,
-        "steady_state_reached": "yes" if "steady_time" in derived else "no",
-        "solver": scene.numerics.solver
-        if scene.numerics.solver != "auto"
-        else "auto (bdf2: compiled variable-step BDF2, Newton on the banded Jacobian)",
-        "wall_time_seconds": f"{wall:.3f}",
-        "rhs_evaluations": str(solver.info.get("rhs_evaluations", solver.info.get("steps", ""))),
-        "model_processes": ", ".join(model.process_names),
-    }
-    if resume:
-        run_attrs["resumed_at"] = f"{t_start:g} s"
-    return finish_run(sink, grid, derived, {**attrs, **run_attrs})
+            sink.abandon(reason)
+        raise KeyboardInterrupt
+    if outcome.interrupted and isinstance(sink, SnapshotFile):
+        return xr.load_dataset(sink.abandon(reason), engine="netcdf4")
+    derived = _derived(scene, engine, recorded, outcome)
+    run_attrs = {"stop_reason": reason, **outcome.attrs, "wall_time_seconds": f"{wall:.3f}"}
+    unavailable = [n for n in scene.output.variables if n not in engine.names]
+    if unavailable:
+        run_attrs["unavailable_variables"] = ", ".join(unavailable)
+    return finish_run(sink, engine.grid, derived, {**attrs, **run_attrs})
+
+
+def _interrupted_reason(engine: Engine, outcome: Outcome) -> str:
+    """The one stop reason of an interrupted run: "interrupted (Ctrl-C or SIGTERM)...", for every engine."""
+    detail = f" {outcome.reason}" if outcome.reason else ""
+    then = "continue with --resume" if engine.resumable else f"{engine.name} runs are not resumable, run again"
+    return f"{INTERRUPTED} (Ctrl-C or SIGTERM){detail}; {then}"
+
+
+def _progress_bar(engine: Engine) -> Any:
+    from tqdm.auto import tqdm
+
+    # disable=None: silent when stderr is not a terminal (logs, CI)
+    p = engine.progress
+    return tqdm(total=p.total, unit=p.unit, desc=p.desc, leave=True, mininterval=0.5, disable=None)
 
 
 @contextlib.contextmanager
 def _sigterm_as_interrupt() -> Any:
-    """Within the block, SIGTERM stops the run like Ctrl-C (py-pde then ends it cleanly)."""
+    """Within the block, SIGTERM stops the run like Ctrl-C (the engine then ends it cleanly)."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -199,118 +195,26 @@ def _sigterm_as_interrupt() -> Any:
 
 
 def _derived(
-    scene: Scene, model: HeapModel, history: _History, steady: SteadyTranslationTracker
+    scene: Scene, engine: Engine, history: _History, outcome: Outcome
 ) -> dict[str, tuple[tuple[str, ...], Any]]:
     out: dict[str, tuple[tuple[str, ...], Any]] = {}
     if scene.cell.boundary == "walls" and history.times:
         out["mass_balance_error"] = ((), mass_balance_error(history.times, history.area, scene.source.flux))
-    if steady.reached and steady.steady_time is not None and len(history.window) >= 2:
-        fit = fit_translation(history.heights(), t_from=steady.steady_time)
+    if len(history.window) < 2:
+        return out
+    if engine.steady_window == "detected":
+        if outcome.steady_time is None:
+            return out
+        fit = fit_translation(history.heights(), t_from=outcome.steady_time)
         out["translation_speed"] = ((), fit.speed)
         out["steady_shape"] = (("x",), fit.shape.values)
-        out["steady_time"] = ((), steady.steady_time)
+        out["steady_time"] = ((), outcome.steady_time)
         out["translation_residual"] = ((), fit.residual)
         analytic = steady_profile(scene)["height"]
         out["deviation_from_analytic"] = ((), shape_deviation(fit.shape, analytic.drop_vars("distance")))
+    else:  # "last": the kept window is the steady one
+        fit = fit_translation(history.heights())
+        out["translation_speed"] = ((), fit.speed)
+        out["steady_shape"] = (("x",), fit.shape.values)
+        out["translation_residual"] = ((), fit.residual)
     return out
-
-
-class _HistoryTracker(TrackerBase):
-    """Feeds :class:`_History` at the snapshot interrupts."""
-
-    def __init__(self, history: _History, interrupts: float) -> None:
-        super().__init__(interrupts=interrupts)
-        self.history = history
-
-    def handle(self, field: Any, t: float) -> None:
-        self.history.add(t, field.data)
-
-
-def run_automaton(
-    scene: Scene,
-    path: str | os.PathLike[str] | None = None,
-    *,
-    progress: bool = False,
-    history: str | None = None,
-    overwrite: bool = False,
-) -> xr.Dataset:
-    """Run the automaton of ``scene``: snapshots every ``automaton.snapshot_every`` grains.
-
-    Time is the grain count turned into seconds through the flux,
-    ``t = grains * delta^2 / W``.  The derived results come from the same
-    analysis as the PDE's, over the last half of the snapshots.
-    """
-    auto = Automaton.from_scene(scene)
-    delta = scene.material.jump_length
-    grid = CellGrid(
-        width=auto.columns * delta,
-        nx=auto.columns,
-        source_x=0.5 * auto.columns * delta if scene.source.position == "center" else 0.0,
-    )
-    names = tuple(n for n in scene.output.variables if n in ("height", "slope"))
-    unavailable = [n for n in scene.output.variables if n not in names]
-    attrs = global_attributes(scene, f"heapflow automaton run: {scene.name}", "run")
-    if history:
-        attrs["history"] = history
-    sink: Any = SnapshotFile(path, attrs, grid, names, overwrite=overwrite) if path else SnapshotMemory(names)
-    grain_time = delta * delta / scene.source.flux
-    every = scene.automaton.snapshot_every
-    total = scene.automaton.grains
-    n_snap = total // every
-    window: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=max(2, (n_snap + 2) // 2))
-    times, areas = [], []
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=total, unit="grain", desc="heapflow automaton", disable=None, mininterval=0.5)
-
-    def snapshot() -> None:
-        t = auto.poured * grain_time
-        h = auto.height()
-        fields = {"height": h}
-        if "slope" in names:
-            fields["slope"] = downhill_slope(h, grid)
-        sink.append(t, fields)
-        times.append(t)
-        areas.append(float(h.sum() * delta))
-        window.append((t, h.copy()))
-
-    started = time.perf_counter()
-    reason = f"poured automaton.grains = {total} grains"
-    try:
-        snapshot()
-        while auto.poured + every <= total:
-            auto.pour(every)
-            snapshot()
-            if bar is not None:
-                bar.update(every)
-    except KeyboardInterrupt:
-        reason = f"User interrupted simulation after {auto.poured} grains"
-    finally:
-        if bar is not None:
-            bar.close()
-    wall = time.perf_counter() - started
-    derived: dict[str, tuple[tuple[str, ...], Any]] = {}
-    if scene.cell.boundary == "walls":
-        derived["mass_balance_error"] = ((), mass_balance_error(times, areas, scene.source.flux))
-    if len(window) >= 2:
-        heights = xr.DataArray(
-            np.array([w[1] for w in window]), dims=("t", "x"), coords={"t": [w[0] for w in window], "x": grid.x}
-        )
-        fit = fit_translation(heights)
-        derived["translation_speed"] = ((), fit.speed)
-        derived["steady_shape"] = (("x",), fit.shape.values)
-        derived["translation_residual"] = ((), fit.residual)
-    run_attrs = {
-        "stop_reason": reason,
-        "engine": "automaton",
-        "steady_window": f"the last half of the snapshots, t >= {window[0][0]:g} s",
-        "grains_poured": str(auto.poured),
-        "grain_jumps": str(auto.jumps),
-        "grains_out": str(auto.outflow),
-        "wall_time_seconds": f"{wall:.3f}",
-    }
-    if unavailable:
-        run_attrs["unavailable_variables"] = ", ".join(unavailable)
-    return finish_run(sink, grid, derived, {**attrs, **run_attrs})

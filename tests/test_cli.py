@@ -1,7 +1,9 @@
-"""The heapflow command line, run as a user would: in a subprocess."""
+"""The heapflow command line: in-process through heapflow.cli.main (the `cli` fixture, tests/conftest.py),
+with the installed console script run as a user would, in a subprocess, by two smoke tests."""
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 from importlib.metadata import entry_points
@@ -13,28 +15,38 @@ import xarray as xr
 from heapflow import builtin_scenes
 
 
-def heapflow(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "heapflow", *args], capture_output=True, text=True, cwd=cwd, timeout=120
-    )
-
-
-def assert_refused(proc: subprocess.CompletedProcess[str], fragment: str) -> None:
-    assert proc.returncode == 2, proc.stderr
-    assert "Traceback" not in proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
-    assert fragment in lines[0]
-    assert lines[0].startswith("heapflow")
-
-
 def test_console_script_is_declared() -> None:
     scripts = {ep.name: ep.value for ep in entry_points(group="console_scripts")}
     assert scripts.get("heapflow") == "heapflow.cli:main"
 
 
-def test_scenes_lists_one_line_each() -> None:
-    proc = heapflow("scenes")
+def test_console_script_runs_and_refuses_in_one_line(tmp_path: Path) -> None:
+    """Smoke test of the installed `heapflow` script in a subprocess: it lists the scenes, and bad
+    input is refused with one line and exit status 2 (the in-process tests check every refusal)."""
+    beside = Path(sys.executable).parent / "heapflow"
+    script = str(beside) if beside.is_file() else shutil.which("heapflow")
+    assert script, "the console script is installed"
+    listed = subprocess.run([script, "scenes"], capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert listed.returncode == 0 and listed.stderr == "", listed.stderr
+    assert len(listed.stdout.strip().splitlines()) == len(builtin_scenes())
+    refused = subprocess.run(
+        [script, "steady", "lead-beads", "--set", "material.restitution=1.2"],
+        capture_output=True, text=True, cwd=tmp_path, timeout=120,
+    )  # fmt: skip
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr, refused.stderr
+    lines = refused.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("heapflow: error: material.restitution: got 1.2"), lines
+    assert not list(tmp_path.iterdir())
+
+
+def test_python_dash_m_heapflow_runs() -> None:
+    """`python -m heapflow` is the same program (heapflow/__main__.py)."""
+    proc = subprocess.run([sys.executable, "-m", "heapflow", "--version"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.startswith("heapflow "), proc.stderr
+
+
+def test_scenes_lists_one_line_each(cli) -> None:
+    proc = cli("scenes")
     assert proc.returncode == 0
     lines = proc.stdout.strip().splitlines()
     assert len(lines) == len(builtin_scenes())
@@ -42,22 +54,22 @@ def test_scenes_lists_one_line_each() -> None:
     assert any(line.startswith("glass-beads ") for line in lines)
 
 
-def test_steady_then_show(tmp_path: Path) -> None:
+def test_steady_then_show(cli, tmp_path: Path) -> None:
     out = tmp_path / "s.nc"
-    proc = heapflow("steady", "lead-beads", "-o", str(out))
+    proc = cli("steady", "lead-beads", "-o", str(out))
     assert proc.returncode == 0, proc.stderr
     with xr.open_dataset(out) as ds:
         assert float(ds["theta_c"]) == pytest.approx(0.54)
         assert "heapflow steady lead-beads" in ds.attrs["history"]
-    shown = heapflow("show", str(out))
+    shown = cli("show", str(out))
     assert shown.returncode == 0, shown.stderr
     for fragment in ("lead-beads", "theta_c = 0.54", "height(x)", "xi_plus", "regime     real"):
         assert fragment in shown.stdout
 
 
-def test_set_overrides_reach_the_file(tmp_path: Path) -> None:
+def test_set_overrides_reach_the_file(cli, tmp_path: Path) -> None:
     out = tmp_path / "s.nc"
-    proc = heapflow(
+    proc = cli(
         "steady",
         "lead-beads",
         "--set",
@@ -75,10 +87,8 @@ def test_set_overrides_reach_the_file(tmp_path: Path) -> None:
         assert 'position = "side"' in ds.attrs["scene"]
 
 
-def test_run_quiet_writes_default_file(tmp_path: Path) -> None:
-    proc = heapflow(
-        "run", "lead-beads", "--quiet", "--set", "numerics.nx=20", "--set", "numerics.t_end=50", cwd=tmp_path
-    )
+def test_run_quiet_writes_default_file(cli, tmp_path: Path) -> None:
+    proc = cli("run", "lead-beads", "--quiet", "--set", "numerics.nx=20", "--set", "numerics.t_end=50", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == "" and proc.stderr == ""
     with xr.open_dataset(tmp_path / "lead-beads.nc") as ds:
@@ -86,11 +96,11 @@ def test_run_quiet_writes_default_file(tmp_path: Path) -> None:
         assert "heapflow run lead-beads --quiet" in ds.attrs["history"]
 
 
-def test_scene_file_path(tmp_path: Path) -> None:
+def test_scene_file_path(cli, tmp_path: Path) -> None:
     text = (Path(__file__).parents[1] / "heapflow" / "scene" / "builtin" / "glass-beads.toml").read_text()
     scene = tmp_path / "mine.toml"
     scene.write_text(text)
-    proc = heapflow("steady", str(scene), "-o", str(tmp_path / "m.nc"))
+    proc = cli("steady", str(scene), "-o", str(tmp_path / "m.nc"))
     assert proc.returncode == 0, proc.stderr
 
 
@@ -112,15 +122,15 @@ def test_scene_file_path(tmp_path: Path) -> None:
         (("steady",), "required"),
     ],
 )
-def test_bad_input_one_line_exit_2(tmp_path: Path, args: tuple[str, ...], fragment: str) -> None:
-    assert_refused(heapflow(*args, cwd=tmp_path), fragment)
+def test_bad_input_one_line_exit_2(cli, tmp_path: Path, args: tuple[str, ...], fragment: str) -> None:
+    cli(*args, cwd=tmp_path).assert_refused(fragment)
 
 
-def test_malformed_scene_file(tmp_path: Path) -> None:
+def test_malformed_scene_file(cli, tmp_path: Path) -> None:
     (tmp_path / "bad.toml").write_text("[material\n")
-    assert_refused(heapflow("steady", "bad.toml", cwd=tmp_path), "malformed TOML")
+    cli("steady", "bad.toml", cwd=tmp_path).assert_refused("malformed TOML")
 
 
-def test_show_refuses_non_netcdf(tmp_path: Path) -> None:
+def test_show_refuses_non_netcdf(cli, tmp_path: Path) -> None:
     (tmp_path / "x.nc").write_text("hello")
-    assert_refused(heapflow("show", "x.nc", cwd=tmp_path), "not a readable netCDF file")
+    cli("show", "x.nc", cwd=tmp_path).assert_refused("not a readable netCDF file")

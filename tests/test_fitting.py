@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -85,58 +83,32 @@ def test_bad_profiles_are_refused() -> None:
         fit_profile(xr.DataArray(np.zeros(5), dims="y"))
 
 
-def test_cli_fit(tmp_path: Path) -> None:
+def test_cli_fit(cli, tmp_path: Path) -> None:
+    """In-process through heapflow.cli.main (the `cli` fixture, tests/conftest.py)."""
     out = tmp_path / "s.nc"
-    subprocess.run([sys.executable, "-m", "heapflow", "steady", "lead-beads", "-o", str(out)], check=True)
-    proc = subprocess.run([sys.executable, "-m", "heapflow", "fit", str(out)], capture_output=True, text=True)
+    assert cli("steady", "lead-beads", "-o", str(out)).returncode == 0
+    proc = cli("fit", str(out))
     assert proc.returncode == 0, proc.stderr
     assert "theta_c    0.54" in proc.stdout and "dip        depth 0.076" in proc.stdout
     (tmp_path / "bad.nc").write_bytes(b"not netCDF")
-    bad = subprocess.run(
-        [sys.executable, "-m", "heapflow", "fit", str(tmp_path / "bad.nc")], capture_output=True, text=True
-    )
+    bad = cli("fit", str(tmp_path / "bad.nc"))
     assert bad.returncode == 2 and "not a readable netCDF file" in bad.stderr and "Traceback" not in bad.stderr
-    neg = subprocess.run(
-        [sys.executable, "-m", "heapflow", "fit", str(out), "--exclude", "-1"], capture_output=True, text=True
-    )
+    neg = cli("fit", str(out), "--exclude", "-1")
     assert neg.returncode == 2 and "--exclude" in neg.stderr
 
 
-def test_cli_plot(tmp_path: Path) -> None:
+def test_cli_plot(cli, tmp_path: Path) -> None:
     run_file = tmp_path / "r.nc"
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "heapflow",
-            "run",
-            "lead-beads",
-            "-o",
-            str(run_file),
-            "--quiet",
-            "--set",
-            "numerics.nx=20",
-            "--set",
-            "numerics.t_end=200",
-        ],
-        check=True,
+    made = cli(
+        "run", "lead-beads", "-o", str(run_file), "--quiet", "--set", "numerics.nx=20", "--set", "numerics.t_end=200"
     )
-    proc = subprocess.run(
-        [sys.executable, "-m", "heapflow", "plot", str(run_file), "-o", str(tmp_path / "r.png")],
-        capture_output=True,
-        text=True,
-    )
+    assert made.returncode == 0, made.stderr
+    proc = cli("plot", str(run_file), "-o", str(tmp_path / "r.png"))
     assert proc.returncode == 0, proc.stderr
     png = (tmp_path / "r.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
-    wrong = subprocess.run(
-        [sys.executable, "-m", "heapflow", "plot", str(run_file), "-o", str(tmp_path / "r.pdf")],
-        capture_output=True,
-        text=True,
-    )
+    wrong = cli("plot", str(run_file), "-o", str(tmp_path / "r.pdf"))
     assert wrong.returncode == 2 and "give a .png file" in wrong.stderr
     (tmp_path / "bad.nc").write_bytes(b"\x89HDF\r\n\x1a\n truncated")
-    bad = subprocess.run(
-        [sys.executable, "-m", "heapflow", "plot", str(tmp_path / "bad.nc")], capture_output=True, text=True
-    )
+    bad = cli("plot", str(tmp_path / "bad.nc"))
     assert bad.returncode == 2 and "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import math
-import subprocess
-import sys
 
+import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
@@ -85,14 +84,19 @@ def toml_text(value: object) -> str:
     return str(value)
 
 
-@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(
+    max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
+)
 @given(overrides=st.dictionaries(st.one_of(st.sampled_from(KEYS), JUNK_KEYS), VALUES, min_size=1, max_size=3))
-def test_cli_accepts_or_refuses_in_one_line(overrides: dict) -> None:
-    args = [sys.executable, "-m", "heapflow", "steady", "lead-beads", "-o", "/dev/null", "--overwrite"]
+def test_cli_accepts_or_refuses_in_one_line(cli, tmp_path_factory: pytest.TempPathFactory, overrides: dict) -> None:
+    """Through heapflow.cli.main in-process (the `cli` fixture captures stdout and stderr at the file
+    descriptors and prints warnings as a fresh interpreter would); each example writes to its own folder."""
+    out = tmp_path_factory.mktemp("cli-fuzz") / "s.nc"
+    args = ["steady", "lead-beads", "-o", str(out), "--overwrite"]
     for key, value in overrides.items():
         args += ["--set", f"{key}={toml_text(value)}"]
     assume(not any("\x00" in a for a in args))  # no shell can pass a NUL byte in an argument
-    proc = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    proc = cli(*args)
     assert "Traceback" not in proc.stderr, proc.stderr
     if proc.returncode == 0:
         return
@@ -101,7 +105,9 @@ def test_cli_accepts_or_refuses_in_one_line(overrides: dict) -> None:
     assert len(lines) == 1 and lines[0].startswith("heapflow: error: "), proc.stderr
 
 
-LEAD_TOML = (__import__("pathlib").Path(__file__).parents[1] / "heapflow" / "scene" / "builtin" / "lead-beads.toml").read_text()
+LEAD_TOML = (
+    __import__("pathlib").Path(__file__).parents[1] / "heapflow" / "scene" / "builtin" / "lead-beads.toml"
+).read_text()
 
 
 @settings(

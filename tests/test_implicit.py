@@ -1,4 +1,4 @@
-"""heapflow's compiled BDF2 stepper (heapflow.implicit): its banded LU, its invariants and its answers."""
+"""heapflow's compiled BDF2 stepper (heapflow.numerics.bdf2): its banded LU, Newton, invariants and answers."""
 
 from __future__ import annotations
 
@@ -103,13 +103,11 @@ def test_band_limits_hold_along_a_run(overrides: dict) -> None:
     """The narrow band that band_limits finds (and the LU and the colouring use) holds every
     nonzero of the full 23-colour Jacobian at states along a run, and the narrow colouring
     gives the same entries as the full one."""
-    from heapflow.numerics.compiled import composition
-    from heapflow.numerics.jacobian import HALF_BAND, band_limits
+    from heapflow.numerics.jacobian import HALF_BAND, band, band_limits
 
     model = HeapModel.from_scene(load_scene("lead-beads", overrides))
     kl, ku = band_limits(model)
-    args = model.compiled_args()
-    band = composition(*model.kernels).band
+    params = model.compiled_params()
     states = []
 
     class Keep(TrackerBase):
@@ -123,11 +121,45 @@ def test_band_limits_hold_along_a_run(overrides: dict) -> None:
     offsets = np.arange(-b, b + 1)[:, None]
     for t, state in states:
         full, narrow = np.zeros((2 * b + 1, nf * n)), np.zeros((2 * b + 1, nf * n))
-        band(state, t, args, b, full, b, b)
-        band(state, t, args, b, narrow, kl, ku)
+        band(state, t, params, b, full, b, b)
+        band(state, t, params, b, narrow, kl, ku)
         inside = (offsets <= kl) & (offsets >= -ku)
         assert not np.any((full != 0) & ~inside), f"an entry outside the band at t = {t}"
         np.testing.assert_array_equal(narrow, np.where(inside, full, 0.0))
+
+
+def test_newton_returns_converged_and_iterations() -> None:
+    """Newton on one backward-Euler step from the initial state (the heap starting to grow): it converges
+    in a few iterations, leaves the solution of z - y = h f(z) in the workspace and counts what it spent."""
+    from heapflow.model.compiled import evolution_rate
+    from heapflow.numerics import bdf2
+    from heapflow.numerics.banded import factor_shifted
+    from heapflow.numerics.jacobian import HALF_BAND, band, band_limits
+
+    model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 20}))
+    params = model.compiled_params()
+    state = model.initial_state()
+    nf, n = state.shape
+    kl, ku = band_limits(model)
+    b = min(HALF_BAND, nf * n - 1)
+    ws = bdf2.workspace(nf, n, b, kl, ku)
+    loop, counts = bdf2.new_loop_state(0.0, 0.0), bdf2.new_counts()
+    h = 1e-3
+    bdf2.interleave(state, ws.y)
+    bdf2.interleave(evolution_rate(state, 0.0, params), ws.fy)
+    band(state, 0.0, params, b, ws.jac, kl, ku)
+    assert bdf2.predict(h, 0.0, 0.0, 0, ws) == h  # backward Euler: gamma = h, the predictor explicit Euler
+    factor_shifted(ws.jac, b, h, ws.ab, kl, ku, ws.ipiv)
+    converged, iterations, not_finite = bdf2.newton(params, h, h, ws, kl, ku, 1e-6, 1e-9, True, loop[0], counts[0])
+    assert converged and not not_finite and 1 <= iterations <= 3
+    assert counts["rhs_evaluations"][0] >= iterations
+    z = np.empty((nf, n))
+    bdf2.deinterleave(ws.z, z)
+    residual = z - state - h * evolution_rate(z, h, params)
+    scale = 1e-9 + 1e-6 * np.maximum(np.abs(state), np.abs(z))
+    assert np.sqrt(np.mean((residual / scale) ** 2)) <= bdf2.NEWTON_TOL  # solved to Newton's tolerance
+    assert z[0].sum() * model.domain.dx == pytest.approx(model.source_flux * h, rel=1e-12)  # and mass-exact
+    np.testing.assert_array_equal(ws.fz, np.ravel(evolution_rate(z, h, params), order="F"))
 
 
 def test_the_transient_error_follows_the_tolerance() -> None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -9,7 +11,6 @@ from heapflow import load_scene
 from heapflow.engines.pde import HeapPDE
 from heapflow.model import HeapModel
 from heapflow.model.processes import DistributedSource, smooth_ramp, smooth_step
-from heapflow.numerics.compiled import make_evolution_rate
 
 VARIANTS = {
     "lead": ("lead-beads", {}),
@@ -55,7 +56,7 @@ def random_state(model: HeapModel, seed: int = 0) -> np.ndarray:
 def test_numba_and_numpy_right_hand_sides_agree(case: str) -> None:
     """Same arithmetic in both: agreement to a few ulps of each rate's scale."""
     model = model_of(case)
-    rhs = make_evolution_rate(model)
+    rhs = model.make_evolution_rate()
     for seed in range(3):
         state = random_state(model, seed)
         for t in (0.0, 17.0):
@@ -240,30 +241,162 @@ def test_energy_jump_steady_faces_converge_to_the_numerical_profile() -> None:
     assert np.all(np.abs(orders - 2) < 0.05), orders  # measured 1.997, 1.992
 
 
-def test_compositions_are_generated_modules_cached_on_disk(tmp_path, monkeypatch):
-    """A composition is written once into the cache directory and gives the numpy rate (numba caches it there)."""
-    from heapflow.numerics import compiled
+def test_compiled_processes_dispatch_by_their_parameter_types() -> None:
+    """Each role's generic function picks the kernel of the parameters' type, in Python as in numba."""
+    from heapflow.model import processes
 
-    model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 20}))
-    monkeypatch.setenv("HEAPFLOW_CACHE_DIR", str(tmp_path))
-    made = compiled.composition.__wrapped__(*model.kernels)  # bypass the in-process memo
-    assert made.path is not None and made.path.parent == tmp_path and made.path.exists()
-    args = model.compiled_args()
-    state = model.initial_state()
-    np.testing.assert_allclose(made.impl(state, 0.0, *args), model.evolution_rate(state), rtol=1e-13, atol=1e-18)
-    again = compiled.composition.__wrapped__(*model.kernels)
-    assert again.path == made.path, "the same composition maps to the same file"
+    for case in ("lead", "glass-energy-jumps-open-fixed"):
+        model = model_of(case)
+        params = model.compiled_params()
+        for process, generic in (
+            (model.energy, processes.energy_rate),
+            (model.closure, processes.closure_rate),
+            (model.inflow, processes.inflow_energy),
+            (model.edge, processes.edge_flux),
+            (model.source, processes.cell_source),
+        ):
+            assert type(process.params) in generic.kernels
+        state = random_state(model)
+        h, e, g = state
+        assert processes.inflow_energy(params.inflow, h, 0.0) == model.inflow.inflow(h, 0.0)
+        np.testing.assert_array_equal(processes.referred_g(params.closure, e, g), model.closure.referred(e, g))
+
+
+def _compiled_module(path, name: str, monkeypatch):  # type: ignore[no-untyped-def]
+    """Import ``path`` as the module ``name`` afresh (new dispatchers: what a new process sees)."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, name, module)  # numba rebuilds a cached function's module by name
+    spec.loader.exec_module(module)
+    return module
+
+
+KERNEL = """
+from heapflow.model.jit import jit
+
+
+@jit
+def kernel(x):
+    return {value} * x
+"""
+
+CALLER = """
+from heapflow.model.jit import jit
+from heapflow_test_kernel import kernel
+
+
+@jit
+def caller(x):
+    return kernel(x) + 1.0
+"""
+
+
+def _fresh_caller(tmp_path, monkeypatch):  # type: ignore[no-untyped-def]
+    _compiled_module(tmp_path / "heapflow_test_kernel.py", "heapflow_test_kernel", monkeypatch)
+    return _compiled_module(tmp_path / "heapflow_test_caller.py", "heapflow_test_caller", monkeypatch).caller
+
+
+def test_compiled_functions_are_cached_in_heapflow_cache_dir_and_an_edited_callee_invalidates(tmp_path, monkeypatch):
+    """A jitted function is cached under $HEAPFLOW_CACHE_DIR and loaded by the next process; an edit of a
+    function it calls from another file (as the BDF2 loop calls the kernels) is a cache miss, never the
+    stale code: the cache is keyed to the fingerprint of all the sources, not to the caller's file."""
+    from heapflow.model import jit
+
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("HEAPFLOW_CACHE_DIR", str(cache))
+    kernel_file = tmp_path / "heapflow_test_kernel.py"
+    kernel_file.write_text(KERNEL.format(value=2.0))
+    (tmp_path / "heapflow_test_caller.py").write_text(CALLER)
+    monkeypatch.setattr(jit, "SOURCES", (*jit.SOURCES, kernel_file))  # the kernel's file is a source
+    caller = _fresh_caller(tmp_path, monkeypatch)
+    assert caller(3.0) == 7.0
+    assert not caller.stats.cache_hits and caller.stats.cache_misses
+    directory = Path(caller.stats.cache_path)
+    assert directory.parent == cache and directory.name.startswith("numba-") and any(directory.iterdir())
+
+    again = _fresh_caller(tmp_path, monkeypatch)
+    assert again(3.0) == 7.0
+    assert again.stats.cache_hits and not again.stats.cache_misses, "the next process loads it"
+
+    before = jit.fingerprint(jit.SOURCES)
+    kernel_file.write_text(KERNEL.format(value=5.0))
+    assert jit.fingerprint(jit.SOURCES) != before
+    edited = _fresh_caller(tmp_path, monkeypatch)
+    assert edited(3.0) == 16.0, "the edited kernel, not the cached one"
+    assert not edited.stats.cache_hits and edited.stats.cache_misses
+    assert Path(edited.stats.cache_path) != directory
+
+
+def test_the_fingerprint_covers_every_compiled_source(tmp_path) -> None:
+    """Every module of heapflow.model and heapflow.numerics (the kernels, the right-hand side, the Jacobian,
+    the banded LU, the loop) is a source of the fingerprint, and an edit of any changes it."""
+    import heapflow.model.compiled
+    import heapflow.model.processes
+    import heapflow.numerics.banded
+    import heapflow.numerics.bdf2
+    import heapflow.numerics.jacobian
+    from heapflow.model import jit
+
+    sources = {path.resolve() for path in jit.SOURCES}
+    compiled = (heapflow.model.processes, heapflow.model.compiled, heapflow.numerics.bdf2, heapflow.numerics.jacobian)
+    for module in (*compiled, heapflow.numerics.banded):
+        assert Path(str(module.__file__)).resolve() in sources
+    copies = []
+    for path in sorted(sources):
+        copy = tmp_path / path.parent.name / path.name
+        copy.parent.mkdir(exist_ok=True)
+        copy.write_bytes(path.read_bytes())
+        copies.append(copy)
+    reference = jit.fingerprint(copies)
+    assert reference == jit.fingerprint(sorted(sources)), "names and contents count, not where the tree is"
+
+    kernel = next(c for c in copies if c.name == "processes.py")
+    kernel.write_text(kernel.read_text().replace("2.0 * eps - z", "2.0 * eps - z + 0.0", 1))
+    assert jit.fingerprint(copies) != reference
+
+
+def test_stale_cache_entries_are_pruned(tmp_path, monkeypatch):
+    """Saving into a new fingerprint directory keeps it and the KEEP - 1 most recently used others, and
+    removes the rest and the generated modules of the earlier cache."""
+    import os
+
+    from heapflow.model import jit
+
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    for age in range(6):  # stale fingerprint directories, the oldest last
+        stale = cache / f"numba-stale{age}"
+        stale.mkdir()
+        (stale / "entry.nbi").write_text("")
+        os.utime(stale, (1e9 - age, 1e9 - age))
+    (cache / "heapflow_composition_0123.py").write_text("# generated by heapflow.compiled")
+    (cache / "__pycache__").mkdir()
+    (cache / "__pycache__" / "heapflow_composition_0123.impl-1.py311.nbi").write_text("")
+    monkeypatch.setenv("HEAPFLOW_CACHE_DIR", str(cache))
+    kernel_file = tmp_path / "heapflow_test_kernel.py"
+    kernel_file.write_text(KERNEL.format(value=2.0))
+    (tmp_path / "heapflow_test_caller.py").write_text(CALLER)
+    monkeypatch.setattr(jit, "SOURCES", (*jit.SOURCES, kernel_file, tmp_path / "heapflow_test_caller.py"))
+    caller = _fresh_caller(tmp_path, monkeypatch)  # both functions in one fingerprint directory
+    assert caller(1.0) == 3.0
+    kept = sorted(p.name for p in cache.glob("numba-*"))
+    assert kept == sorted([Path(caller.stats.cache_path).name, *(f"numba-stale{age}" for age in range(jit.KEEP - 1))])
+    assert not list(cache.glob("heapflow_composition_*")) and not list(cache.glob("__pycache__/heapflow_composition_*"))
 
 
 def test_an_unwritable_cache_falls_back_to_compiling_in_memory(tmp_path, monkeypatch):
-    from heapflow.numerics import compiled
-
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
     monkeypatch.setenv("HEAPFLOW_CACHE_DIR", str(blocker / "cache"))
-    model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 20}))
-    made = compiled.composition.__wrapped__(*model.kernels)
-    assert made.path is None
-    args = model.compiled_args()
-    state = model.initial_state()
-    np.testing.assert_allclose(made.impl(state, 0.0, *args), model.evolution_rate(state), rtol=1e-13, atol=1e-18)
+    kernel_file = tmp_path / "heapflow_test_kernel.py"
+    kernel_file.write_text(KERNEL.format(value=2.0))
+    (tmp_path / "heapflow_test_caller.py").write_text(CALLER)
+    caller = _fresh_caller(tmp_path, monkeypatch)
+    assert caller(3.0) == 7.0
+    assert blocker.read_text() == "not a directory"
+    again = _fresh_caller(tmp_path, monkeypatch)
+    assert again(3.0) == 7.0 and not again.stats.cache_hits, "nothing was cached"

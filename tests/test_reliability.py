@@ -1,4 +1,8 @@
-"""Reliability: interruption (Ctrl-C, SIGTERM, SIGKILL), resume, overwrite protection, clear refusals."""
+"""Reliability: interruption (Ctrl-C, SIGTERM, SIGKILL), resume, overwrite protection, clear refusals.
+
+A run to be killed is a real `heapflow run` in a subprocess (a signal needs a process of its own); the
+commands before and after it, and the refusals, run in-process through heapflow.cli.main (the `cli`
+fixture, tests/conftest.py)."""
 
 from __future__ import annotations
 
@@ -16,12 +20,6 @@ import xarray as xr
 from heapflow import OutputFileError, load_scene, open_output, run
 
 SCENE = {"numerics.nx": 40}  # steady at about t = 1250 s, a few seconds of wall time
-
-
-def heapflow(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "heapflow", *args], capture_output=True, text=True, cwd=cwd, timeout=300
-    )
 
 
 def start_run(cwd: Path, *extra: str) -> subprocess.Popen[str]:
@@ -54,9 +52,19 @@ def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> xr.Dataset:
     return run(load_scene("lead-beads", SCENE), tmp_path_factory.mktemp("full") / "run.nc")
 
 
-@pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGKILL, signal.SIGINT])
+@pytest.mark.parametrize(
+    "how",
+    [
+        # SIGTERM takes Ctrl-C's path (driver._sigterm_as_interrupt); its clean stop is checked in the
+        # default run by test_a_partial_file_is_neither_clobbered_nor_resumed_for_another_scene and
+        # test_a_record_cut_short_does_not_count, the resume to the same state by the other two here
+        pytest.param(signal.SIGTERM, marks=pytest.mark.slow),
+        signal.SIGKILL,
+        signal.SIGINT,
+    ],
+)
 def test_killed_run_keeps_its_snapshots_and_resumes_to_the_same_state(
-    tmp_path: Path, how: signal.Signals, uninterrupted: xr.Dataset
+    cli, tmp_path: Path, how: signal.Signals, uninterrupted: xr.Dataset
 ) -> None:
     proc = start_run(tmp_path)
     part = tmp_path / "run.nc.part"
@@ -70,9 +78,7 @@ def test_killed_run_keeps_its_snapshots_and_resumes_to_the_same_state(
         np.testing.assert_array_equal(cut["t"].values, uninterrupted["t"].values[:kept])
         if how != signal.SIGKILL:
             assert cut.attrs["stop_reason"].startswith("interrupted")
-    resumed = heapflow(
-        "run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", "--resume", cwd=tmp_path
-    )
+    resumed = cli("run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", "--resume", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     assert not part.exists()
     with xr.open_dataset(tmp_path / "run.nc") as done:
@@ -89,34 +95,36 @@ def test_killed_run_keeps_its_snapshots_and_resumes_to_the_same_state(
         assert float(np.abs(done["steady_shape"] - uninterrupted["steady_shape"]).max()) < 1e-5 * scale
 
 
-def test_existing_output_is_not_overwritten(tmp_path: Path) -> None:
+def test_existing_output_is_not_overwritten(cli, tmp_path: Path) -> None:
     out = tmp_path / "s.nc"
-    assert heapflow("steady", "lead-beads", "-o", "s.nc", cwd=tmp_path).returncode == 0
+    assert cli("steady", "lead-beads", "-o", "s.nc", cwd=tmp_path).returncode == 0
     before = out.read_bytes()
-    proc = heapflow("steady", "lead-beads", "-o", "s.nc", cwd=tmp_path)
+    proc = cli("steady", "lead-beads", "-o", "s.nc", cwd=tmp_path)
     assert proc.returncode == 2 and "exists; pass --overwrite" in proc.stderr and "Traceback" not in proc.stderr
     assert out.read_bytes() == before
-    assert heapflow("steady", "lead-beads", "-o", "s.nc", "--overwrite", cwd=tmp_path).returncode == 0
-    proc = heapflow("run", "lead-beads", "-o", "s.nc", "--quiet", "--set", "numerics.nx=20", cwd=tmp_path)
+    assert cli("steady", "lead-beads", "-o", "s.nc", "--overwrite", cwd=tmp_path).returncode == 0
+    proc = cli("run", "lead-beads", "-o", "s.nc", "--quiet", "--set", "numerics.nx=20", cwd=tmp_path)
     assert proc.returncode == 2 and "exists; pass --overwrite" in proc.stderr
 
 
-def test_a_partial_file_is_neither_clobbered_nor_resumed_for_another_scene(tmp_path: Path) -> None:
+def test_a_partial_file_is_neither_clobbered_nor_resumed_for_another_scene(cli, tmp_path: Path) -> None:
     proc = start_run(tmp_path)
     wait_for_snapshots(tmp_path / "run.nc.part", 3, proc)
     proc.send_signal(signal.SIGTERM)
-    proc.communicate(timeout=60)
-    again = heapflow("run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", cwd=tmp_path)
+    _, err = proc.communicate(timeout=60)
+    # SIGTERM stops the run as Ctrl-C does: exit 130, one line, a readable partial file that says so
+    assert proc.returncode == 130 and len(err.splitlines()) == 1 and err.startswith("heapflow: interrupted"), err
+    with open_output(tmp_path / "run.nc.part") as cut:
+        assert cut.sizes["t"] >= 3 and cut.attrs["stop_reason"].startswith("interrupted")
+    again = cli("run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", cwd=tmp_path)
     assert again.returncode == 2 and "pass --resume to continue it or --overwrite" in again.stderr
-    other = heapflow(
-        "run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=20", "--resume", cwd=tmp_path
-    )
+    other = cli("run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=20", "--resume", cwd=tmp_path)
     assert other.returncode == 2 and "written for another scene" in other.stderr
     assert len(other.stderr.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("content", [b"", b"garbage, not netCDF", "truncated"])
-def test_resume_refuses_a_corrupt_partial_file(tmp_path: Path, content: bytes | str) -> None:
+def test_resume_refuses_a_corrupt_partial_file(cli, tmp_path: Path, content: bytes | str) -> None:
     part = tmp_path / "run.nc.part"
     if content == "truncated":
         ds = run(load_scene("lead-beads", {"numerics.nx": 20, "numerics.t_end": 30.0}), tmp_path / "whole.nc")
@@ -125,20 +133,20 @@ def test_resume_refuses_a_corrupt_partial_file(tmp_path: Path, content: bytes | 
         del ds
     else:
         part.write_bytes(content)
-    proc = heapflow("run", "lead-beads", "-o", "run.nc", "--quiet", "--resume", cwd=tmp_path)
+    proc = cli("run", "lead-beads", "-o", "run.nc", "--quiet", "--resume", cwd=tmp_path)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert proc.stderr.startswith("heapflow: error: --resume") and len(proc.stderr.strip().splitlines()) == 1
 
 
-def test_resume_without_a_partial_file(tmp_path: Path) -> None:
-    proc = heapflow("run", "lead-beads", "-o", "run.nc", "--quiet", "--resume", cwd=tmp_path)
+def test_resume_without_a_partial_file(cli, tmp_path: Path) -> None:
+    proc = cli("run", "lead-beads", "-o", "run.nc", "--quiet", "--resume", cwd=tmp_path)
     assert proc.returncode == 2 and "no interrupted run" in proc.stderr
     with pytest.raises(OutputFileError, match="not resumable"):
         run(load_scene("lead-beads", {"engine": "automaton"}), tmp_path / "a.nc", resume=True)
 
 
-def test_a_run_too_large_to_write_is_refused_before_it_starts(tmp_path: Path) -> None:
-    proc = heapflow(
+def test_a_run_too_large_to_write_is_refused_before_it_starts(cli, tmp_path: Path) -> None:
+    proc = cli(
         "run",
         "lead-beads",
         "-o",
@@ -155,9 +163,7 @@ def test_a_run_too_large_to_write_is_refused_before_it_starts(tmp_path: Path) ->
     assert line.startswith("heapflow: error: output.interval: the run would write up to")
     assert "snapshots x" in line and "output.max_bytes" in line and len(line.splitlines()) == 1
     assert not list(tmp_path.iterdir())  # nothing was started
-    huge = heapflow(
-        "steady", "lead-beads", "--set", "numerics.nx=100000000", "--set", "output.max_bytes=1e8", cwd=tmp_path
-    )
+    huge = cli("steady", "lead-beads", "--set", "numerics.nx=100000000", "--set", "output.max_bytes=1e8", cwd=tmp_path)
     assert huge.returncode == 2 and "numerics.nx: the steady would" in huge.stderr
 
 
@@ -172,7 +178,7 @@ def test_the_memory_guard_uses_what_the_machine_has(monkeypatch: pytest.MonkeyPa
         resources.check_resources(load_scene("lead-beads", {"output.interval": 1.0}), "run")
 
 
-def test_a_record_cut_short_does_not_count(tmp_path: Path) -> None:
+def test_a_record_cut_short_does_not_count(cli, tmp_path: Path) -> None:
     """SIGKILL between a record's fields and its time leaves the time at the fill value: readers and
     --resume stop before that record (found by the kill test above, once in several runs)."""
     import netCDF4
@@ -183,8 +189,12 @@ def test_a_record_cut_short_does_not_count(tmp_path: Path) -> None:
     proc = start_run(tmp_path)
     wait_for_snapshots(tmp_path / "run.nc.part", 5, proc)
     proc.send_signal(signal.SIGTERM)
-    proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=60)
+    # SIGTERM stops the run as Ctrl-C does: exit 130, one line, a readable partial file that says so
+    assert proc.returncode == 130 and len(err.splitlines()) == 1 and err.startswith("heapflow: interrupted"), err
     part = tmp_path / "run.nc.part"
+    with open_output(part) as cut:
+        assert cut.sizes["t"] >= 5 and cut.attrs["stop_reason"].startswith("interrupted")
     with netCDF4.Dataset(part, "a") as nc:  # imitate the kill: fields of one more record, no time
         k = len(nc.dimensions["t"])
         nc["height"][k, :] = nc["height"][k - 1, :]
@@ -192,9 +202,7 @@ def test_a_record_cut_short_does_not_count(tmp_path: Path) -> None:
         assert ds.sizes["t"] == k and float(ds["t"][-1]) < 1e30
     assert complete_records([0.0, 10.0, 9.969209968386869e36]) == 2
     assert complete_records([0.0, 10.0, 5.0]) == 2
-    resumed = heapflow(
-        "run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", "--resume", cwd=tmp_path
-    )
+    resumed = cli("run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", "--resume", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     with xr.open_dataset(path) as done:
         assert np.all(np.diff(done["t"].values) == 10.0)

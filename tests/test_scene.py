@@ -11,7 +11,20 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from heapflow import SceneError, builtin_scenes, load_scene
-from heapflow.scene import SCHEMA, parse_override, scene_from_toml
+from heapflow.scene import (
+    SCHEMA,
+    SECTIONS,
+    SOLVERS,
+    TOP_LEVEL,
+    KeySpec,
+    Scene,
+    check_value,
+    key_spec,
+    parse_override,
+    parse_value,
+    scene_from_toml,
+)
+from heapflow.scene.schema import METADATA_KEY
 
 
 def test_builtin_scenes_load_and_match_the_paper() -> None:
@@ -54,6 +67,49 @@ def test_every_key_is_declared_with_units_and_description() -> None:
         for key, spec in specs.items():
             assert spec.description and spec.allowed, f"{section}.{key}"
             assert spec.kind in {"float", "int", "str", "list[str]"}
+
+
+def test_every_field_carries_units_description_and_allowed_values() -> None:
+    """Landlab style: walk the fields of every section class (and the Scene's top-level keys); each
+    carries its metadata, numbers a unit, and SCHEMA is exactly what the fields declare."""
+    classes = {**SECTIONS, "": Scene}
+    for section, cls in classes.items():
+        keys = SCHEMA[section] if section else TOP_LEVEL
+        declared = [f for f in dataclasses.fields(cls) if METADATA_KEY in f.metadata]
+        assert [f.name for f in declared] == list(keys), section
+        for f in declared:
+            info, spec = f.metadata[METADATA_KEY], keys[f.name]
+            assert info.description and spec.allowed and spec.description == info.description, f"{section}.{f.name}"
+            assert isinstance(info.units, str) and spec.units == info.units
+            if spec.kind in ("float", "int"):
+                assert spec.units, f"{section}.{f.name} is a number without a unit"
+            default = None if f.default is dataclasses.MISSING else f.default
+            assert spec.default == default
+    assert [f.name for f in dataclasses.fields(Scene)] == ["name", *TOP_LEVEL, *SECTIONS]
+
+
+def test_solver_names_are_one_list() -> None:
+    """The scene's solver names (with their descriptions) are the choices of numerics.solver and the keys
+    of the pde engine's factories."""
+    from heapflow.engines.pde.solvers import SOLVER_FACTORIES
+
+    assert set(SOLVER_FACTORIES) == set(SOLVERS)
+    assert all(SOLVERS.values())
+    assert SCHEMA["numerics"]["solver"].allowed == "one of " + ", ".join(f'"{name}"' for name in SOLVERS)
+
+
+def test_key_spec_and_value_check_are_the_loaders() -> None:
+    assert key_spec("material.restitution") is SCHEMA["material"]["restitution"]
+    assert key_spec("engine") is TOP_LEVEL["engine"] and isinstance(key_spec("engine"), KeySpec)
+    with pytest.raises(SceneError, match=r"^materal.gamma: unknown section; allowed: material, source"):
+        key_spec("materal.gamma")
+    with pytest.raises(SceneError, match=r"^numerics: a key to vary"):
+        key_spec("numerics", undotted="a key to vary must be dotted")
+    assert check_value("numerics.nx", key_spec("numerics.nx"), 64.0) == 64
+    assert check_value("output.variables", key_spec("output.variables"), ["slope"]) == ("slope",)
+    with pytest.raises(SceneError, match=r"^source.position: got 'middle'; allowed: one of \"center\", \"side\"$"):
+        check_value("source.position", key_spec("source.position"), "middle")
+    assert parse_value(" 0.5 ") == 0.5 and parse_value("side") == "side" and parse_value('"1"') == "1"
 
 
 def test_toml_round_trip_of_builtins(tmp_path: Path) -> None:

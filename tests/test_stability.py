@@ -8,8 +8,6 @@ invariants, or as a clear refusal, never a NaN or a hang.
 from __future__ import annotations
 
 import importlib.util
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +21,6 @@ from heapflow.numerics.jacobian import make_jacobian
 from heapflow.scene import SCHEMA
 
 ROOT = Path(__file__).resolve().parents[1]
-HEAPFLOW = (sys.executable, "-m", "heapflow")
 
 
 def _matrix():
@@ -67,14 +64,10 @@ def test_explicit_step_above_the_limit_is_refused_and_names_it(tmp_path):
     assert not list(tmp_path.iterdir()), "nothing is written before the refusal"
 
 
-def test_explicit_step_refusal_from_the_cli_is_one_line(tmp_path):
+def test_explicit_step_refusal_from_the_cli_is_one_line(cli, tmp_path):
+    """In-process through heapflow.cli.main (the `cli` fixture, tests/conftest.py)."""
     out = tmp_path / "run.nc"
-    proc = subprocess.run(
-        [*HEAPFLOW, "run", "lead-beads", "--set", "numerics.solver=euler", "--set", "numerics.dt=1", "-o", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = cli("run", "lead-beads", "--set", "numerics.solver=euler", "--set", "numerics.dt=1", "-o", str(out))
     assert proc.returncode == 2
     assert proc.stderr.count("\n") == 1 and "numerics.dt" in proc.stderr and "Traceback" not in proc.stderr
 

@@ -244,9 +244,10 @@ def test_snapshots_keep_each_members_run_file_and_without_a_path_nothing_is_writ
 # --------------------------------------------------------------------------
 
 
-def test_cli_sweep_on_two_local_workers(tmp_path: Path) -> None:
-    """`--workers 2` starts its own LocalCluster; --quiet prints nothing on success."""
-    proc = heapflow(
+def test_cli_sweep_on_two_local_workers(cli, tmp_path: Path) -> None:
+    """`--workers 2` starts its own LocalCluster; --quiet prints nothing on success (in-process through
+    heapflow.cli.main, the `cli` fixture of tests/conftest.py, as are the other CLI tests but the slow one)."""
+    proc = cli(
         "sweep",
         "lead-beads",
         "--set",
@@ -265,13 +266,13 @@ def test_cli_sweep_on_two_local_workers(tmp_path: Path) -> None:
     with xr.open_dataset(tmp_path / "lead-beads-sweep.nc") as ds:
         assert list(ds["material_gamma"].values) == [0.1, 0.2] and (ds["status"] == 1).all()
         assert "heapflow sweep lead-beads --set numerics.nx=20" in ds.attrs["history"]
-    shown = heapflow("show", "lead-beads-sweep.nc", cwd=tmp_path)
+    shown = cli("show", "lead-beads-sweep.nc", cwd=tmp_path)
     assert shown.returncode == 0 and "sweep      2 members over material_gamma (2): 2 done, 0 failed" in shown.stdout
 
 
-def test_cli_sweep_with_a_failed_member_exits_1(cluster: str, tmp_path: Path) -> None:
+def test_cli_sweep_with_a_failed_member_exits_1(cli, cluster: str, tmp_path: Path) -> None:
     sets = [a for key, value in FAILING.items() for a in ("--set", f"{key}={value}")]
-    proc = heapflow(
+    proc = cli(
         "sweep", "lead-beads", *sets, "--vary", "source.drop_height=0.05,1e200", "-o", "f.nc",
         "--scheduler", cluster, "--quiet", cwd=tmp_path,
     )  # fmt: skip
@@ -303,8 +304,8 @@ def test_cli_sweep_with_a_failed_member_exits_1(cluster: str, tmp_path: Path) ->
         ),
     ],
 )
-def test_cli_sweep_bad_input_one_line_exit_2(tmp_path: Path, args: tuple[str, ...], fragment: str) -> None:
-    proc = heapflow("sweep", "lead-beads", *args, cwd=tmp_path, timeout=60)
+def test_cli_sweep_bad_input_one_line_exit_2(cli, tmp_path: Path, args: tuple[str, ...], fragment: str) -> None:
+    proc = cli("sweep", "lead-beads", *args, cwd=tmp_path)
     assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr
     lines = proc.stderr.strip().splitlines()

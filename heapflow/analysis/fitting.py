@@ -19,8 +19,12 @@ import numpy as np
 import xarray as xr
 from scipy.optimize import curve_fit
 
+from ..io.variables import VARIABLES
+
 __all__ = ["detect_dip", "fit_profile", "paper_form"]
 
+#: The parameters of the paper's form; their units and meaning, and those of every other result of a
+#: fit, are declared in the one variable registry, :data:`heapflow.io.variables.VARIABLES`.
 PARAMETERS = ("theta_c", "xi", "amplitude")
 
 
@@ -98,19 +102,6 @@ def _fit_one(d: np.ndarray, h: np.ndarray, exclude: float) -> dict[str, float]:
     }
 
 
-UNITS = {
-    "theta_c": ("1", "fitted angle of repose"),
-    "xi": ("m", "fitted relaxation length"),
-    "amplitude": ("m", "fitted amplitude A (where the tail's straight line meets the source)"),
-    "fit_rms": ("m", "root mean square residual of the fit"),
-    "fit_start": ("m", "distance from the source where the fit starts (exclusion zone and dip)"),
-    "fit_points": ("1", "number of points fitted"),
-    "fit_origin": ("m", "distance from the source where the fitted x is 0: the source, or the rim of a dip"),
-    "dip_depth": ("m", "height of the rim above the surface next to the source"),
-    "dip_extent": ("m", "distance of the rim from the source"),
-}
-
-
 def fit_profile(height: xr.DataArray, exclude: float = 0.0) -> xr.Dataset:
     """Fit ``h = A - theta_c x - theta_c xi exp(-x/xi)`` on the distance x from the source.
 
@@ -135,7 +126,9 @@ def fit_profile(height: xr.DataArray, exclude: float = 0.0) -> xr.Dataset:
     data: dict[str, Any] = {}
     for name, values in results.items():
         base = name.removesuffix("_stderr")
-        units, long_name = UNITS[base]
+        units, long_name = VARIABLES[base].units, VARIABLES[base].long_name
+        if base in PARAMETERS:
+            long_name = f"fitted {long_name}"
         if name.endswith("_stderr"):
             long_name = f"standard error of the {long_name}"
         data[name] = xr.DataArray(np.array(values), dims="profile", attrs={"units": units, "long_name": long_name})

@@ -1,7 +1,9 @@
 """Figures from heapflow files: profiles over time, the steady shape with the paper's form fitted to it.
 
-Matplotlib (a dependency of py-pde) with the Agg backend, so figures are made
-without a display.  Axes carry the variables' units from the file.
+Matplotlib (a dependency of py-pde) through its object interface: a
+:class:`matplotlib.figure.Figure` rendered by the Agg canvas, so figures are made
+without a display and the caller's pyplot backend is left as it was.  Axes carry
+the variables' units from the file.
 """
 
 from __future__ import annotations
@@ -11,23 +13,16 @@ from typing import Any
 
 import numpy as np
 import xarray as xr
+from matplotlib.figure import Figure
+
+from ..io import open_output
+from .fitting import fit_profile, paper_form
 
 __all__ = ["plot_file", "plot_fit"]
 
 
-def _pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def plot_fit(ax: Any, profile: xr.DataArray, fit: xr.Dataset) -> None:
     """Goodness of fit: the profile against the distance from the source, the fitted form, and the residual."""
-    from .fitting import paper_form
-
     d = profile["distance"].values
     order = np.argsort(d)
     units = profile.attrs.get("units", "m")
@@ -51,14 +46,11 @@ def plot_fit(ax: Any, profile: xr.DataArray, fit: xr.Dataset) -> None:
 def plot_file(path: str | Path, out: str | Path, snapshots: int = 8) -> Path:
     """Write a PNG: the height profiles at ``snapshots`` times, and the steady shape (or the last
     profile) with the paper's form fitted to it."""
-    from ..io import open_output
-    from .fitting import fit_profile
-
-    plt = _pyplot()
     with open_output(path) as ds:
         ds = ds.load()
     has_time = "height" in ds and "t" in ds["height"].dims
-    fig, axes = plt.subplots(1, 2 if has_time else 1, figsize=(11 if has_time else 6, 4), squeeze=False)
+    fig = Figure(figsize=(11 if has_time else 6, 4))
+    axes = fig.subplots(1, 2 if has_time else 1, squeeze=False)
     axes = axes[0]
     if has_time:
         ax = axes[0]
@@ -85,5 +77,4 @@ def plot_file(path: str | Path, out: str | Path, snapshots: int = 8) -> Path:
     fig.tight_layout()
     out = Path(out)
     fig.savefig(out, dpi=120)
-    plt.close(fig)
     return out

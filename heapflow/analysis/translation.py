@@ -1,7 +1,7 @@
 r"""Analysis of height time series: translation speed, co-moving shape, mass balance.
 
 Engine-independent: these functions take an ``xarray.DataArray`` ``height(t, x)``
-(from the PDE or, later, the automaton) and know nothing of how it was made.
+(from any engine: the PDE or the automaton) and know nothing of how it was made.
 
 A profile translating rigidly is ``h(x, t) = H(x) + c t``.  Least squares over
 a window of snapshots, with a free ``H(x)`` at every point, gives

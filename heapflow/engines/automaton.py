@@ -43,16 +43,22 @@ run is a deterministic function of ``automaton.seed`` and can be continued.
 
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numba as nb
 import numpy as np
 
+from ..model import CellGrid
+from .base import Emit, Outcome, Progress, ResumeError, Snapshot, SteadyWindow
+
 if TYPE_CHECKING:
+    from numpy.typing import NDArray
+
     from ..scene import Scene
 
-__all__ = ["Automaton", "downhill_slope"]
+__all__ = ["Automaton", "AutomatonEngine", "downhill_slope"]
 
 NOISE = {"none": 0, "threshold": 1, "jump": 2}
 
@@ -182,3 +188,70 @@ def downhill_slope(h: np.ndarray, grid: Any) -> np.ndarray:
     """-dh/d(distance) by central differences (one-sided at the ends)."""
     slope = -np.gradient(h, grid.x)
     return np.where(grid.x < grid.source_x, -slope, slope)
+
+
+class AutomatonEngine:
+    """The automaton of a scene as an engine (``engine = "automaton"``): a snapshot every
+    ``automaton.snapshot_every`` grains, up to ``automaton.grains``.
+
+    Time is the grain count turned into seconds through the flux, ``t = grains * delta^2 / W``.
+    The steady window is the last half of the snapshots.  Not resumable (a run takes seconds):
+    an interrupted run keeps its partial file, and is run again.
+    """
+
+    name: ClassVar[str] = "automaton"
+    title: ClassVar[str] = "heapflow automaton run"
+    resumable: ClassVar[bool] = False
+    steady_window: ClassVar[SteadyWindow] = "last"
+
+    def __init__(self, scene: Scene) -> None:
+        self.auto = auto = Automaton.from_scene(scene)
+        delta = scene.material.jump_length
+        self.grid = CellGrid(
+            width=auto.columns * delta,
+            nx=auto.columns,
+            source_x=0.5 * auto.columns * delta if scene.source.position == "center" else 0.0,
+        )
+        self.names: tuple[str, ...] = tuple(n for n in scene.output.variables if n in ("height", "slope"))
+        self.state_shape: tuple[int, int] | None = None
+        self.dx: float = delta
+        self.grain_time = delta * delta / scene.source.flux
+        self.every = scene.automaton.snapshot_every
+        self.total = scene.automaton.grains
+        self.window: int = max(2, (self.total // self.every + 2) // 2)
+        self.progress = Progress(self.total, "grain", "heapflow automaton")
+
+    def restore(self, times: NDArray[np.float64], states: NDArray[np.float64]) -> list[Snapshot]:
+        raise ResumeError("automaton runs are not resumable; run again")
+
+    def run(self, emit: Emit) -> Outcome:
+        auto, every, total = self.auto, self.every, self.total
+        times: collections.deque[float] = collections.deque(maxlen=self.window)
+
+        def snapshot() -> None:
+            t = auto.poured * self.grain_time
+            h = auto.height()
+            fields = {"height": h}
+            if "slope" in self.names:
+                fields["slope"] = downhill_slope(h, self.grid)
+            emit(Snapshot(t, fields, h, None, float(auto.poured)))
+            times.append(t)
+
+        interrupted = False
+        try:
+            snapshot()
+            while auto.poured + every <= total:
+                auto.pour(every)
+                snapshot()
+        except KeyboardInterrupt:
+            interrupted = True
+        attrs = {
+            "engine": "automaton",
+            "steady_window": f"the last half of the snapshots, t >= {times[0]:g} s" if times else "none",
+            "grains_poured": str(auto.poured),
+            "grain_jumps": str(auto.jumps),
+            "grains_out": str(auto.outflow),
+        }
+        if interrupted:
+            return Outcome(f"after {auto.poured} grains", interrupted=True, attrs=attrs)
+        return Outcome(f"poured automaton.grains = {total} grains", attrs=attrs)

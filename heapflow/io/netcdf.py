@@ -37,6 +37,7 @@ __all__ = [
     "global_attributes",
     "history_line",
     "open_output",
+    "output_folder",
     "partial_path",
     "scene_of",
     "write_netcdf",
@@ -106,6 +107,14 @@ def _umask() -> int:
     return mask
 
 
+def output_folder(path: Path) -> Path:
+    """The folder an output ``path`` goes into; OutputFileError when it does not exist."""
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise OutputFileError(f"output {str(path)!r}: folder {str(folder)!r} does not exist")
+    return folder
+
+
 def write_netcdf(ds: xr.Dataset, path: str | os.PathLike[str]) -> Path:
     """Write ``ds`` to a netCDF4 file; the file appears complete or not at all.
 
@@ -113,9 +122,7 @@ def write_netcdf(ds: xr.Dataset, path: str | os.PathLike[str]) -> Path:
     place, so an interrupted write never leaves a truncated file at ``path``.
     """
     target = Path(path)
-    folder = target.parent if str(target.parent) else Path(".")
-    if not folder.is_dir():
-        raise OutputFileError(f"output {str(target)!r}: folder {str(folder)!r} does not exist")
+    folder = output_folder(target)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".part", dir=folder)
     os.close(fd)
     try:

@@ -12,7 +12,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import xarray as xr
 
-from .netcdf import OutputFileError, annotate, complete_records, declared_attributes, partial_path, write_netcdf
+from .netcdf import (
+    OutputFileError,
+    annotate,
+    complete_records,
+    declared_attributes,
+    output_folder,
+    partial_path,
+    write_netcdf,
+)
 
 if TYPE_CHECKING:
     from ..model.grid import CellGrid
@@ -78,9 +86,7 @@ class SnapshotFile:
 
         self.path = Path(path)
         self.part = partial_path(self.path)
-        folder = self.path.parent if str(self.path.parent) else Path(".")
-        if not folder.is_dir():
-            raise OutputFileError(f"output {str(self.path)!r}: folder {str(folder)!r} does not exist")
+        output_folder(self.path)
         if not overwrite:
             if self.path.exists():
                 raise OutputFileError(f"output {str(self.path)!r}: exists; pass --overwrite to replace it")

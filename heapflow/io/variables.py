@@ -126,4 +126,38 @@ VARIABLES: dict[str, Variable] = {
     "wavelength": Variable(
         "m", "wavelength of the oscillatory relaxation", "2 pi delta / Im(lambda_+); complex regime only"
     ),
+    # a fit of the paper's profile form h = A - theta_c x - theta_c xi exp(-x/xi) (heapflow.fit_profile;
+    # its theta_c is the angle of repose above; each parameter also has <name>_stderr, its standard error)
+    "xi": Variable(
+        "m",
+        "relaxation length xi of the paper's profile form",
+        "h = A - theta_c x - theta_c xi exp(-x/xi): the slope theta_c (1 - exp(-x/xi)) relaxes to theta_c over xi",
+    ),
+    "amplitude": Variable(
+        "m",
+        "amplitude A of the paper's profile form",
+        "where the tail's straight line A - theta_c x meets the fit's origin (the source, or the rim of a dip)",
+    ),
+    "fit_rms": Variable(
+        "m", "root mean square residual of the fit", "of the profile against the fitted form, over the points fitted"
+    ),
+    "fit_start": Variable(
+        "m",
+        "distance from the source where the fit starts (exclusion zone and dip)",
+        "the larger of fit_profile's exclude and the rim's distance dip_extent",
+    ),
+    "fit_points": Variable(
+        "1", "number of points fitted", "profile points from fit_start on; the two sides of a centre pour averaged"
+    ),
+    "fit_origin": Variable(
+        "m",
+        "distance from the source where the fitted x is 0: the source, or the rim of a dip",
+        "dip_extent: beyond a dip the surface is level at the rim, as the form assumes at its origin",
+    ),
+    "dip_depth": Variable(
+        "m",
+        "height of the rim above the surface next to the source",
+        "0 when the top is at the source or the rim stands less than 1 % of the relief above it",
+    ),
+    "dip_extent": Variable("m", "distance of the rim from the source", "0 without a central dip"),
 }

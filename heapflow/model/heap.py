@@ -7,12 +7,13 @@ funnel is a constant inflow energy and a fixed funnel one that falls as the
 heap rises; a wall is a zero flux and an open edge an outflow.  The state is
 three arrays of ``N`` values: the height on the cells, the energy and the
 critical slope variable on the faces downstream of them (see
-:mod:`heapflow.processes`).
+:mod:`heapflow.model.processes`).
 
 Two implementations of the same right-hand side: :meth:`HeapModel.evolution_rate`
-in numpy, readable, and :func:`heapflow.numerics.compiled.make_evolution_rate`, a numba function
-composed from the processes' compiled kernels (:attr:`HeapModel.kernels`); a test checks that they agree.
-:class:`heapflow.engines.pde.pde.HeapPDE` hands either to py-pde.
+in numpy, readable, and :func:`heapflow.model.compiled.evolution_rate`, compiled, which
+takes :meth:`HeapModel.compiled_params` (the processes' parameter types choose its
+kernels); :meth:`HeapModel.make_evolution_rate` binds it to the model.  A test checks
+that they agree.  :class:`heapflow.engines.pde.pde.HeapPDE` hands either to py-pde.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .compiled import ModelParams, make_evolution_rate
 from .grid import CellGrid
 from .processes import (
     CriticalStateFlow,
@@ -168,35 +170,23 @@ class HeapModel:
 
     # -- numba ---------------------------------------------------------------------
 
-    @property
-    def kernels(self) -> tuple[Any, ...]:
-        """The processes' compiled kernels, in the roles of :data:`heapflow.compiled.ROLES`."""
-        return (
-            type(self.energy).kernel,
-            type(self.closure).kernel,
-            type(self.closure).referred_kernel,
-            type(self.inflow).kernel,
-            type(self.edge).kernel,
-            type(self.source).cell_kernel,
+    def compiled_params(self) -> ModelParams:
+        """This model's parameters for :func:`heapflow.model.compiled.evolution_rate` ``(state, t, params)``."""
+        return ModelParams(
+            dx=float(self.domain.dx),
+            energy=self.energy.params,
+            closure=self.closure.params,
+            flow=self.flow.params,
+            inflow=self.inflow.params,
+            source=self.source.params,
+            weights=self.source.weights(self.domain.n, self.domain.dx),
+            edge=self.edge.params,
+            q0=float(self.source.face_flux),
         )
 
-    def compiled_args(self) -> tuple[Any, ...]:
-        """This model's parameters, in the order the compiled right-hand side takes them after ``(state, t)``.
-
-        :func:`heapflow.numerics.compiled.compiled_parts` pairs them with the composition of
-        :attr:`kernels`.
-        """
-        return (
-            float(self.domain.dx),
-            self.energy.params,
-            self.closure.params,
-            self.flow.params,
-            self.inflow.params,
-            self.source.params,
-            self.source.weights(self.domain.n, self.domain.dx),
-            self.edge.params,
-            float(self.source.face_flux),
-        )
+    def make_evolution_rate(self) -> Any:
+        """A numba-compiled ``rhs(state, t)`` equal to :meth:`evolution_rate`."""
+        return make_evolution_rate(self.compiled_params())
 
     # -- state and output ----------------------------------------------------------
 

@@ -28,7 +28,15 @@ Processes (docs/model.md derives them and their steady limit):
   the floor, ``h = 0``, and grains leave).
 
 Each process has a readable numpy method and a numba kernel with the same
-arithmetic; :mod:`heapflow.model` assembles them.  The advection-relaxation
+arithmetic, and its parameters as a :class:`typing.NamedTuple` of its own type
+(:attr:`params`, e.g. :class:`EnergyRelaxationParams`).  The compiled code calls a
+process through a generic function of its role (:func:`energy_rate`,
+:func:`closure_rate`, :func:`referred_g`, :func:`flow_fluxes`, :func:`inflow_energy`,
+:func:`edge_flux`, :func:`cell_source`), which numba resolves by the type of the
+parameters (``numba.extending.overload``): a model's composition of processes is a
+signature of parameter types, and the functions that call these are ordinary
+cached functions (:mod:`heapflow.model.jit`), specialised per signature.
+:mod:`heapflow.model` assembles them.  The advection-relaxation
 terms are discretised upwind with their sources averaged over the face
 interval (trapezoidal rule), so the steady state is the trapezoidal rule
 applied to the paper's ODEs: second order in ``dx``.
@@ -37,27 +45,118 @@ applied to the paper's ODEs: second order in ``dx``.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
-import numba as nb
 import numpy as np
+from numba.extending import overload
+
+from .jit import jit
 
 __all__ = [
     "CriticalStateFlow",
+    "CriticalStateFlowParams",
     "DistributedSource",
+    "DistributedSourceParams",
     "EnergyJumpClosure",
+    "EnergyJumpClosureParams",
     "EnergyJumpRelaxation",
+    "EnergyJumpRelaxationParams",
     "EnergyRelaxation",
+    "EnergyRelaxationParams",
     "FixedFunnel",
+    "FixedFunnelParams",
     "OpenEdge",
+    "OpenEdgeParams",
     "PointSource",
+    "PointSourceParams",
     "SlopeClosure",
+    "SlopeClosureParams",
     "TrackingFunnel",
+    "TrackingFunnelParams",
     "Wall",
+    "WallParams",
+    "cell_source",
+    "closure_rate",
+    "edge_flux",
+    "energy_rate",
+    "flow_fluxes",
+    "inflow_energy",
+    "referred_g",
     "smooth_ramp",
     "smooth_step",
 ]
+
+
+# --------------------------------------------------------------------------
+# the parameters of the compiled kernels: one NamedTuple type per process,
+# by which the generic functions at the end of this module dispatch
+# --------------------------------------------------------------------------
+
+
+class EnergyRelaxationParams(NamedTuple):
+    restitution: float
+    jump_length: float
+    grain_speed: float
+
+
+class SlopeClosureParams(NamedTuple):
+    gamma: float
+    trap_energy: float
+    jump_length: float
+    grain_speed: float
+
+
+class EnergyJumpRelaxationParams(NamedTuple):
+    restitution: float
+    jump_length: float  # delta_0
+    grain_speed: float
+    jump_growth: float  # beta
+
+
+class EnergyJumpClosureParams(NamedTuple):
+    gamma: float
+    trap_energy: float
+    jump_length: float  # delta_0
+    grain_speed: float
+    jump_growth: float  # beta
+
+
+class CriticalStateFlowParams(NamedTuple):
+    mobility: float
+    jump_length: float
+    smoothing: float
+    floor_layer: float
+
+
+class OpenEdgeParams(NamedTuple):
+    """The flow law's parameters, for the outflow over the open edge."""
+
+    mobility: float
+    jump_length: float
+    smoothing: float
+    floor_layer: float
+
+
+class WallParams(NamedTuple):
+    """A wall has no parameters."""
+
+
+class PointSourceParams(NamedTuple):
+    flux: float
+
+
+class DistributedSourceParams(NamedTuple):
+    flux: float
+
+
+class TrackingFunnelParams(NamedTuple):
+    drop_height: float
+
+
+class FixedFunnelParams(NamedTuple):
+    drop_height: float
 
 
 # --------------------------------------------------------------------------
@@ -65,7 +164,7 @@ __all__ = [
 # --------------------------------------------------------------------------
 
 
-@nb.njit(cache=True)
+@jit
 def _ramp(z: float, eps: float) -> float:
     if z <= 0.0:
         return 0.0
@@ -74,7 +173,7 @@ def _ramp(z: float, eps: float) -> float:
     return z * z * (2.0 * eps - z) / (eps * eps)
 
 
-@nb.njit(cache=True)
+@jit
 def _step(h: float, eps: float) -> float:
     if h <= 0.0:
         return 0.0
@@ -109,9 +208,9 @@ def smooth_step(h: np.ndarray, eps: float) -> np.ndarray:
 # --------------------------------------------------------------------------
 
 
-@nb.njit(cache=True)
-def _energy_kernel(e, s, e_in, dx, p, out):  # pragma: no cover - compiled
-    r, delta, v = p[0], p[1], p[2]
+@jit
+def _energy_kernel(p, e, s, e_in, dx, out):  # pragma: no cover - compiled
+    r, delta, v = p.restitution, p.jump_length, p.grain_speed
     rate = v / delta
     prev = e_in
     for j in range(e.size):
@@ -120,9 +219,9 @@ def _energy_kernel(e, s, e_in, dx, p, out):  # pragma: no cover - compiled
         prev = cur
 
 
-@nb.njit(cache=True)
-def _closure_kernel(e, g, e_in, dx, p, out):  # pragma: no cover - compiled
-    gam, u, delta, v = p[0], p[1], p[2], p[3]
+@jit
+def _closure_kernel(p, e, g, e_in, dx, out):  # pragma: no cover - compiled
+    gam, u, delta, v = p.gamma, p.trap_energy, p.jump_length, p.grain_speed
     rate = v / delta
     e_prev = e_in
     g_prev = 0.0
@@ -132,8 +231,8 @@ def _closure_kernel(e, g, e_in, dx, p, out):  # pragma: no cover - compiled
         g_prev = g[j]
 
 
-@nb.njit(cache=True)
-def _referred_identity(e, g, p):  # pragma: no cover - compiled
+@jit
+def _referred_identity(p, e, g):  # pragma: no cover - compiled
     return g
 
 
@@ -154,11 +253,10 @@ class EnergyRelaxation:
     jump_length: float
     grain_speed: float
     name: ClassVar[str] = "energy_relaxation"
-    kernel: ClassVar[Any] = _energy_kernel
 
     @property
-    def params(self) -> np.ndarray:
-        return np.array([self.restitution, self.jump_length, self.grain_speed])
+    def params(self) -> EnergyRelaxationParams:
+        return EnergyRelaxationParams(float(self.restitution), float(self.jump_length), float(self.grain_speed))
 
     def rate(self, e: np.ndarray, s: np.ndarray, e_in: float, dx: float) -> np.ndarray:
         r, delta = self.restitution, self.jump_length
@@ -197,12 +295,12 @@ class SlopeClosure:
     jump_length: float
     grain_speed: float
     name: ClassVar[str] = "slope_closure"
-    kernel: ClassVar[Any] = _closure_kernel
-    referred_kernel: ClassVar[Any] = _referred_identity
 
     @property
-    def params(self) -> np.ndarray:
-        return np.array([self.gamma, self.trap_energy, self.jump_length, self.grain_speed])
+    def params(self) -> SlopeClosureParams:
+        return SlopeClosureParams(
+            float(self.gamma), float(self.trap_energy), float(self.jump_length), float(self.grain_speed)
+        )
 
     def rate(self, e: np.ndarray, g: np.ndarray, e_in: float, dx: float) -> np.ndarray:
         delta = self.jump_length
@@ -232,14 +330,14 @@ class SlopeClosure:
 # --------------------------------------------------------------------------
 
 
-@nb.njit(cache=True)
+@jit
 def _jump(e: float, delta0: float, beta: float) -> float:
     return delta0 + beta * max(e, 0.0)
 
 
-@nb.njit(cache=True)
-def _energy_jump_kernel(e, s, e_in, dx, p, out):  # pragma: no cover - compiled
-    r, delta0, v, beta = p[0], p[1], p[2], p[3]
+@jit
+def _energy_jump_kernel(p, e, s, e_in, dx, out):  # pragma: no cover - compiled
+    r, delta0, v, beta = p.restitution, p.jump_length, p.grain_speed, p.jump_growth
     prev = e_in
     src_prev = (r - 1.0) * prev / _jump(prev, delta0, beta) + r * s[0]
     for j in range(e.size):
@@ -250,9 +348,9 @@ def _energy_jump_kernel(e, s, e_in, dx, p, out):  # pragma: no cover - compiled
         src_prev = src
 
 
-@nb.njit(cache=True)
-def _closure_jump_kernel(e, g, e_in, dx, p, out):  # pragma: no cover - compiled
-    gam, u, delta0, v, beta = p[0], p[1], p[2], p[3], p[4]
+@jit
+def _closure_jump_kernel(p, e, g, e_in, dx, out):  # pragma: no cover - compiled
+    gam, u, delta0, v, beta = p.gamma, p.trap_energy, p.jump_length, p.grain_speed, p.jump_growth
     g_prev = 0.0
     src_prev = gam * (u - e_in) / _jump(e_in, delta0, beta)
     for j in range(g.size):
@@ -262,9 +360,9 @@ def _closure_jump_kernel(e, g, e_in, dx, p, out):  # pragma: no cover - compiled
         src_prev = src
 
 
-@nb.njit(cache=True)
-def _referred_jump_kernel(e, g, p):  # pragma: no cover - compiled
-    delta0, beta = p[2], p[4]
+@jit
+def _referred_jump_kernel(p, e, g):  # pragma: no cover - compiled
+    delta0, beta = p.jump_length, p.jump_growth
     out = np.empty_like(g)
     for j in range(g.size):
         out[j] = g[j] * delta0 / _jump(e[j], delta0, beta)
@@ -293,11 +391,12 @@ class EnergyJumpRelaxation:
     grain_speed: float
     jump_growth: float
     name: ClassVar[str] = "energy_relaxation_energy_jumps"
-    kernel: ClassVar[Any] = _energy_jump_kernel
 
     @property
-    def params(self) -> np.ndarray:
-        return np.array([self.restitution, self.jump_length, self.grain_speed, self.jump_growth])
+    def params(self) -> EnergyJumpRelaxationParams:
+        return EnergyJumpRelaxationParams(
+            float(self.restitution), float(self.jump_length), float(self.grain_speed), float(self.jump_growth)
+        )
 
     def source(self, e: np.ndarray, s: np.ndarray) -> np.ndarray:
         r = self.restitution
@@ -345,12 +444,16 @@ class EnergyJumpClosure:
     grain_speed: float
     jump_growth: float
     name: ClassVar[str] = "slope_closure_energy_jumps"
-    kernel: ClassVar[Any] = _closure_jump_kernel
-    referred_kernel: ClassVar[Any] = _referred_jump_kernel
 
     @property
-    def params(self) -> np.ndarray:
-        return np.array([self.gamma, self.trap_energy, self.jump_length, self.grain_speed, self.jump_growth])
+    def params(self) -> EnergyJumpClosureParams:
+        return EnergyJumpClosureParams(
+            float(self.gamma),
+            float(self.trap_energy),
+            float(self.jump_length),
+            float(self.grain_speed),
+            float(self.jump_growth),
+        )
 
     def jump(self, e: np.ndarray | float) -> np.ndarray:
         return jump_length(e, self.jump_length, self.jump_growth)
@@ -381,9 +484,9 @@ class EnergyJumpClosure:
 # --------------------------------------------------------------------------
 
 
-@nb.njit(cache=True)
-def _flow_kernel(h, g, s, p, q):  # pragma: no cover - compiled
-    mobility, delta, eps, floor = p[0], p[1], p[2], p[3]
+@jit
+def _flow_kernel(p, h, g, s, q):  # pragma: no cover - compiled
+    mobility, delta, eps, floor = p.mobility, p.jump_length, p.smoothing, p.floor_layer
     for f in range(1, h.size):
         q[f] = mobility * _ramp(s[f] - g[f - 1] / delta, eps) * _step(h[f - 1], floor)
 
@@ -404,11 +507,12 @@ class CriticalStateFlow:
     smoothing: float
     floor_layer: float
     name: ClassVar[str] = "critical_state_flow"
-    kernel: ClassVar[Any] = _flow_kernel
 
     @property
-    def params(self) -> np.ndarray:
-        return np.array([self.mobility, self.jump_length, self.smoothing, self.floor_layer])
+    def params(self) -> CriticalStateFlowParams:
+        return CriticalStateFlowParams(
+            float(self.mobility), float(self.jump_length), float(self.smoothing), float(self.floor_layer)
+        )
 
     def flux(self, s: np.ndarray, g: np.ndarray, h: np.ndarray) -> np.ndarray:
         """``D F(s_f - g_f/delta) phi(h_upstream)`` at face f for a face slope s_f, g_f and upstream height."""
@@ -425,15 +529,15 @@ class CriticalStateFlow:
 # --------------------------------------------------------------------------
 
 
-@nb.njit(cache=True)
-def _no_cell_source(rate, p, weights):  # pragma: no cover - compiled
+@jit
+def _no_cell_source(p, rate, weights):  # pragma: no cover - compiled
     return
 
 
-@nb.njit(cache=True)
-def _distributed_kernel(rate, p, weights):  # pragma: no cover - compiled
+@jit
+def _distributed_kernel(p, rate, weights):  # pragma: no cover - compiled
     for c in range(rate.size):
-        rate[c] += p[0] * weights[c]
+        rate[c] += p.flux * weights[c]
 
 
 @dataclass(frozen=True)
@@ -442,15 +546,14 @@ class PointSource:
 
     flux: float
     name: ClassVar[str] = "point_source"
-    cell_kernel: ClassVar[Any] = _no_cell_source
 
     @property
     def face_flux(self) -> float:
         return self.flux
 
     @property
-    def params(self) -> np.ndarray:
-        return np.array([self.flux])
+    def params(self) -> PointSourceParams:
+        return PointSourceParams(float(self.flux))
 
     def weights(self, n: int, dx: float) -> np.ndarray:
         return np.zeros(0)
@@ -470,13 +573,12 @@ class DistributedSource:
     flux: float
     radius: float
     name: ClassVar[str] = "distributed_source"
-    cell_kernel: ClassVar[Any] = _distributed_kernel
 
     face_flux: ClassVar[float] = 0.0
 
     @property
-    def params(self) -> np.ndarray:
-        return np.array([self.flux])
+    def params(self) -> DistributedSourceParams:
+        return DistributedSourceParams(float(self.flux))
 
     def weights(self, n: int, dx: float) -> np.ndarray:
         """Overlap of cell c with [0, radius], divided by radius * dx (sums to 1/dx)."""
@@ -493,14 +595,14 @@ class DistributedSource:
 # --------------------------------------------------------------------------
 
 
-@nb.njit(cache=True)
-def _tracking_kernel(h, t, p):  # pragma: no cover - compiled
-    return p[0]
+@jit
+def _tracking_kernel(p, h, t):  # pragma: no cover - compiled
+    return p.drop_height
 
 
-@nb.njit(cache=True)
-def _fixed_kernel(h, t, p):  # pragma: no cover - compiled
-    return max(p[0] - h[0], 0.0)
+@jit
+def _fixed_kernel(p, h, t):  # pragma: no cover - compiled
+    return max(p.drop_height - h[0], 0.0)
 
 
 @dataclass(frozen=True)
@@ -509,11 +611,10 @@ class TrackingFunnel:
 
     drop_height: float
     name: ClassVar[str] = "tracking_funnel"
-    kernel: ClassVar[Any] = _tracking_kernel
 
     @property
-    def params(self) -> np.ndarray:
-        return np.array([self.drop_height])
+    def params(self) -> TrackingFunnelParams:
+        return TrackingFunnelParams(float(self.drop_height))
 
     def inflow(self, h: np.ndarray, t: float) -> float:
         return self.drop_height
@@ -529,11 +630,10 @@ class FixedFunnel:
 
     drop_height: float
     name: ClassVar[str] = "fixed_funnel"
-    kernel: ClassVar[Any] = _fixed_kernel
 
     @property
-    def params(self) -> np.ndarray:
-        return np.array([self.drop_height])
+    def params(self) -> FixedFunnelParams:
+        return FixedFunnelParams(float(self.drop_height))
 
     def inflow(self, h: np.ndarray, t: float) -> float:
         return max(self.drop_height - float(h[0]), 0.0)
@@ -544,8 +644,8 @@ class FixedFunnel:
 # --------------------------------------------------------------------------
 
 
-@nb.njit(cache=True)
-def _wall_kernel(h, g, s, dx, p):  # pragma: no cover - compiled
+@jit
+def _wall_kernel(p, h, g, s, dx):  # pragma: no cover - compiled
     n = h.size
     if n >= 3:
         s[n] = 2.0 * s[n - 1] - s[n - 2]
@@ -554,11 +654,11 @@ def _wall_kernel(h, g, s, dx, p):  # pragma: no cover - compiled
     return 0.0
 
 
-@nb.njit(cache=True)
-def _open_kernel(h, g, s, dx, p):  # pragma: no cover - compiled
+@jit
+def _open_kernel(p, h, g, s, dx):  # pragma: no cover - compiled
     n = h.size
     s[n] = 2.0 * h[n - 1] / dx
-    return p[0] * _ramp(s[n] - g[n - 1] / p[1], p[2]) * _step(h[n - 1], p[3])
+    return p.mobility * _ramp(s[n] - g[n - 1] / p.jump_length, p.smoothing) * _step(h[n - 1], p.floor_layer)
 
 
 @dataclass(frozen=True)
@@ -567,13 +667,12 @@ class Wall:
     (it only feeds the diagnostic energy and critical slope on the wall face)."""
 
     name: ClassVar[str] = "wall"
-    kernel: ClassVar[Any] = _wall_kernel
     #: no grain leaves: the heap's volume grows exactly as the source feeds it
     conserves_mass: ClassVar[bool] = True
 
     @property
-    def params(self) -> np.ndarray:
-        return np.zeros(1)
+    def params(self) -> WallParams:
+        return WallParams()
 
     def edge(self, h: np.ndarray, g: np.ndarray, s_inner: np.ndarray, dx: float) -> tuple[float, float]:
         """(slope, flux) on the edge face, given the slopes on faces 0 .. N-1."""
@@ -591,14 +690,80 @@ class OpenEdge:
 
     flow: CriticalStateFlow
     name: ClassVar[str] = "open_edge"
-    kernel: ClassVar[Any] = _open_kernel
     conserves_mass: ClassVar[bool] = False
 
     @property
-    def params(self) -> np.ndarray:
-        return self.flow.params
+    def params(self) -> OpenEdgeParams:
+        return OpenEdgeParams(*self.flow.params)
 
     def edge(self, h: np.ndarray, g: np.ndarray, s_inner: np.ndarray, dx: float) -> tuple[float, float]:
         slope = 2 * float(h[-1]) / dx
         flux = float(self.flow.flux(np.array([slope]), np.array([g[-1]]), np.array([h[-1]]))[0])
         return slope, flux
+
+
+# --------------------------------------------------------------------------
+# the roles, dispatched by the type of the parameters (in numba at compile
+# time, by overload; in Python by a look-up, for tests and debugging)
+# --------------------------------------------------------------------------
+
+
+def _dispatching(table: dict[type, Any]) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Make ``generic(p, *args)`` call ``table[type(p)](p, *args)``, in Python and in numba."""
+
+    def decorate(generic: Callable[..., Any]) -> Callable[..., Any]:
+        def run(p: Any, *args: Any) -> Any:
+            return table[type(p)](p, *args)
+
+        run.__name__, run.__qualname__, run.__doc__ = generic.__name__, generic.__qualname__, generic.__doc__
+        run.kernels = table  # type: ignore[attr-defined]
+
+        @overload(run)
+        def _typed(p, *args):
+            kernel = table.get(getattr(p, "instance_class", type(None)))
+            if kernel is None:
+                return None
+
+            def implementation(p, *args):  # pragma: no cover - compiled
+                return kernel(p, *args)
+
+            return implementation
+
+        return run
+
+    return decorate
+
+
+@_dispatching({EnergyRelaxationParams: _energy_kernel, EnergyJumpRelaxationParams: _energy_jump_kernel})
+def energy_rate(p, e, s, e_in, dx, out):
+    """``out <- de/dt`` on the faces, for face slopes ``s`` (faces 0..N) and the inflow energy ``e_in``."""
+
+
+@_dispatching({SlopeClosureParams: _closure_kernel, EnergyJumpClosureParams: _closure_jump_kernel})
+def closure_rate(p, e, g, e_in, dx, out):
+    """``out <- dg/dt`` on the faces."""
+
+
+@_dispatching({SlopeClosureParams: _referred_identity, EnergyJumpClosureParams: _referred_jump_kernel})
+def referred_g(p, e, g):
+    """g as the flow sees it (its critical slope is ``g / delta_0``), by the closure's parameters."""
+
+
+@_dispatching({CriticalStateFlowParams: _flow_kernel})
+def flow_fluxes(p, h, g, s, q):
+    """``q[1:N] <-`` the fluxes on the interior faces."""
+
+
+@_dispatching({TrackingFunnelParams: _tracking_kernel, FixedFunnelParams: _fixed_kernel})
+def inflow_energy(p, h, t):
+    """The energy ``e_in`` of the grains arriving at face 0."""
+
+
+@_dispatching({WallParams: _wall_kernel, OpenEdgeParams: _open_kernel})
+def edge_flux(p, h, g, s, dx):
+    """The flux through the far edge face N; sets the slope ``s[N]`` there."""
+
+
+@_dispatching({PointSourceParams: _no_cell_source, DistributedSourceParams: _distributed_kernel})
+def cell_source(p, rate, weights):
+    """``rate += `` the source's term in the cells' height rate."""

@@ -9,12 +9,12 @@ coloured-difference layout of :mod:`heapflow.numerics.jacobian`.
 
 from __future__ import annotations
 
-import numba as nb
+from ..model.jit import jit
 
 __all__ = ["band_lu", "band_solve", "factor_shifted"]
 
 
-@nb.njit(cache=True)
+@jit
 def band_lu(ab, kl, ku, ipiv):  # pragma: no cover - compiled
     """Factorise in place the band matrix stored as ``ab[j, kl + ku + i - j] = A[i, j]``.
 
@@ -59,7 +59,7 @@ def band_lu(ab, kl, ku, ipiv):  # pragma: no cover - compiled
     return info
 
 
-@nb.njit(cache=True)
+@jit
 def band_solve(ab, kl, ku, ipiv, b):  # pragma: no cover - compiled
     """Solve ``A x = b`` in place with the factors from :func:`band_lu` (``dgbtrs``)."""
     n = ab.shape[0]
@@ -82,7 +82,7 @@ def band_solve(ab, kl, ku, ipiv, b):  # pragma: no cover - compiled
             b[i] -= ab[j, kv + i - j] * bj
 
 
-@nb.njit(cache=True)
+@jit
 def factor_shifted(jac, b, h, ab, kl, ku, ipiv):  # pragma: no cover - compiled
     """``ab <- LU(I - h J)``, ``J`` the band ``-ku <= i - j <= kl`` of ``jac[b + i - j, j]``; band_lu's info."""
     m = jac.shape[1]

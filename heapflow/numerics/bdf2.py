@@ -10,10 +10,10 @@ with py-pde as ``"bdf2"``) runs it; it integrates, with ``w = h_n / h_{n-1}``,
            = \frac{1+w}{1+2w} h_n f(t_n + h_n, z), \qquad y_{n+1} = z,
 
 (backward Euler, ``z - y_n = h f(z)``, for the first two steps), all in one compiled
-loop (:func:`integrate_template`), derived in docs/model.md ("Time stepping"):
+loop (:func:`integrate`), derived in docs/model.md ("Time stepping"):
 
 * Newton's method on ``I - gamma J`` (``gamma`` the factor of ``f`` above), ``J`` the
-  model's banded Jacobian by coloured finite differences (:mod:`heapflow.jacobian`),
+  model's banded Jacobian by coloured finite differences (:mod:`heapflow.numerics.jacobian`),
   factorised by a banded LU with partial pivoting (:func:`band_lu`, LAPACK's
   ``dgbtf2``) on the band the rates actually reach (:func:`band_limits`: 7 below and 3
   above the diagonal in the interleaved ordering ``(h_c, e_c, g_c)``); the factors are
@@ -39,20 +39,40 @@ A profile translating rigidly, ``h = H(x) + v t`` with steady ``e`` and ``g``, h
 ``f = const``: it is an exact solution of the scheme whatever the steps, so the
 steady shape carries no time-discretisation error, and the steps grow to the output
 interval and beyond once the profile translates.
+
+The loop is an ordinary compiled function: numba specialises it (with the model's
+right-hand side and Jacobian inside) for the parameter types of each composition of
+processes, :class:`heapflow.model.compiled.ModelParams`, and caches each specialisation
+on disk (:mod:`heapflow.model.jit`).  Between calls it keeps its arrays in a
+:class:`Workspace`, its scalars in a record of :data:`LOOP_STATE` and its counts in a
+record of :data:`COUNTS` (:func:`new_loop_state`, :func:`new_counts`); Newton's method
+is :func:`newton`.
 """
 
 from __future__ import annotations
 
-import inspect
 import math
-from typing import Any
+from typing import NamedTuple
 
-import numba as nb
 import numpy as np
 
+from ..model.compiled import evolution_rate
+from ..model.jit import jit
 from .banded import band_solve, factor_shifted
+from .jacobian import band
 
-__all__ = ["COUNTERS", "STATUS", "integrate_template", "template_source"]
+__all__ = [
+    "COUNTERS",
+    "COUNTS",
+    "LOOP_STATE",
+    "STATUS",
+    "Workspace",
+    "integrate",
+    "new_counts",
+    "new_loop_state",
+    "newton",
+    "workspace",
+]
 
 #: Newton iterations before a step is given up (and retried at a quarter of the step).
 NEWTON_ITERATIONS = 25
@@ -63,18 +83,33 @@ REFACTOR_RATIO = 1.3
 #: Newton stops when its (estimated) remaining correction is below this, in the error norm.
 NEWTON_TOL = 0.03
 
-#: Exit codes of the compiled loop, and what they mean.
+#: Exit codes of the compiled loop.
+OK, STEP_TOO_SMALL, NOT_FINITE, MAX_STEPS = 0, 1, 2, 3
+#: What the exit codes mean.
 STATUS = {
-    0: "ok",
-    1: "the step size fell below 1e-14 max(1 s, t): no step size passes the error test and Newton",
-    2: "the rates or their Jacobian are not finite (NaN or Inf) at the state reached, at every step size tried",
-    3: "numerics.max_steps reached",
+    OK: "ok",
+    STEP_TOO_SMALL: "the step size fell below 1e-14 max(1 s, t): no step size passes the error test and Newton",
+    NOT_FINITE: (
+        "the rates or their Jacobian are not finite (NaN or Inf) at the state reached, at every step size tried"
+    ),
+    MAX_STEPS: "numerics.max_steps reached",
 }
 
-# slots of the loop's scalar memory
-T, TAU, H_PREV, H_PREV2, GAMMA_LU, HISTORY, FRESH, STARTED = range(8)
-N_SCALARS = 8
-#: counters of the loop (stalled: the line search failed after a fresh Jacobian)
+#: The loop's scalars, kept between calls (one record, :func:`new_loop_state`).
+LOOP_STATE = np.dtype(
+    [
+        ("t", np.float64),  # time of the last accepted state
+        ("tau", np.float64),  # the next step to try
+        ("h_prev", np.float64),  # the last accepted step
+        ("h_prev2", np.float64),  # the one before
+        ("gamma_lu", np.float64),  # the factors in the workspace are those of I - gamma_lu J (<= 0: none)
+        ("history", np.int64),  # accepted steps behind the state, at most 2 (BDF2 from 2 on)
+        ("fresh", np.bool_),  # the Jacobian was taken at the present step's start
+        ("started", np.bool_),  # False: start afresh from the state handed in, at t, trying tau first
+    ]
+)
+
+#: The loop's counters (stalled: the line search failed after a fresh Jacobian).
 COUNTERS = (
     "steps",
     "newton_failures",
@@ -86,10 +121,75 @@ COUNTERS = (
     "newton_stalled",
     "newton_iterations",
 )
-N_COUNTERS = len(COUNTERS)
+#: The counters as a record (:func:`new_counts`).
+COUNTS = np.dtype([(name, np.int64) for name in COUNTERS])
 
 
-@nb.njit(cache=True)
+def new_loop_state(t: float, tau: float) -> np.ndarray:
+    """A loop state that starts afresh at ``t`` with the first step ``tau`` (an array of one record)."""
+    loop = np.zeros(1, dtype=LOOP_STATE)
+    loop["t"] = t
+    loop["tau"] = tau
+    return loop
+
+
+def new_counts() -> np.ndarray:
+    """Counters at zero (an array of one record of :data:`COUNTS`)."""
+    return np.zeros(1, dtype=COUNTS)
+
+
+class Workspace(NamedTuple):
+    """The loop's arrays, kept between calls; states are interleaved, ``y[nf c + k] = state[k, c]``."""
+
+    y: np.ndarray  # the last accepted state
+    y1: np.ndarray  # the one before (at t - h_prev)
+    y2: np.ndarray  # and the one before that (at t - h_prev - h_prev2)
+    fy: np.ndarray  # the rates at y
+    jac: np.ndarray  # the banded Jacobian, jac[b + i - j, j] (numerics.jacobian.band)
+    ab: np.ndarray  # the banded LU factors of I - gamma_lu J (numerics.banded)
+    ipiv: np.ndarray  # their pivots
+    work: np.ndarray  # a state in the model's layout (nf, n)
+    base: np.ndarray  # the formula's known part: z - base = gamma f(t + h, z)
+    zp: np.ndarray  # the predictor
+    z: np.ndarray  # Newton's iterate
+    fz: np.ndarray  # the rates at z
+    res: np.ndarray  # the residual at z
+    zt: np.ndarray  # the line search's trial iterate
+    ft: np.ndarray  # the rates there
+    rest: np.ndarray  # the residual there
+    d: np.ndarray  # a Newton update, then the local error
+
+
+def workspace(nf: int, n: int, b: int, kl: int, ku: int) -> Workspace:
+    """The arrays of :class:`Workspace` for ``nf`` fields on ``n`` cells, a Jacobian of half band ``b``
+    and factors of the band ``(kl, ku)``."""
+    m = nf * n
+
+    def vector() -> np.ndarray:
+        return np.zeros(m)
+
+    return Workspace(
+        y=vector(),
+        y1=vector(),
+        y2=vector(),
+        fy=vector(),
+        jac=np.zeros((2 * b + 1, m)),
+        ab=np.zeros((m, 2 * kl + ku + 1)),
+        ipiv=np.zeros(m, dtype=np.int64),
+        work=np.zeros((nf, n)),
+        base=vector(),
+        zp=vector(),
+        z=vector(),
+        fz=vector(),
+        res=vector(),
+        zt=vector(),
+        ft=vector(),
+        rest=vector(),
+        d=vector(),
+    )
+
+
+@jit
 def keep_mass(d, res, nf):  # pragma: no cover - compiled
     """Make the Newton update's height components sum to ``-sum(res)`` over the height rows.
 
@@ -112,7 +212,7 @@ def keep_mass(d, res, nf):  # pragma: no cover - compiled
             d[i] += excess * abs(d[i])
 
 
-@nb.njit(cache=True)
+@jit
 def interleave(state, y):  # pragma: no cover - compiled
     """``y[nf c + k] = state[k, c]``: fields side by side cell by cell (the banded ordering)."""
     nf, n = state.shape
@@ -121,7 +221,7 @@ def interleave(state, y):  # pragma: no cover - compiled
             y[nf * c + k] = state[k, c]
 
 
-@nb.njit(cache=True)
+@jit
 def deinterleave(y, state):  # pragma: no cover - compiled
     """The inverse of :func:`interleave`."""
     nf, n = state.shape
@@ -130,7 +230,7 @@ def deinterleave(y, state):  # pragma: no cover - compiled
             state[k, c] = y[nf * c + k]
 
 
-@nb.njit(cache=True)
+@jit
 def parabola_weights(s, h1, h2):  # pragma: no cover - compiled
     """Weights of the states at ``t``, ``t - h1``, ``t - h1 - h2`` for the parabola through them at ``t + s``."""
     return (
@@ -140,7 +240,7 @@ def parabola_weights(s, h1, h2):  # pragma: no cover - compiled
     )
 
 
-@nb.njit(cache=True)
+@jit
 def scaled_rms(v, y, z, rtol, atol):  # pragma: no cover - compiled
     """``sqrt(mean((v / (atol + rtol max(|y|, |z|)))^2))``: the error norm."""
     total = 0.0
@@ -151,213 +251,260 @@ def scaled_rms(v, y, z, rtol, atol):  # pragma: no cover - compiled
 
 
 # --------------------------------------------------------------------------
-# the loop; its source is compiled inside each composition's generated module
-# (heapflow.compiled), where ``impl`` and ``band`` are that composition's
+# one step: the formula and its predictor, Newton, the local error
 # --------------------------------------------------------------------------
 
-impl: Any = None  # bound in the generated module: the composition's right-hand side
-band: Any = None  # bound in the generated module: its coloured banded Jacobian
+
+@jit
+def predict(h, h1, h2, history, ws):  # pragma: no cover - compiled
+    """Set ``ws.base`` and the predictor ``ws.zp`` of the step ``h``; return ``gamma``.
+
+    The formula is ``z - base = gamma f(t + h, z)``: BDF2 once two steps are behind (``zp`` the
+    parabola through the last three states), backward Euler before (``zp`` the line through the
+    last two, or explicit Euler).
+    """
+    y, y1, y2, fy, base, zp = ws.y, ws.y1, ws.y2, ws.fy, ws.base, ws.zp
+    m = y.size
+    if history >= 2:
+        w = h / h1
+        a1 = (1.0 + w) ** 2 / (1.0 + 2.0 * w)
+        a2 = w * w / (1.0 + 2.0 * w)
+        gamma = h * (1.0 + w) / (1.0 + 2.0 * w)
+        l0, l1, l2 = parabola_weights(h, h1, h2)
+        for i in range(m):
+            base[i] = a1 * y[i] - a2 * y1[i]
+            zp[i] = l0 * y[i] + l1 * y1[i] + l2 * y2[i]
+    else:
+        gamma = h
+        for i in range(m):
+            base[i] = y[i]
+        if history == 1:
+            for i in range(m):
+                zp[i] = y[i] + (h / h1) * (y[i] - y1[i])
+        else:
+            for i in range(m):
+                zp[i] = y[i] + h * fy[i]
+    return gamma
 
 
-def integrate_template(state, t_end, args, rtol, atol, max_steps, closed, mem, jac, ab, kl, ku, ipiv, scal, counters):
+@jit
+def newton(params, t, gamma, ws, kl, ku, rtol, atol, closed, loop, counts):  # pragma: no cover - compiled
+    """Solve ``R(z) = z - base - gamma f(t, z) = 0`` from the predictor: ``(converged, iterations, not_finite)``.
+
+    Damped Newton on the factors of ``I - gamma J`` in ``ws``: from ``z = ws.zp`` each update
+    solves with them (and, in a closed cell, keeps the mass exactly, :func:`keep_mass`) and is
+    backtracked on the scaled residual (Armijo) unless it is already far below the tolerance;
+    when Newton contracts slowly the Jacobian is taken anew at the iterate and refactorised
+    (``loop.gamma_lu``, ``loop.fresh`` follow).  On convergence ``ws.z`` holds the solution and
+    ``ws.fz`` its rates.  ``not_finite``: the last update was NaN or Inf.
+    """
+    nf, n = ws.work.shape
+    m = nf * n
+    b = ws.jac.shape[0] // 2
+    y, base, work = ws.y, ws.base, ws.work
+    z, fz, res, zt, ft, rest, d = ws.z, ws.fz, ws.res, ws.zt, ws.ft, ws.rest, ws.d
+    # every start and update keeps the mass exactly
+    z[:] = ws.zp
+    deinterleave(z, work)
+    interleave(evolution_rate(work, t, params), fz)
+    counts.rhs_evaluations += 1
+    for i in range(m):
+        res[i] = z[i] - base[i] - gamma * fz[i]
+    rnorm = scaled_rms(res, y, z, rtol, atol)
+    refreshed = False
+    dprev = -1.0
+    for iteration in range(1, NEWTON_ITERATIONS + 1):
+        for i in range(m):
+            d[i] = -res[i]
+        band_solve(ws.ab, kl, ku, ws.ipiv, d)
+        if closed:
+            keep_mass(d, res, nf)
+        dnorm = scaled_rms(d, y, z, rtol, atol)
+        if not math.isfinite(dnorm):
+            counts.newton_not_finite += 1
+            return False, iteration, True
+        # backtracking on the scaled residual (Armijo), unless the correction is already
+        # far below the error tolerance
+        alpha = 1.0
+        accepted = False
+        rtn = rnorm
+        for _ls in range(LINE_SEARCH_HALVINGS if dnorm > NEWTON_TOL else 0):
+            for i in range(m):
+                zt[i] = z[i] + alpha * d[i]
+            deinterleave(zt, work)
+            interleave(evolution_rate(work, t, params), ft)
+            counts.rhs_evaluations += 1
+            for i in range(m):
+                rest[i] = zt[i] - base[i] - gamma * ft[i]
+            rtn = scaled_rms(rest, y, zt, rtol, atol)
+            if math.isfinite(rtn) and rtn <= (1.0 - 1e-4 * alpha) * rnorm:
+                accepted = True
+                break
+            alpha *= 0.5
+        if accepted:
+            z[:] = zt
+            fz[:] = ft
+            res[:] = rest
+            rnorm = rtn
+            if alpha * dnorm <= NEWTON_TOL:
+                return True, iteration, False
+            if alpha == 1.0 and dprev > 0.0 and dnorm < dprev:
+                theta = dnorm / dprev
+                if dnorm * theta / (1.0 - theta) <= NEWTON_TOL:
+                    return True, iteration, False
+        elif dnorm <= 1.0:
+            # the correction is far below the tolerance, or the residual cannot be reduced
+            # further and the correction is within it: take it; the error test decides
+            for i in range(m):
+                z[i] += d[i]
+            deinterleave(z, work)
+            interleave(evolution_rate(work, t, params), fz)
+            counts.rhs_evaluations += 1
+            return True, iteration, False
+        slow = (not accepted) or alpha < 1.0 or (dprev > 0.0 and dnorm > 0.5 * dprev)
+        dprev = dnorm * alpha
+        if slow:
+            if refreshed and not accepted:
+                counts.newton_stalled += 1
+                return False, iteration, False
+            # a new Jacobian at the present iterate
+            deinterleave(z, work)
+            counts.rhs_evaluations += band(work, t, params, b, ws.jac, kl, ku)
+            counts.jacobians += 1
+            factor_shifted(ws.jac, b, gamma, ws.ab, kl, ku, ws.ipiv)
+            counts.factorisations += 1
+            loop.gamma_lu = gamma
+            refreshed = True
+            loop.fresh = False
+            dprev = -1.0
+    return False, NEWTON_ITERATIONS, False
+
+
+@jit
+def local_error(h, h1, h2, history, ws, kl, ku, rtol, atol):  # pragma: no cover - compiled
+    """``(err, order)``: the step's local error in the error norm, from the predictor's miss.
+
+    docs/model.md, "Time stepping": BDF2: ``-h (h + h1) / ((2 h + h1)(h + h1 + h2)) (z - zp)``;
+    backward Euler: ``h / (h + h1) (z - zp)``; the first step: ``h (f(z) - f(y)) / 2``, filtered by
+    ``(I - h J)^-1`` against the stiff components.
+    """
+    y, z, zp, d = ws.y, ws.z, ws.zp, ws.d
+    m = y.size
+    if history >= 1:
+        if history >= 2:
+            c = h * (h + h1) / ((2.0 * h + h1) * (h + h1 + h2))
+            order = 2
+        else:
+            c = h / (h + h1)
+            order = 1
+        for i in range(m):
+            d[i] = c * (z[i] - zp[i])
+    else:
+        for i in range(m):
+            d[i] = 0.5 * h * (ws.fz[i] - ws.fy[i])
+        band_solve(ws.ab, kl, ku, ws.ipiv, d)
+        order = 1
+    return scaled_rms(d, y, z, rtol, atol), order
+
+
+@jit
+def interpolate(s, h1, h2, history, ws, out):  # pragma: no cover - compiled
+    """``out <-`` the state at ``t + s`` (``-h1 < s < 0``) by the interpolant of the last steps.
+
+    Quadratic once three states are behind, else linear; either keeps the mass.  The nodes are
+    ``t``, ``t - h1``, ``t - h1 - h2``.
+    """
+    y, y1, y2 = ws.y, ws.y1, ws.y2
+    if history >= 2 and h2 > 0.0:
+        l0, l1, l2 = parabola_weights(s, h1, h2)
+        for i in range(y.size):
+            out[i] = l0 * y[i] + l1 * y1[i] + l2 * y2[i]
+    else:
+        theta = (s + h1) / h1
+        for i in range(y.size):
+            out[i] = y1[i] + theta * (y[i] - y1[i])
+
+
+# --------------------------------------------------------------------------
+# the loop
+# --------------------------------------------------------------------------
+
+
+@jit
+def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, loop_state, counters):
     """Step until ``t >= t_end``; write the state at ``t_end`` into ``state``; a code of :data:`STATUS`.
 
-    ``mem`` holds (rows) the last three accepted states, at ``scal[T]``, ``scal[T] - scal[H_PREV]``
-    and that ``- scal[H_PREV2]``, and ``f`` of the last, in the interleaved ordering; ``jac`` the
-    banded Jacobian, ``ab``/``ipiv`` the factors of ``I - scal[GAMMA_LU] J``; ``scal`` the loop's
-    scalars: ``scal[STARTED] = 0`` starts afresh from ``state`` at ``scal[T]`` with the first step
-    ``scal[TAU]``.  The method is backward Euler for the first two steps and BDF2 after.
+    ``params`` is the model's :class:`heapflow.model.compiled.ModelParams`, ``ws`` the
+    :class:`Workspace` (the last three accepted states, at ``t``, ``t - h_prev`` and that
+    ``- h_prev2``, the Jacobian and its factors), ``loop_state`` an array of one
+    :data:`LOOP_STATE` record (``started = False``: start afresh from ``state`` at ``t`` with
+    the first step ``tau``) and ``counters`` one of :data:`COUNTS`.  ``(kl, ku)``: the band
+    of the factors.  The method is backward Euler for the first two steps and BDF2 after.
     """
-    nf, n = state.shape
-    m = nf * n
-    b = jac.shape[0] // 2
-    y = mem[0]
-    y1 = mem[1]
-    y2 = mem[2]
-    fy = mem[3]
-    work = np.empty((nf, n))
-    z = np.empty(m)
-    zp = np.empty(m)
-    base = np.empty(m)
-    fz = np.empty(m)
-    zt = np.empty(m)
-    ft = np.empty(m)
-    res = np.empty(m)
-    rest = np.empty(m)
-    d = np.empty(m)
-    t = scal[T]
-    tau = scal[TAU]
-    if scal[STARTED] == 0.0:
+    loop = loop_state[0]
+    counts = counters[0]
+    y, y1, y2, fy, z, fz, work = ws.y, ws.y1, ws.y2, ws.fy, ws.z, ws.fz, ws.work
+    b = ws.jac.shape[0] // 2
+    t = loop.t
+    tau = loop.tau
+    if not loop.started:
         interleave(state, y)
         deinterleave(y, work)
-        interleave(impl(work, t, *args), fy)
-        counters[2] += 1
-        counters[2] += band(work, t, args, b, jac, kl, ku)
-        counters[3] += 1
+        interleave(evolution_rate(work, t, params), fy)
+        counts.rhs_evaluations += 1
+        counts.rhs_evaluations += band(work, t, params, b, ws.jac, kl, ku)
+        counts.jacobians += 1
         y1[:] = y
         y2[:] = y
-        scal[H_PREV] = 0.0
-        scal[H_PREV2] = 0.0
-        scal[GAMMA_LU] = -1.0
-        scal[HISTORY] = 0.0
-        scal[FRESH] = 1.0
-        scal[STARTED] = 1.0
-    gamma_lu = scal[GAMMA_LU]
-    fresh = scal[FRESH] != 0.0  # the Jacobian was taken at the present step's start
-    status = 0
+        loop.h_prev = 0.0
+        loop.h_prev2 = 0.0
+        loop.gamma_lu = -1.0
+        loop.history = 0
+        loop.fresh = True
+        loop.started = True
+    status = OK
     not_finite = False  # the last Newton failure met NaN or Inf
     while t < t_end:
-        if counters[0] >= max_steps:
-            status = 3
+        if counts.steps >= max_steps:
+            status = MAX_STEPS
             break
         h = tau
         if h < 1e-14 * max(1.0, abs(t)):
-            status = 2 if not_finite else 1
+            status = NOT_FINITE if not_finite else STEP_TOO_SMALL
             break
-        history = int(scal[HISTORY])
-        h1 = scal[H_PREV]
-        h2 = scal[H_PREV2]
-        # the formula  z - base = gamma f(t + h, z)  and the predictor zp (also Newton's start):
-        # BDF2 once two steps are behind (zp: the parabola through the last three states),
-        # backward Euler before (zp: the line through the last two, or explicit Euler)
-        if history >= 2:
-            w = h / h1
-            a1 = (1.0 + w) ** 2 / (1.0 + 2.0 * w)
-            a2 = w * w / (1.0 + 2.0 * w)
-            gamma = h * (1.0 + w) / (1.0 + 2.0 * w)
-            l0, l1, l2 = parabola_weights(h, h1, h2)
-            for i in range(m):
-                base[i] = a1 * y[i] - a2 * y1[i]
-                zp[i] = l0 * y[i] + l1 * y1[i] + l2 * y2[i]
-        else:
-            gamma = h
-            for i in range(m):
-                base[i] = y[i]
-            if history == 1:
-                for i in range(m):
-                    zp[i] = y[i] + (h / h1) * (y[i] - y1[i])
-            else:
-                for i in range(m):
-                    zp[i] = y[i] + h * fy[i]
+        history = loop.history
+        h1 = loop.h_prev
+        h2 = loop.h_prev2
+        gamma = predict(h, h1, h2, history, ws)
+        gamma_lu = loop.gamma_lu
         if gamma_lu <= 0.0 or gamma > REFACTOR_RATIO * gamma_lu or gamma * REFACTOR_RATIO < gamma_lu:
-            factor_shifted(jac, b, gamma, ab, kl, ku, ipiv)
-            counters[4] += 1
-            gamma_lu = gamma
-        # Newton on R(z) = z - base - gamma f(z); every start and update keeps the mass exactly
-        z[:] = zp
-        deinterleave(z, work)
-        interleave(impl(work, t + h, *args), fz)
-        counters[2] += 1
-        for i in range(m):
-            res[i] = z[i] - base[i] - gamma * fz[i]
-        rnorm = scaled_rms(res, y, z, rtol, atol)
-        converged = False
-        refreshed = False
-        dprev = -1.0
-        for _it in range(NEWTON_ITERATIONS):
-            counters[8] += 1
-            for i in range(m):
-                d[i] = -res[i]
-            band_solve(ab, kl, ku, ipiv, d)
-            if closed:
-                keep_mass(d, res, nf)
-            dnorm = scaled_rms(d, y, z, rtol, atol)
-            if not math.isfinite(dnorm):
-                counters[6] += 1
-                not_finite = True
-                break
-            # backtracking on the scaled residual (Armijo), unless the correction is already
-            # far below the error tolerance
-            alpha = 1.0
-            accepted = False
-            rtn = rnorm
-            for _ls in range(LINE_SEARCH_HALVINGS if dnorm > NEWTON_TOL else 0):
-                for i in range(m):
-                    zt[i] = z[i] + alpha * d[i]
-                deinterleave(zt, work)
-                interleave(impl(work, t + h, *args), ft)
-                counters[2] += 1
-                for i in range(m):
-                    rest[i] = zt[i] - base[i] - gamma * ft[i]
-                rtn = scaled_rms(rest, y, zt, rtol, atol)
-                if math.isfinite(rtn) and rtn <= (1.0 - 1e-4 * alpha) * rnorm:
-                    accepted = True
-                    break
-                alpha *= 0.5
-            if accepted:
-                z[:] = zt
-                fz[:] = ft
-                res[:] = rest
-                rnorm = rtn
-                if alpha * dnorm <= NEWTON_TOL:
-                    converged = True
-                    break
-                if alpha == 1.0 and dprev > 0.0 and dnorm < dprev:
-                    theta = dnorm / dprev
-                    if dnorm * theta / (1.0 - theta) <= NEWTON_TOL:
-                        converged = True
-                        break
-            elif dnorm <= 1.0:
-                # the correction is far below the tolerance, or the residual cannot be reduced
-                # further and the correction is within it: take it; the error test decides
-                for i in range(m):
-                    z[i] += d[i]
-                deinterleave(z, work)
-                interleave(impl(work, t + h, *args), fz)
-                counters[2] += 1
-                converged = True
-                break
-            slow = (not accepted) or alpha < 1.0 or (dprev > 0.0 and dnorm > 0.5 * dprev)
-            dprev = dnorm * alpha
-            if slow:
-                if refreshed and not accepted:
-                    counters[7] += 1
-                    break
-                # a new Jacobian at the present iterate
-                deinterleave(z, work)
-                counters[2] += band(work, t + h, args, b, jac, kl, ku)
-                counters[3] += 1
-                factor_shifted(jac, b, gamma, ab, kl, ku, ipiv)
-                counters[4] += 1
-                gamma_lu = gamma
-                refreshed = True
-                fresh = False
-                dprev = -1.0
+            factor_shifted(ws.jac, b, gamma, ws.ab, kl, ku, ws.ipiv)
+            counts.factorisations += 1
+            loop.gamma_lu = gamma
+        converged, iterations, newton_not_finite = newton(
+            params, t + h, gamma, ws, kl, ku, rtol, atol, closed, loop, counts
+        )
+        counts.newton_iterations += iterations
         if converged:
             not_finite = False
         else:
-            counters[1] += 1
+            if newton_not_finite:
+                not_finite = True
+            counts.newton_failures += 1
             tau = 0.25 * h
-            if not fresh:
+            if not loop.fresh:
                 deinterleave(y, work)
-                counters[2] += band(work, t, args, b, jac, kl, ku)
-                counters[3] += 1
-                fresh = True
-                gamma_lu = -1.0
+                counts.rhs_evaluations += band(work, t, params, b, ws.jac, kl, ku)
+                counts.jacobians += 1
+                loop.fresh = True
+                loop.gamma_lu = -1.0
             continue
-        # local error from the predictor's miss (docs/model.md, "Time stepping"):
-        # BDF2: -h (h + h1) / ((2 h + h1)(h + h1 + h2)) (z - zp);  backward Euler: h / (h + h1) (z - zp)
-        if history >= 1:
-            if history >= 2:
-                c = h * (h + h1) / ((2.0 * h + h1) * (h + h1 + h2))
-                order = 2
-            else:
-                c = h / (h + h1)
-                order = 1
-            for i in range(m):
-                d[i] = c * (z[i] - zp[i])
-        else:
-            # first step: h (f(z) - f(y)) / 2, filtered by (I - h J)^-1 against the stiff components
-            for i in range(m):
-                d[i] = 0.5 * h * (fz[i] - fy[i])
-            band_solve(ab, kl, ku, ipiv, d)
-            order = 1
-        err = scaled_rms(d, y, z, rtol, atol)
+        err, order = local_error(h, h1, h2, history, ws, kl, ku, rtol, atol)
         if not math.isfinite(err):
-            status = 2
+            status = NOT_FINITE
             break
         if err > 1.0:
-            counters[5] += 1
+            counts.error_rejections += 1
             tau = h * max(0.2, 0.9 * err ** (-1.0 / (order + 1)))
             continue
         # accept
@@ -366,49 +513,21 @@ def integrate_template(state, t_end, args, rtol, atol, max_steps, closed, mem, j
         y1[:] = y
         y[:] = z
         fy[:] = fz
-        scal[H_PREV2] = h1
-        scal[H_PREV] = h
-        scal[HISTORY] = min(history + 1, 2)
-        counters[0] += 1
-        fresh = False
+        loop.h_prev2 = h1
+        loop.h_prev = h
+        loop.history = min(history + 1, 2)
+        counts.steps += 1
+        loop.fresh = False
         # BDF2 is zero-stable for step ratios below 1 + sqrt(2): grow by at most 2 once it runs
         cap = 2.0 if history + 1 >= 2 else 4.0
         grow = cap if err < 1e-6 else min(cap, 0.9 * err ** (-1.0 / (order + 1)))
         tau = h * max(0.2, grow)
-    scal[T] = t
-    scal[TAU] = tau
-    scal[GAMMA_LU] = gamma_lu
-    scal[FRESH] = 1.0 if fresh else 0.0
-    # the state at t_end: the interpolant of the last steps (quadratic once three states are
-    # behind, else linear), which keeps the mass; the nodes are t, t - h1, t - h1 - h2
-    h1 = scal[H_PREV]
-    h2 = scal[H_PREV2]
-    history = int(scal[HISTORY])
-    if status == 0 and t > t_end and history >= 1:
-        s = t_end - t  # in (-h1, 0)
-        if history >= 2 and h2 > 0.0:
-            l0, l1, l2 = parabola_weights(s, h1, h2)
-            for i in range(m):
-                z[i] = l0 * y[i] + l1 * y1[i] + l2 * y2[i]
-        else:
-            theta = (s + h1) / h1
-            for i in range(m):
-                z[i] = y1[i] + theta * (y[i] - y1[i])
+    loop.t = t
+    loop.tau = tau
+    # the state at t_end: the interpolant of the last steps, which keeps the mass
+    if status == OK and t > t_end and loop.history >= 1:
+        interpolate(t_end - t, loop.h_prev, loop.h_prev2, loop.history, ws, z)
         deinterleave(z, state)
     else:
         deinterleave(y, state)
     return status
-
-
-def template_source() -> str:
-    """The loop's source, renamed ``integrate``, for the generated module of each composition."""
-    return inspect.getsource(integrate_template).replace("def integrate_template(", "def integrate(", 1)
-
-
-#: What the generated module imports from here for :func:`template_source`'s loop (numba
-#: freezes the constants; the module's fingerprint covers this file).
-TEMPLATE_IMPORTS = (
-    "band_solve deinterleave factor_shifted interleave keep_mass parabola_weights scaled_rms "
-    "NEWTON_ITERATIONS LINE_SEARCH_HALVINGS REFACTOR_RATIO NEWTON_TOL "
-    "T TAU H_PREV H_PREV2 GAMMA_LU HISTORY FRESH STARTED"
-).split()

@@ -19,6 +19,8 @@ round-off residue there, which a Newton iteration would turn into a mass leak;
 the residue (where it is below ``1e-3`` of the column's size: an outflow is kept)
 is removed from the column's own height entry.
 
+:func:`band` computes it, compiled (specialised and cached per composition of the
+model's processes, like :func:`heapflow.model.compiled.evolution_rate`, which it calls);
 :func:`make_jacobian` returns ``jac(t, y)`` in the layout py-pde's and scipy's
 integrators use (the state ``(h, e, g)`` flattened field by field), as a scipy
 CSC matrix with the fixed band pattern.
@@ -26,17 +28,72 @@ CSC matrix with the fixed band pattern.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
-from .compiled import composition
+from ..model.compiled import evolution_rate
+from ..model.jit import jit
 
-__all__ = ["HALF_BAND", "band_limits", "jacobian_sparsity", "make_jacobian"]
+__all__ = ["HALF_BAND", "STEP", "band", "band_limits", "jacobian_sparsity", "make_jacobian"]
 
 #: Half bandwidth in the interleaved ordering: three fields, rates reach cells at most three apart.
 HALF_BAND = 3 * 3 + 2
+
+#: Relative step of the differences: far below sqrt(eps), because where the surface flows
+#: its excess slope z sits inside the flow law's C1 ramp (z ~ W / D can be 1/20 of the
+#: ramp's width), where F' changes by 100 % over z; a step of sqrt(eps) max|h| moved z by
+#: several % of itself there.  1e-3 sqrt(eps) moves it by ~1e-4 of itself, while the
+#: rounding of the rates stays ~1e-5 of the entries (docs/stability.md).
+STEP = 1e-3 * math.sqrt(np.finfo(np.float64).eps)
+
+
+@jit
+def band(state, t, params, b, out, kl, ku):  # pragma: no cover - compiled
+    """``out[b + i - j, j] = d rate_i / d y_j`` on the band ``-ku <= i - j <= kl`` (``kl, ku <= b``).
+
+    ``kl + ku + 1`` coloured forward differences of :func:`heapflow.model.compiled.evolution_rate`
+    in the interleaved ordering ``y[nf c + k] = state[k, c]``; returns the right-hand-side
+    calls spent.
+    """
+    nf, n = state.shape
+    m = nf * n
+    work = state.copy()
+    f0 = evolution_rate(work, t, params)
+    scale = np.empty(nf)
+    for k in range(nf):
+        big = 0.0
+        for c in range(n):
+            big = max(big, abs(state[k, c]))
+        scale[k] = big
+    colours = min(kl + ku + 1, m)  # columns this far apart share no row
+    steps = np.empty(m)
+    for col in range(colours):
+        for j in range(col, m, colours):
+            k, c = j % nf, j // nf
+            work[k, c] = state[k, c] + STEP * max(abs(state[k, c]), scale[k], 1e-30)
+            steps[j] = work[k, c] - state[k, c]  # the step as represented
+        f1 = evolution_rate(work, t, params)
+        for j in range(col, m, colours):
+            k, c = j % nf, j // nf
+            work[k, c] = state[k, c]
+            for i in range(max(0, j - ku), min(m - 1, j + kl) + 1):
+                out[b + i - j, j] = (f1[i % nf, i // nf] - f0[i % nf, i // nf]) / steps[j]
+    # closed cell: the height rows of a column sum to zero; remove the round-off residue
+    # (an outflow's sum is not round-off and is kept)
+    for j in range(m):
+        total = 0.0
+        size = 0.0
+        for i in range(max(0, j - ku), min(m - 1, j + kl) + 1):
+            if i % nf == 0:
+                total += out[b + i - j, j]
+                size += abs(out[b + i - j, j])
+        if abs(total) <= 1e-3 * size:
+            own = nf * (j // nf)
+            out[b + own - j, j] -= total
+    return colours + 1
 
 
 def jacobian_sparsity(model: Any) -> sp.csr_matrix:
@@ -47,8 +104,8 @@ def jacobian_sparsity(model: Any) -> sp.csr_matrix:
     """
     n = model.domain.n
     offsets = [k for k in range(-3, 4) if abs(k) < n]
-    band = sp.diags([np.ones(n - abs(k)) for k in offsets], offsets)
-    return sp.bmat([[band] * 3] * 3).tocsr()
+    block = sp.diags([np.ones(n - abs(k)) for k in offsets], offsets)
+    return sp.bmat([[block] * 3] * 3).tocsr()
 
 
 def make_jacobian(model: Any) -> tuple[Any, dict[str, int]]:
@@ -56,8 +113,7 @@ def make_jacobian(model: Any) -> tuple[Any, dict[str, int]]:
 
     ``counts["rhs_evaluations"]`` adds up the right-hand-side calls spent on it.
     """
-    args = model.compiled_args()
-    band = composition(*model.kernels).band
+    params = model.compiled_params()
     nf, n = 3, model.domain.n
     m = nf * n
     b = min(HALF_BAND, m - 1)
@@ -77,7 +133,7 @@ def make_jacobian(model: Any) -> tuple[Any, dict[str, int]]:
 
     def jac(t: float, y: np.ndarray) -> sp.csc_matrix:
         state = np.ascontiguousarray(y, dtype=np.float64).reshape(nf, n)
-        counts["rhs_evaluations"] += band(state, float(t), args, b, out, b, b)
+        counts["rhs_evaluations"] += band(state, float(t), params, b, out, b, b)
         counts["jacobians"] += 1
         data = out[slot][order]
         return sp.csc_matrix((data, indices, indptr), shape=(m, m))
@@ -88,15 +144,14 @@ def make_jacobian(model: Any) -> tuple[Any, dict[str, int]]:
 def band_limits(model: Any, probes: int = 4, seed: int = 0) -> tuple[int, int]:
     """``(kl, ku)``: the sub- and super-diagonals of the model's Jacobian in the interleaved ordering.
 
-    The coloured differences cover ``|i - j| <= 11`` (:data:`heapflow.jacobian.HALF_BAND`); the
+    The coloured differences cover ``|i - j| <= 11`` (:data:`HALF_BAND`); the
     rates of the default compositions reach ``-3 <= i - j <= 7``, and a narrower band makes the
     LU with partial pivoting (fill-in ``kl + ku``) about three times cheaper.  Found by
     differencing at random states where every face flows over a deep layer, so that every
     dependence of the kernels is active, and never narrower than one cell each way
     (tests/test_implicit.py checks it against the full band along runs of every variant).
     """
-    args = model.compiled_args()
-    band = composition(*model.kernels).band
+    params = model.compiled_params()
     base = model.initial_state()
     nf, n = base.shape
     b = min(HALF_BAND, nf * n - 1)
@@ -113,7 +168,7 @@ def band_limits(model: Any, probes: int = 4, seed: int = 0) -> tuple[int, int]:
         state[1] = (np.abs(base[1]) + 1e-3) * (0.5 + rng.random(n))
         state[2] = 1e-9 * (0.5 + rng.random(n))
         jac = np.zeros((2 * b + 1, nf * n))
-        band(state, 0.0, args, b, jac, b, b)
+        band(state, 0.0, params, b, jac, b, b)
         used = offsets[(jac != 0.0).any(axis=1)]
         if used.size:
             lower, upper = max(lower, int(used.max())), max(upper, int(-used.min()))

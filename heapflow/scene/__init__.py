@@ -1,31 +1,65 @@
 """Scenes: the typed, validated description of one run (material, source, cell, dynamics, numerics, output).
 
-The bottom layer of heapflow: it imports no other part of the package.
+The bottom layer of heapflow: it imports no other part of the package.  :mod:`.sections`
+declares every key as a typed dataclass field, :mod:`.schema` what a key's metadata
+holds, :mod:`.scene` the Scene, its loading, TOML and the one parser of overrides.
 """
 
 from .resources import check_resources, estimate_bytes
 from .scene import (
     SCHEMA,
+    SECTIONS,
     TOP_LEVEL,
-    KeySpec,
     Scene,
-    SceneError,
     builtin_scenes,
+    key_spec,
     load_scene,
     parse_override,
+    parse_value,
     scene_from_toml,
+)
+from .schema import KeySpec, SceneError, check_value
+from .sections import (
+    ENGINES,
+    JUMP_LAWS,
+    OUTPUT_FIELDS,
+    SOLVERS,
+    Automaton,
+    Cell,
+    Dynamics,
+    Material,
+    Numerics,
+    Output,
+    Solver,
+    Source,
 )
 
 __all__ = [
+    "ENGINES",
+    "JUMP_LAWS",
+    "OUTPUT_FIELDS",
     "SCHEMA",
+    "SECTIONS",
+    "SOLVERS",
     "TOP_LEVEL",
+    "Automaton",
+    "Cell",
+    "Dynamics",
     "KeySpec",
+    "Material",
+    "Numerics",
+    "Output",
     "Scene",
     "SceneError",
+    "Solver",
+    "Source",
     "builtin_scenes",
     "check_resources",
+    "check_value",
     "estimate_bytes",
+    "key_spec",
     "load_scene",
     "parse_override",
+    "parse_value",
     "scene_from_toml",
 ]

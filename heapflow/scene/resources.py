@@ -12,7 +12,7 @@ import math
 import os
 from typing import TYPE_CHECKING
 
-from .scene import SceneError
+from .schema import SceneError
 
 if TYPE_CHECKING:
     from .scene import Scene

@@ -6,9 +6,11 @@ A scene is a TOML file with the sections ``[material]``, ``[source]``, ``[cell]`
 heights in m, as in the paper after dividing by ``m g``.
 
 Built-in scenes ship in ``heapflow/scene/builtin/*.toml`` and are named by their file
-stem.  Every key is declared once in :data:`SCHEMA` with its type, its allowed
-values, its unit and a description; unknown keys are errors, so that a typo
-never passes silently.
+stem.  Every key is declared once, as a typed field of its section's dataclass
+(:mod:`heapflow.scene.sections`; the top-level strings are fields of :class:`Scene`)
+whose metadata carries its unit, description and allowed values; :data:`SCHEMA`
+and :data:`TOP_LEVEL` are derived from those fields.  Unknown keys are errors, so
+that a typo never passes silently, in a file or (for mypy) in the code.
 
 >>> scene = load_scene("lead-beads", overrides={"material.restitution": 0.6})
 >>> scene.material.restitution
@@ -18,336 +20,62 @@ never passes silently.
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
-from collections.abc import Callable, Iterable, Mapping
+import typing
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from .schema import KeySpec, SceneError, check_value, choice, key_specs, text
+from .sections import JUMP_LAWS, Automaton, Cell, Dynamics, Engine, Material, Numerics, Output, Source
+
 __all__ = [
     "SCHEMA",
+    "SECTIONS",
+    "TOP_LEVEL",
     "KeySpec",
     "Scene",
     "SceneError",
     "builtin_scenes",
+    "check_value",
+    "key_spec",
     "load_scene",
     "parse_override",
+    "parse_value",
+    "scene_from_toml",
 ]
 
 
-class SceneError(ValueError):
-    """A scene value, key, name or file that heapflow refuses.
-
-    The message is one line that names the offending key (or file) and says
-    what is allowed.
-    """
-
-    def __init__(self, key: str, message: str) -> None:
-        self.key = key
-        super().__init__(f"{key}: {message}")
-
-
 # --------------------------------------------------------------------------
-# the schema: one KeySpec per key
+# the Scene: immutable, typed sections
 # --------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class KeySpec:
-    """Declaration of one scene key.
-
-    ``kind`` is one of ``"float"``, ``"int"``, ``"str"``, ``"list[str]"``;
-    ``allowed`` says in words what values pass ``ok`` (it goes verbatim into
-    the error message).
-    """
-
-    kind: str
-    units: str
-    description: str
-    allowed: str
-    ok: Callable[[Any], bool]
-    default: Any = None  # None: the key is required
-
-    @property
-    def required(self) -> bool:
-        return self.default is None
-
-
-#: Fields that an output file can hold; ``output.variables`` selects among them.
-OUTPUT_FIELDS = ("height", "energy", "slope", "critical_slope")
-
-#: Time steppers ``numerics.solver`` may name: ``"auto"`` lets heapflow choose,
-#: the others are py-pde's registered solver names.
-SOLVERS = (
-    "auto",
-    "euler",
-    "runge-kutta",
-    "adams-bashforth",
-    "implicit",
-    "crank-nicolson",
-    "scipy",
-    "scipy-sparse",
-    "persistent-bdf",
-    "bdf2",
-)
-
-
-#: How the jump length depends on the grain's energy (``material.jump_law``).
-JUMP_LAWS = ("constant", "energy")
-
-
-def _choices(*names: str) -> str:
-    return "one of " + ", ".join(f'"{c}"' for c in names)
-
-
-def _num(units: str, allowed: str, ok: Callable[[Any], bool], description: str, **kw: Any) -> KeySpec:
-    return KeySpec("float", units, description, f"a number {allowed}", ok, **kw)
-
-
-def _str(description: str, *choices: str, default: str) -> KeySpec:
-    return KeySpec("str", "", description, _choices(*choices), lambda v: v in choices, default=default)
-
-
-SCHEMA: dict[str, dict[str, KeySpec]] = {
-    "material": {
-        "restitution": _num(
-            "1", "with 0 < r < 1", lambda v: 0 < v < 1, "effective restitution coefficient r of a jump"
-        ),
-        "trap_energy": _num(
-            "m", "> 0 (m)", lambda v: v > 0, "trapping energy per unit weight u below which a grain stops"
-        ),
-        "jump_length": _num("m", "> 0 (m)", lambda v: v > 0, "characteristic jump length delta of a flowing grain"),
-        "gamma": _num(
-            "1", "> 0", lambda v: v > 0, "phenomenological slope-relaxation coefficient Gamma of the closure"
-        ),
-        "jump_law": _str(
-            "jump length of a grain: constant (delta = jump_length) or growing with its energy "
-            "(delta = jump_length + jump_growth * e)",
-            *JUMP_LAWS,
-            default="constant",
-        ),
-        "jump_growth": _num(
-            "1",
-            ">= 0",
-            lambda v: v >= 0,
-            "beta in delta(e) = jump_length + beta e (e per unit weight, a length); 0 unless jump_law is energy",
-            default=0.0,
-        ),
-    },
-    "source": {
-        "drop_height": _num(
-            "m",
-            ">= 0 (m)",
-            lambda v: v >= 0,
-            "fall height Z0 from the funnel to the heap top; impact energy per unit weight e0 = Z0",
-        ),
-        "flux": _num(
-            "m2 s-1",
-            "> 0 (m2 s-1)",
-            lambda v: v > 0,
-            "area flux W into the cell's cross-section: volume flux / (thickness * packing fraction)",
-        ),
-        "position": _str("where grains are poured", "center", "side", default="center"),
-        "funnel": _str(
-            "tracking: Z0 stays constant; fixed: Z0 falls as the heap rises", "tracking", "fixed", default="tracking"
-        ),
-        "radius": _num(
-            "m", ">= 0 (m)", lambda v: v >= 0, "funnel radius over which the source is spread (0: a point)", default=0.0
-        ),
-    },
-    "cell": {
-        "width": _num("m", "> 0 (m)", lambda v: v > 0, "width of the Hele-Shaw cell"),
-        "boundary": _str("walls: closed cell; open: grains leave at the edges", "walls", "open", default="walls"),
-    },
-    "dynamics": {
-        "mobility": _num(
-            "m2 s-1",
-            "> 0 (m2 s-1)",
-            lambda v: v > 0,
-            "surface mobility D: flux per unit excess slope where the surface is supercritical",
-            default=1e-2,
-        ),
-        "grain_speed": _num(
-            "m s-1",
-            "> 0 (m s-1)",
-            lambda v: v > 0,
-            "speed v of the flowing grains; energy and critical slope relax at the rate v / delta",
-            default=0.5,
-        ),
-    },
-    "numerics": {
-        "nx": KeySpec(
-            "int",
-            "1",
-            "number of grid cells across the cell",
-            "an integer with 3 <= nx <= 10**8",
-            lambda v: 3 <= v <= 10**8,
-            default=200,
-        ),
-        "solver": _str("time stepper", *SOLVERS, default="auto"),
-        "t_end": _num(
-            "s", "> 0 (s)", lambda v: v > 0, "simulated time at which a run stops at the latest", default=2000.0
-        ),
-        "max_steps": KeySpec(
-            "int",
-            "1",
-            "steps the default solver may take in a run before it stops with an error (a guard against a hang)",
-            "an integer with 1 <= max_steps <= 10**9",
-            lambda v: 1 <= v <= 10**9,
-            default=2_000_000,
-        ),
-        "dt": _num(
-            "s",
-            ">= 0 (s)",
-            lambda v: v >= 0,
-            "time step of py-pde's explicit steppers (euler, adams-bashforth; the first step of runge-kutta);"
-            " 0: half their estimated stability limit",
-            default=0.0,
-        ),
-        "rtol": _num(
-            "1", "with 0 < rtol < 1", lambda v: 0 < v < 1, "relative tolerance of adaptive steppers", default=1e-6
-        ),
-        "atol": _num("m", "> 0 (m)", lambda v: v > 0, "absolute tolerance of adaptive steppers", default=1e-9),
-        "flux_smoothing": _num(
-            "1",
-            ">= 0",
-            lambda v: v >= 0,
-            "width of the C1 rounding of max(0, excess slope) in the flow law (0: plain max)",
-            default=1e-4,
-        ),
-        "steady_tol": _num(
-            "1",
-            "with 0 < steady_tol < 1",
-            lambda v: 0 < v < 1,
-            "steady when dh/dt is uniform to this fraction of W / width",
-            default=1e-6,
-        ),
-    },
-    "automaton": {
-        "grains": KeySpec(
-            "int",
-            "1",
-            "grains poured in an automaton run",
-            "an integer with 1 <= grains <= 10**15",
-            lambda v: 1 <= v <= 10**15,
-            default=100_000,
-        ),
-        "snapshot_every": KeySpec(
-            "int",
-            "1",
-            "grains between two snapshots of an automaton run",
-            "an integer with 1 <= snapshot_every <= 10**15",
-            lambda v: 1 <= v <= 10**15,
-            default=1000,
-        ),
-        "seed": KeySpec(
-            "int",
-            "1",
-            "seed of the automaton's random generator (left/right choice, noise)",
-            "an integer with 0 <= seed < 2**63",
-            lambda v: 0 <= v < 2**63,
-            default=0,
-        ),
-        "noise": _str(
-            "randomness in the rules: none, a random trap threshold, or a random jump of 1 or 2 columns",
-            "none",
-            "threshold",
-            "jump",
-            default="none",
-        ),
-        "noise_amplitude": _num(
-            "1",
-            "with 0 <= amplitude < 1",
-            lambda v: 0 <= v < 1,
-            "threshold: u varies uniformly by +- amplitude * u; jump: probability of a double jump",
-            default=0.0,
-        ),
-    },
-    "output": {
-        "interval": _num("s", "> 0 (s)", lambda v: v > 0, "simulated time between two snapshots", default=10.0),
-        "max_bytes": _num(
-            "bytes",
-            "> 0 (bytes)",
-            lambda v: v > 0,
-            "largest output a job may write; larger ones are refused before they start",
-            default=4e9,
-        ),
-        "variables": KeySpec(
-            "list[str]",
-            "",
-            "fields written to the output file",
-            "a non-empty list without repeats drawn from " + ", ".join(f'"{c}"' for c in OUTPUT_FIELDS),
-            lambda v: bool(v) and len(set(v)) == len(v) and all(n in OUTPUT_FIELDS for n in v),
-            default=["height", "energy", "slope"],
-        ),
-    },
-}
-
-
-def _any(value: Any) -> bool:
-    return True
-
-
-ENGINES = ("pde", "automaton")
-
-
-#: Top-level keys: free text that travels with the scene.
-TOP_LEVEL: dict[str, KeySpec] = {
-    "title": KeySpec("str", "", "one-line title of the scene", "a string", _any, default=""),
-    "engine": KeySpec(
-        "str",
-        "",
-        "what computes a run: the continuum model (pde) or the lattice automaton",
-        _choices(*ENGINES),
-        lambda v: v in ENGINES,
-        default="pde",
-    ),
-    "description": KeySpec(
-        "str", "", "what the scene is and where its numbers come from", "a string", _any, default=""
-    ),
-}
-
-
-# --------------------------------------------------------------------------
-# the Scene: immutable sections
-# --------------------------------------------------------------------------
-
-
-def _section_class(section: str, specs: Mapping[str, KeySpec]) -> type:
-    fields = [(key, Any) for key in specs]
-    cls = dataclasses.make_dataclass(section.capitalize(), fields, frozen=True)
-    cls.__doc__ = f"The [{section}] section of a scene: " + "; ".join(
-        f"{k} ({s.units or '-'}): {s.description}" for k, s in specs.items()
-    )
-    return cls
-
-
-_SECTION_CLASSES = {section: _section_class(section, specs) for section, specs in SCHEMA.items()}
-
-
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class Scene:
     """A validated, immutable scene.
 
-    Sections are attributes (``scene.material.restitution``); ``name`` is the
-    built-in name or the file path the scene came from.  Use
-    :meth:`with_overrides` (or :func:`load_scene` with ``overrides``) to get a
-    changed copy.
+    Sections are attributes typed with their dataclasses (``scene.material.restitution``
+    is a float; a misspelt attribute is a mypy error); ``name`` is the built-in name or
+    the file path the scene came from.  Use :meth:`with_overrides` (or :func:`load_scene`
+    with ``overrides``) to get a changed copy.
     """
 
     name: str
-    title: str
-    engine: str
-    description: str
-    material: Any
-    source: Any
-    cell: Any
-    dynamics: Any
-    numerics: Any
-    automaton: Any
-    output: Any = field(repr=False)
+    title: str = field(default="", metadata=text("one-line title of the scene"))
+    engine: Engine = field(
+        default="pde", metadata=choice("what computes a run: the continuum model (pde) or the lattice automaton")
+    )
+    description: str = field(default="", metadata=text("what the scene is and where its numbers come from"))
+    material: Material
+    source: Source
+    cell: Cell
+    dynamics: Dynamics
+    numerics: Numerics
+    automaton: Automaton
+    output: Output = field(repr=False)
 
     def get(self, dotted: str) -> Any:
         """The value of a dotted key such as ``"material.restitution"``."""
@@ -381,6 +109,22 @@ class Scene:
         return _build(data, self.name)
 
 
+def _section_classes() -> dict[str, type]:
+    hints = typing.get_type_hints(Scene)
+    return {f.name: hints[f.name] for f in dataclasses.fields(Scene) if dataclasses.is_dataclass(hints[f.name])}
+
+
+#: The section classes by section name, in file order: the fields of :class:`Scene` that are sections.
+SECTIONS: dict[str, type] = _section_classes()
+
+#: Every key of every section: its kind, unit, description, allowed values and default, read from
+#: the fields of the section classes.
+SCHEMA: dict[str, dict[str, KeySpec]] = {section: key_specs(cls) for section, cls in SECTIONS.items()}
+
+#: Top-level keys: free text that travels with the scene, and the engine (fields of :class:`Scene`).
+TOP_LEVEL: dict[str, KeySpec] = key_specs(Scene)
+
+
 _TOML_ESCAPES = {"\\": "\\\\", '"': '\\"', "\n": "\\n", "\t": "\\t", "\r": "\\r"}
 
 
@@ -412,32 +156,6 @@ def _toml_value(value: Any) -> str:
 # --------------------------------------------------------------------------
 
 
-def _coerce(key: str, spec: KeySpec, value: Any) -> Any:
-    """Type-check one value; return it in canonical form or raise SceneError."""
-    refuse = SceneError(key, f"got {value!r}; allowed: {spec.allowed}")
-    if spec.kind == "float":
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise refuse
-        value = float(value)
-    elif spec.kind == "int":
-        if isinstance(value, float) and value.is_integer():
-            value = int(value)
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise refuse
-    elif spec.kind == "str":
-        if not isinstance(value, str):
-            raise refuse
-    elif spec.kind == "list[str]":
-        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-            raise refuse
-        value = tuple(value)
-    else:  # pragma: no cover - schema error
-        raise AssertionError(spec.kind)
-    if not spec.ok(value):
-        raise refuse
-    return value
-
-
 def _build(data: Mapping[str, Any], name: str) -> Scene:
     """Validate nested data into a Scene."""
     if not isinstance(data, Mapping):
@@ -446,10 +164,10 @@ def _build(data: Mapping[str, Any], name: str) -> Scene:
         if key not in SCHEMA and key not in TOP_LEVEL:
             allowed = ", ".join([*TOP_LEVEL, *(f"[{s}]" for s in SCHEMA)])
             raise SceneError(key, f"unknown key or section; allowed at top level: {allowed}")
-    top = {}
+    top: dict[str, Any] = {}
     for key, spec in TOP_LEVEL.items():
-        top[key] = _coerce(key, spec, data.get(key, spec.default))
-    sections = {}
+        top[key] = check_value(key, spec, data.get(key, spec.default))
+    sections: dict[str, Any] = {}
     for section, specs in SCHEMA.items():
         raw = data.get(section, {})
         if not isinstance(raw, Mapping):
@@ -457,17 +175,16 @@ def _build(data: Mapping[str, Any], name: str) -> Scene:
         for key in raw:
             if key not in specs:
                 raise SceneError(f"{section}.{key}", f"unknown key; allowed keys in [{section}]: " + ", ".join(specs))
-        values = {}
+        values: dict[str, Any] = {}
         for key, spec in specs.items():
             dotted = f"{section}.{key}"
             if key in raw:
-                values[key] = _coerce(dotted, spec, raw[key])
+                values[key] = check_value(dotted, spec, raw[key])
             elif spec.required:
                 raise SceneError(dotted, f"missing; required: {spec.description}, {spec.allowed}")
             else:
-                default = spec.default
-                values[key] = tuple(default) if isinstance(default, list) else default
-        sections[section] = _SECTION_CLASSES[section](**values)
+                values[key] = spec.default
+        sections[section] = SECTIONS[section](**values)
     scene = Scene(name=name, **top, **sections)
     _check_consistency(scene)
     return scene
@@ -485,7 +202,7 @@ def _check_consistency(scene: Scene) -> None:
         raise SceneError(
             "material.jump_growth",
             f'got {growth!r}; must be 0 with material.jump_law = "constant" '
-            '(set material.jump_law = "energy" for delta = jump_length + jump_growth * e)',
+            f'(set material.jump_law = "energy" for {JUMP_LAWS["energy"]})',
         )
     if scene.engine == "automaton" and law != "constant":
         raise SceneError(
@@ -510,33 +227,58 @@ def _check_consistency(scene: Scene) -> None:
         )
 
 
+# --------------------------------------------------------------------------
+# overrides: the one parser of KEY=VALUE, used by --set and by the sweep's --vary
+# --------------------------------------------------------------------------
+
+#: What a key that is neither dotted nor a top-level key is told.
+_UNDOTTED = "an override key must be dotted, e.g. material.restitution"
+
+
+def key_spec(key: str, undotted: str = _UNDOTTED) -> KeySpec:
+    """The declaration of a dotted key (``"material.restitution"``) or a top-level key (``"engine"``).
+
+    Raises SceneError naming the key for an unknown section or key; ``undotted`` is the message
+    for a key that is neither dotted nor top-level.
+    """
+    section, _, name = key.partition(".")
+    if not name:
+        if section in TOP_LEVEL:
+            return TOP_LEVEL[section]
+        raise SceneError(key, undotted)
+    if section not in SCHEMA:
+        raise SceneError(key, "unknown section; allowed: " + ", ".join(SCHEMA))
+    if name not in SCHEMA[section]:
+        raise SceneError(key, f"unknown key; allowed keys in [{section}]: " + ", ".join(SCHEMA[section]))
+    return SCHEMA[section][name]
+
+
 def _apply_overrides(data: dict[str, Any], overrides: Mapping[str, Any]) -> None:
     for dotted, value in overrides.items():
+        key_spec(str(dotted))
         section, _, key = str(dotted).partition(".")
         if not key:
-            if section in TOP_LEVEL:
-                data[section] = value
-                continue
-            raise SceneError(str(dotted), "an override key must be dotted, e.g. material.restitution")
-        if section not in SCHEMA:
-            raise SceneError(str(dotted), "unknown section; allowed: " + ", ".join(SCHEMA))
-        if key not in SCHEMA[section]:
-            raise SceneError(str(dotted), f"unknown key; allowed keys in [{section}]: " + ", ".join(SCHEMA[section]))
-        data.setdefault(section, {})[key] = value
+            data[section] = value
+        else:
+            data.setdefault(section, {})[key] = value
+
+
+def parse_value(raw: str) -> Any:
+    """A command-line value: a TOML value (``0.6``, ``400``, ``"side"``, ``["height"]``), else a bare string."""
+    raw = raw.strip()
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        return raw
 
 
 def parse_override(text: str) -> tuple[str, Any]:
-    """Parse a command-line ``KEY=VALUE``; VALUE is read as a TOML value, else as a bare string."""
+    """Parse a command-line ``KEY=VALUE``; VALUE is read by :func:`parse_value`."""
     key, sep, raw = text.partition("=")
     key = key.strip()
     if not sep or not key:
         raise SceneError(text, "an override must look like KEY=VALUE, e.g. material.restitution=0.6")
-    raw = raw.strip()
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw
-    return key, value
+    return key, parse_value(raw)
 
 
 # --------------------------------------------------------------------------

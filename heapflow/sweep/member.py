@@ -7,7 +7,7 @@ import time
 import warnings
 from typing import Any
 
-from ..driver import run
+from ..driver import INTERRUPTED, run
 from ..scene import (
     scene_from_toml,
 )
@@ -31,7 +31,7 @@ def run_member(scene_toml: str, name: str, path: str | None) -> dict[str, Any]:
         except Exception as exc:
             message = f"{type(exc).__name__}: {exc}" + _warned(caught, "; ")
             return {"status": "failed", "message": message, "wall": time.perf_counter() - started}
-    if str(ds.attrs["stop_reason"]).startswith("interrupted"):  # Ctrl-C reached the worker too: not a result
+    if str(ds.attrs["stop_reason"]).startswith(INTERRUPTED):  # Ctrl-C (or SIGTERM) reached the worker: not a result
         return {"status": "interrupted", "message": "", "wall": time.perf_counter() - started}
     out: dict[str, Any] = {
         "status": "done",

@@ -9,15 +9,14 @@ from typing import Any
 import numpy as np
 
 from ..scene import (
-    SCHEMA,
-    TOP_LEVEL,
     KeySpec,
     Scene,
     SceneError,
     check_resources,
-    parse_override,
+    check_value,
+    key_spec,
+    parse_value,
 )
-from ..scene.scene import _coerce
 
 RESULTS = (
     "translation_speed",
@@ -44,18 +43,10 @@ def dimension_name(key: str) -> str:
 
 
 def _spec(key: str) -> KeySpec:
-    section, _, name = key.partition(".")
+    """The declaration of a key a sweep may vary (the scene layer's, refusing the keys of ``_NOT_VARIED``)."""
     if key in _NOT_VARIED:
         raise SceneError(key, "cannot be varied in a sweep; vary a number or a choice of the scene instead")
-    if not name:
-        if section in TOP_LEVEL:
-            return TOP_LEVEL[section]
-        raise SceneError(key, "a key to vary must be dotted, e.g. source.drop_height (or engine)")
-    if section not in SCHEMA:
-        raise SceneError(key, "unknown section; allowed: " + ", ".join(SCHEMA))
-    if name not in SCHEMA[section]:
-        raise SceneError(key, f"unknown key; allowed keys in [{section}]: " + ", ".join(SCHEMA[section]))
-    return SCHEMA[section][name]
+    return key_spec(key, undotted="a key to vary must be dotted, e.g. source.drop_height (or engine)")
 
 
 def _range(key: str, spec: KeySpec, text: str) -> list[Any]:
@@ -64,7 +55,7 @@ def _range(key: str, spec: KeySpec, text: str) -> list[Any]:
     form = f"got {text!r}; a range is start:stop:count (count values, both ends included)"
     if len(parts) != 3:
         raise SceneError(key, form)
-    bounds = [parse_override(f"v={p}")[1] for p in parts]
+    bounds = [parse_value(p) for p in parts]
     start, stop, count = bounds
     numeric = all(isinstance(b, (int, float)) and not isinstance(b, bool) for b in (start, stop))
     if not numeric or isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= 10**6:
@@ -94,7 +85,7 @@ def parse_vary(text: str) -> tuple[str, list[Any]]:
     raw = raw.strip()
     if spec.kind in ("float", "int") and ":" in raw and "," not in raw:
         return key, _range(key, spec, raw)
-    return key, [parse_override(f"{key}={item}")[1] for item in raw.split(",")]
+    return key, [parse_value(item) for item in raw.split(",")]
 
 
 def _check_vary(vary: Mapping[str, Sequence[Any]]) -> dict[str, list[Any]]:
@@ -106,7 +97,7 @@ def _check_vary(vary: Mapping[str, Sequence[Any]]) -> dict[str, list[Any]]:
         spec = _spec(str(key))
         if isinstance(values, (str, bytes)) or not isinstance(values, Sequence | np.ndarray) or len(values) == 0:
             raise SceneError(str(key), f"got {values!r}; give a non-empty list of values, each {spec.allowed}")
-        checked = [_coerce(str(key), spec, v.item() if isinstance(v, np.generic) else v) for v in values]
+        checked = [check_value(str(key), spec, v.item() if isinstance(v, np.generic) else v) for v in values]
         if len(set(checked)) != len(checked):
             repeated = sorted({v for v in checked if checked.count(v) > 1}, key=str)
             raise SceneError(str(key), f"value {repeated[0]!r} given twice; each value of a varied key once")

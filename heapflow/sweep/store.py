@@ -11,7 +11,7 @@ from typing import Any
 
 import xarray as xr
 
-from ..io import OutputFileError, declared_attributes, global_attributes
+from ..io import OutputFileError, declared_attributes, global_attributes, output_folder
 from ..scene import (
     Scene,
 )
@@ -91,9 +91,7 @@ def _read_member(store: Path, member: Member) -> dict[str, Any] | None:
 def _prepare(path: Path, identity: dict[str, Any], overwrite: bool) -> tuple[Path, xr.Dataset | None]:
     """Make the member store ready; return it, and the finished output when there is nothing to do."""
     store = store_path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise OutputFileError(f"output {str(path)!r}: folder {str(folder)!r} does not exist")
+    output_folder(path)
     if overwrite:
         path.unlink(missing_ok=True)
         _remove_store(store)

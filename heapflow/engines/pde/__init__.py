@@ -1,17 +1,18 @@
-"""The transient model on py-pde: the PDE, its trackers, and the time steppers by ``numerics.solver``.
+"""The transient model on py-pde: the engine, the PDE, its trackers, and the time steppers by ``numerics.solver``.
 
 The only part of heapflow that imports py-pde.
 """
 
+from .engine import PDEEngine
 from .pde import HeapPDE
 from .solvers import EXPLICIT, check_explicit_step, explicit_step_limit, make_solver
-from .trackers import FunnelTracker, ProgressTracker, SnapshotTracker, SteadyTranslationTracker
+from .trackers import FunnelTracker, SnapshotTracker, SteadyTranslationTracker
 
 __all__ = [
     "EXPLICIT",
     "FunnelTracker",
     "HeapPDE",
-    "ProgressTracker",
+    "PDEEngine",
     "SnapshotTracker",
     "SteadyTranslationTracker",
     "check_explicit_step",

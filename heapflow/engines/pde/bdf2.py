@@ -7,8 +7,7 @@ from typing import Any
 import numpy as np
 from pde.solvers.base import SolverBase
 
-from ...numerics.bdf2 import COUNTERS, H_PREV, N_COUNTERS, N_SCALARS, STATUS, TAU, T
-from ...numerics.compiled import composition
+from ...numerics.bdf2 import COUNTERS, MAX_STEPS, OK, STATUS, integrate, new_counts, new_loop_state, workspace
 from ...numerics.errors import StepperError, step_budget_exceeded
 from ...numerics.jacobian import HALF_BAND, band_limits
 
@@ -47,18 +46,12 @@ class BDF2Solver(SolverBase):
 
     def make_stepper(self, state: Any, dt: float | None = None) -> Any:
         model = self.pde.model  # type: ignore[attr-defined]
-        args = model.compiled_args()
-        integrate = composition(*model.kernels).integrate
+        params = model.compiled_params()
         nf, n = state.data.shape
-        m = nf * n
-        b = min(HALF_BAND, m - 1)
-        mem = np.zeros((4, m))
-        jac = np.zeros((2 * b + 1, m))
         kl, ku = band_limits(model)
-        ab = np.zeros((m, 2 * kl + ku + 1))
-        ipiv = np.zeros(m, dtype=np.int64)
-        scal = np.zeros(N_SCALARS)
-        counters = np.zeros(N_COUNTERS, dtype=np.int64)
+        ws = workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
+        loop = new_loop_state(0.0, 0.0)
+        counters = new_counts()
         max_steps = self.max_steps if self.max_steps is not None else np.iinfo(np.int64).max
         closed = bool(model.edge.conserves_mass)
         handed: dict[str, Any] = {"t": None, "y": None}
@@ -69,34 +62,19 @@ class BDF2Solver(SolverBase):
             data = state_obj.data
             if handed["t"] != t_start or not np.array_equal(handed["y"], data):
                 # first call, or the state was changed from outside: start afresh from it
-                scal[:] = 0.0
-                scal[T] = t_start
-                scal[TAU] = dt if dt else self.first_step
+                loop[:] = new_loop_state(t_start, dt if dt else self.first_step)
                 info["restarts"] += 1
             status = integrate(
-                data,
-                float(t_end),
-                args,
-                self.rtol,
-                self.atol,
-                max_steps,
-                closed,
-                mem,
-                jac,
-                ab,
-                kl,
-                ku,
-                ipiv,
-                scal,
-                counters,
+                data, float(t_end), params, self.rtol, self.atol, max_steps, closed, kl, ku, ws, loop, counters
             )
-            info.update({name: int(counters[k]) for k, name in enumerate(COUNTERS)})
-            info["dt"] = float(scal[H_PREV])
-            if status == 3:
-                raise step_budget_exceeded(self.max_steps, scal[T], scal[TAU])
-            if status != 0:
+            info.update({name: int(counters[name][0]) for name in COUNTERS})
+            info["dt"] = float(loop["h_prev"][0])
+            t_now, tau = float(loop["t"][0]), float(loop["tau"][0])
+            if status == MAX_STEPS:
+                raise step_budget_exceeded(self.max_steps, t_now, tau)
+            if status != OK:
                 raise StepperError(
-                    f"bdf2 failed at t = {scal[T]:g} s: {STATUS[status]} ({info['error_rejections']} error "
+                    f"bdf2 failed at t = {t_now:g} s: {STATUS[status]} ({info['error_rejections']} error "
                     f"rejections, {info['newton_failures']} Newton failures so far); the scene is outside what "
                     'the model can integrate, or try numerics.solver = "persistent-bdf"'
                 )

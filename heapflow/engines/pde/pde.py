@@ -9,7 +9,6 @@ from pde import CartesianGrid, FieldCollection, ScalarField
 from pde.pdes.base import PDEBase
 
 from ...model.heap import FIELDS, HeapModel
-from ...numerics.compiled import make_evolution_rate
 from ...numerics.jacobian import jacobian_sparsity
 
 if TYPE_CHECKING:
@@ -49,7 +48,7 @@ class HeapPDE(PDEBase):  # type: ignore[misc]
 
     def make_evolution_rate(self, state: Any, backend: Any) -> Any:
         if getattr(backend, "name", str(backend)) == "numba":
-            return make_evolution_rate(self.model)
+            return self.model.make_evolution_rate()
         model = self.model
 
         def rhs(state_data: NDArray[np.float64], t: float) -> NDArray[np.float64]:

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from pde.solvers.base import SolverBase
 
-from ...numerics.compiled import compiled_parts
+from ...model.compiled import evolution_rate
 from ...numerics.errors import StepperError, step_budget_exceeded
 from ...numerics.jacobian import make_jacobian
 
@@ -76,11 +76,11 @@ class PersistentBDF(SolverBase):
         model = getattr(self.pde, "model", None)
         rhs: Any
         if model is not None and self.backend.name == "numba":
-            # the memoised compiled composition itself: no per-run wrapper to compile (0.2 s a run)
-            impl, args = compiled_parts(model)
+            # the cached compiled right-hand side itself: no per-run wrapper to compile (0.2 s a run)
+            params = model.compiled_params()
 
             def rhs(data: np.ndarray, t: float) -> Any:
-                return impl(data, t, *args)
+                return evolution_rate(data, t, params)
 
         else:
             rhs = self.backend.make_pde_rhs(self.pde, state)

@@ -1,9 +1,11 @@
 """Time steppers for the heap model, by the name ``numerics.solver`` gives.
 
-``"auto"`` is ``"bdf2"`` (:mod:`heapflow.implicit`): variable-step BDF2
+The names and what each is are the scene layer's (:data:`heapflow.scene.SOLVERS`);
+:data:`SOLVER_FACTORIES` maps each name to the factory of its solver.
+``"auto"`` is ``"bdf2"`` (:mod:`.bdf2`): variable-step BDF2
 with a damped Newton method on the model's banded Jacobian, in one compiled
 loop that is not restarted at tracker interrupts.  ``"persistent-bdf"``
-(:mod:`heapflow.stiff`) is scipy's BDF (variable order 1 to 5) kept alive for
+(:mod:`.persistent_bdf`) is scipy's BDF (variable order 1 to 5) kept alive for
 the whole run, with the same compiled Jacobian, driven step by step from Python
 (about six times slower on the default scene; docs/performance.md).
 ``"scipy-sparse"`` is BDF through py-pde's ScipySolver (restarted at every
@@ -14,13 +16,14 @@ explicit ones start from a step inside their stability limit.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
 from pde.solvers import ScipySolver
 from pde.solvers.base import SolverBase
 
 from ...numerics.jacobian import jacobian_sparsity
-from ...scene import SceneError
+from ...scene import SOLVERS, SceneError, Solver
 from .bdf2 import BDF2Solver
 from .persistent_bdf import PersistentBDF
 
@@ -29,7 +32,7 @@ if TYPE_CHECKING:
     from ...scene import Scene
     from .pde import HeapPDE
 
-__all__ = ["EXPLICIT", "check_explicit_step", "explicit_step_limit", "make_solver"]
+__all__ = ["EXPLICIT", "SOLVER_FACTORIES", "check_explicit_step", "explicit_step_limit", "make_solver"]
 
 
 def explicit_step_limit(model: HeapModel) -> float:
@@ -46,7 +49,7 @@ def explicit_step_limit(model: HeapModel) -> float:
 
 
 #: py-pde's explicit steppers, bound by the stability limit of :func:`explicit_step_limit`.
-EXPLICIT = ("euler", "runge-kutta", "adams-bashforth")
+EXPLICIT: tuple[Solver, ...] = ("euler", "runge-kutta", "adams-bashforth")
 
 
 def check_explicit_step(model: HeapModel, scene: Scene) -> float:
@@ -65,24 +68,65 @@ def check_explicit_step(model: HeapModel, scene: Scene) -> float:
     return dt
 
 
-def make_solver(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, float | None]:
-    """The py-pde solver for the scene, and the initial step to hand to the controller."""
+#: What a solver factory makes of a scene: the py-pde solver, and the initial step for the controller.
+SolverFactory = Callable[["HeapPDE", "HeapModel", "Scene"], tuple[Any, float | None]]
+
+
+def _bdf2(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, float | None]:
+    n = scene.numerics
+    return BDF2Solver(pde, rtol=n.rtol, atol=n.atol, max_steps=n.max_steps), None
+
+
+def _persistent_bdf(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, float | None]:
+    n = scene.numerics
+    return PersistentBDF(pde, rtol=n.rtol, atol=n.atol, sparsity=jacobian_sparsity(model), max_steps=n.max_steps), None
+
+
+def _scipy_sparse(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, float | None]:
+    n = scene.numerics
+    return ScipySolver(
+        pde, backend="numba", method="BDF", rtol=n.rtol, atol=n.atol, jac_sparsity=jacobian_sparsity(model)
+    ), None
+
+
+def _scipy(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, float | None]:
+    n = scene.numerics
+    return ScipySolver(pde, backend="numba", method="BDF", rtol=n.rtol, atol=n.atol), None
+
+
+def _py_pde(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, float | None]:
+    """One of py-pde's own steppers by its name, started from numerics.dt or half the explicit stability limit."""
     name = scene.numerics.solver
-    rtol, atol = scene.numerics.rtol, scene.numerics.atol
-    if name in ("auto", "bdf2"):
-        return BDF2Solver(pde, rtol=rtol, atol=atol, max_steps=scene.numerics.max_steps), None
-    if name == "persistent-bdf":
-        return PersistentBDF(
-            pde, rtol=rtol, atol=atol, sparsity=jacobian_sparsity(model), max_steps=scene.numerics.max_steps
-        ), None
-    if name == "scipy-sparse":
-        return ScipySolver(
-            pde, backend="numba", method="BDF", rtol=rtol, atol=atol, jac_sparsity=jacobian_sparsity(model)
-        ), None
-    if name == "scipy":
-        return ScipySolver(pde, backend="numba", method="BDF", rtol=rtol, atol=atol), None
     dt = check_explicit_step(model, scene) or 0.5 * explicit_step_limit(model)
     kwargs: dict[str, Any] = {"backend": "numba"}
     if name == "runge-kutta":
-        kwargs.update(adaptive=True, tolerance=rtol)
+        kwargs.update(adaptive=True, tolerance=scene.numerics.rtol)
     return SolverBase.from_name(name, pde, **kwargs), dt
+
+
+#: The factory of every time stepper ``numerics.solver`` may name; the names and their descriptions
+#: are the scene layer's (:data:`heapflow.scene.SOLVERS`), and this module refuses to import when the
+#: two lists differ.
+SOLVER_FACTORIES: dict[Solver, SolverFactory] = {
+    "auto": _bdf2,
+    "euler": _py_pde,
+    "runge-kutta": _py_pde,
+    "adams-bashforth": _py_pde,
+    "implicit": _py_pde,
+    "crank-nicolson": _py_pde,
+    "scipy": _scipy,
+    "scipy-sparse": _scipy_sparse,
+    "persistent-bdf": _persistent_bdf,
+    "bdf2": _bdf2,
+}
+
+if set(SOLVER_FACTORIES) != set(SOLVERS):  # pragma: no cover - a declaration error
+    raise ImportError(
+        "heapflow.engines.pde.solvers: the solver factories "
+        f"{sorted(SOLVER_FACTORIES)} differ from the scene's solver names {sorted(SOLVERS)}"
+    )
+
+
+def make_solver(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, float | None]:
+    """The py-pde solver for the scene, and the initial step to hand to the controller."""
+    return SOLVER_FACTORIES[scene.numerics.solver](pde, model, scene)

@@ -5,8 +5,9 @@
 * :class:`SteadyTranslationTracker` stops the run once the profile translates
   rigidly: py-pde's SteadyStateTracker waits for a zero rate, which a closed
   cell never reaches (it rises at c = W / width everywhere);
-* :class:`FunnelTracker` (fixed funnel only) stops the run when the heap reaches the funnel;
-* :class:`ProgressTracker` draws a progress bar over simulated time.
+* :class:`FunnelTracker` (fixed funnel only) stops the run when the heap reaches the funnel.
+
+The progress bar is the driver's (:mod:`heapflow.driver`), the same for every engine.
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ __all__ = [
     "ConservationError",
     "FunnelTracker",
     "NonFiniteStateError",
-    "ProgressTracker",
     "SnapshotTracker",
     "SteadyTranslationTracker",
 ]
@@ -156,21 +156,3 @@ class FunnelTracker(TrackerBase):
     def handle(self, field: Any, t: float) -> None:
         if self.model.inflow.inflow(field.data[0], t) <= 0.0:
             raise FinishedSimulation(f"funnel: the heap reached the fixed funnel at t = {t:g} s")
-
-
-class ProgressTracker(TrackerBase):
-    """A tqdm bar over simulated time (stderr)."""
-
-    def __init__(self, t_end: float, interrupts: float) -> None:
-        super().__init__(interrupts=interrupts)
-        from tqdm.auto import tqdm
-
-        # disable=None: silent when stderr is not a terminal (logs, CI)
-        self.bar = tqdm(total=t_end, unit="s", desc="heapflow run", leave=True, mininterval=0.5, disable=None)
-
-    def handle(self, field: Any, t: float) -> None:
-        self.bar.update(t - self.bar.n)
-
-    def finalize(self, info: Any = None) -> None:
-        self.bar.close()
-        super().finalize(info)

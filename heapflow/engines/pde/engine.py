@@ -1,0 +1,116 @@
+"""The pde engine: the transient heap model on py-pde's controller, with heapflow's trackers and solvers.
+
+:class:`PDEEngine` builds the :class:`HeapModel` of a scene (checking an explicit
+stepper's ``numerics.dt`` before any file is touched), and :meth:`PDEEngine.run`
+integrates it with the solver of ``numerics.solver``: a snapshot every
+``output.interval`` (:class:`SnapshotTracker`), until the profile translates rigidly
+(:class:`SteadyTranslationTracker`), the heap reaches a fixed funnel
+(:class:`FunnelTracker`) or ``numerics.t_end``.  Ctrl-C inside py-pde's loop ends the
+run cleanly ("User interrupted simulation"): it becomes an interrupted outcome.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+from pde.solvers import Controller
+
+from ...model import HeapModel
+from ..base import Emit, EngineError, Outcome, Progress, ResumeError, Snapshot, SteadyWindow
+from .pde import HeapPDE
+from .solvers import check_explicit_step, make_solver
+from .trackers import FunnelTracker, SnapshotTracker, SteadyTranslationTracker
+
+if TYPE_CHECKING:
+    from numpy.typing import NDArray
+
+    from ...model import CellGrid
+    from ...scene import Scene
+
+__all__ = ["PDEEngine"]
+
+#: py-pde's stop reason when a KeyboardInterrupt reached its controller's loop.
+PY_PDE_INTERRUPTED = "User interrupted simulation"
+
+#: ``solver`` attribute of ``numerics.solver = "auto"``.
+AUTO_SOLVER = "auto (bdf2: compiled variable-step BDF2, Newton on the banded Jacobian)"
+
+
+class PDEEngine:
+    """The transient PDE model of a scene (``engine = "pde"``, the default)."""
+
+    name: ClassVar[str] = "pde"
+    title: ClassVar[str] = "heapflow run"
+    resumable: ClassVar[bool] = True
+    steady_window: ClassVar[SteadyWindow] = "detected"
+
+    def __init__(self, scene: Scene) -> None:
+        self.scene = scene
+        self.model = model = HeapModel.from_scene(scene)
+        check_explicit_step(model, scene)  # before any file is touched
+        self.pde = HeapPDE(model)
+        self.grid: CellGrid = model.domain.grid
+        names: tuple[str, ...] = tuple(scene.output.variables)
+        if scene.source.funnel == "fixed":
+            names += ("drop_height",)
+        self.names = names
+        self.dx: float = self.grid.dx
+        self.interval = scene.output.interval
+        self.t_end = scene.numerics.t_end
+        self.steady = SteadyTranslationTracker(model, self.interval, scene.numerics.steady_tol)
+        self.window: int = self.steady.confirm + 1
+        self.progress = Progress(self.t_end, "s", "heapflow run")
+        self.t_start = 0.0
+        self.initial: NDArray[np.float64] = model.initial_state()
+        self.state_shape: tuple[int, int] | None = (int(self.initial.shape[0]), int(self.initial.shape[1]))
+        self.resumed = False
+
+    def snapshot(self, t: float, fields: dict[str, Any], data: NDArray[np.float64]) -> Snapshot:
+        return Snapshot(float(t), fields, self.model.domain.to_cell(data[0]), data, float(t))
+
+    def restore(self, times: NDArray[np.float64], states: NDArray[np.float64]) -> list[Snapshot]:
+        done = []
+        for t, data in zip(times, states, strict=True):
+            self.steady.observe(float(t), data[0])
+            done.append(self.snapshot(float(t), {}, data))
+        self.t_start, self.initial = float(times[-1]), states[-1]
+        self.resumed = True
+        if self.t_start >= self.t_end:
+            raise ResumeError(f"the run already reached numerics.t_end = {self.t_end:g} s")
+        return done
+
+    def run(self, emit: Emit) -> Outcome:
+        model, scene = self.model, self.scene
+
+        def take(t: float, fields: dict[str, Any], data: NDArray[np.float64]) -> None:
+            emit(self.snapshot(t, fields, data))
+
+        snapshots = SnapshotTracker(
+            model, self.names, take, self.interval, after=self.t_start if self.resumed else None
+        )
+        trackers: list[Any] = [snapshots]
+        if scene.source.funnel == "fixed":
+            trackers.append(FunnelTracker(model, self.interval))
+        trackers.append(self.steady)
+        state = self.pde.make_state(self.initial)
+        solver, dt = make_solver(self.pde, model, scene)
+        controller = Controller(solver, t_range=(self.t_start, self.t_end), tracker=trackers)
+        try:
+            controller.run(state, dt=dt)
+        except Exception as exc:
+            t = controller.diagnostics.get("last_tracker_time", float("nan"))
+            raise EngineError(f"failed at t = {t:g} s: {exc}") from exc
+        reason = str(controller.info.get("stop_reason", "unknown"))
+        steady_time = self.steady.steady_time if self.steady.reached else None
+        attrs = {
+            "steady_state_reached": "yes" if steady_time is not None else "no",
+            "solver": scene.numerics.solver if scene.numerics.solver != "auto" else AUTO_SOLVER,
+            "rhs_evaluations": str(solver.info.get("rhs_evaluations", solver.info.get("steps", ""))),
+            "model_processes": ", ".join(model.process_names),
+        }
+        if self.resumed:
+            attrs["resumed_at"] = f"{self.t_start:g} s"
+        if reason == PY_PDE_INTERRUPTED:
+            return Outcome("", interrupted=True, attrs=attrs)
+        return Outcome(reason, steady_time=steady_time, attrs=attrs)
