@@ -152,10 +152,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         overwrite=args.overwrite,
         resume=args.resume,
     )
-    if ds.attrs["stop_reason"].startswith(INTERRUPTED):  # any engine's
+    reason = str(ds.attrs["stop_reason"])
+    if reason.startswith(INTERRUPTED):  # any engine's; its reason ends with what to do next
+        _, _, advice = reason.partition("; ")
         print(
-            f"heapflow: interrupted at t = {float(ds['t'][-1]):g} s; {ds.sizes['t']} snapshots kept in {path}.part; "
-            "continue with --resume",
+            f"heapflow: interrupted at t = {float(ds['t'][-1]):g} s; {ds.sizes['t']} snapshots kept in {path}.part"
+            + (f"; {advice}" if advice else ""),
             file=sys.stderr,
         )
         return 130

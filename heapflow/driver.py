@@ -30,7 +30,6 @@ import xarray as xr
 from .analysis import fit_translation, mass_balance_error, shape_deviation, steady_profile
 from .engines import EngineError, ResumeError, make_engine
 from .io import OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
-from .scene import check_resources
 
 if TYPE_CHECKING:
     from .engines import Engine, Outcome, Snapshot
@@ -94,8 +93,8 @@ def run(
     Raises :class:`RunError` when the engine fails or the state turns
     non-finite; the partial file then holds every snapshot written before, and says why.
     """
-    check_resources(scene, "run")
-    engine = make_engine(scene)  # the pde engine checks an explicit step here, before any file is touched
+    # sized first (a run too large is refused before it is built); the pde engine checks an explicit step
+    engine = make_engine(scene)
     if resume and not engine.resumable:
         raise OutputFileError(f"--resume: {engine.name} runs are not resumable; run again")
     attrs = global_attributes(scene, f"{engine.title}: {scene.name}", "run")

@@ -34,6 +34,7 @@ from heapflow.engines import (
 from heapflow.engines import automaton as automaton_module
 from heapflow.io import open_output
 from heapflow.model import CellGrid
+from heapflow.scene import OutputSize
 
 AUTOMATON = {"engine": "automaton", "automaton.grains": 20_000, "automaton.snapshot_every": 1000}
 AUTOMATON_ARGS = [
@@ -110,6 +111,10 @@ class FakeEngine:
     speed = 1e-3
     interrupt_at: int | None = None
     fail_at: int | None = None
+
+    @staticmethod
+    def output_size(scene: Any) -> OutputSize:
+        return OutputSize(6, 10, "automaton.grains")
 
     def __init__(self, scene: Any) -> None:
         self.grid = CellGrid(width=0.1, nx=10, source_x=0.05)

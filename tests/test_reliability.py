@@ -169,13 +169,16 @@ def test_a_run_too_large_to_write_is_refused_before_it_starts(cli, tmp_path: Pat
 
 def test_the_memory_guard_uses_what_the_machine_has(monkeypatch: pytest.MonkeyPatch) -> None:
     from heapflow import SceneError
+    from heapflow.engines import PDEEngine
     from heapflow.scene import resources
 
     monkeypatch.setattr(resources, "available_memory", lambda: 40_000_000)
     scene = load_scene("lead-beads")  # 2001 snapshots x 902 values x 8 bytes = 14 MB, under half of 40 MB
-    resources.check_resources(scene, "run")
+    assert PDEEngine.output_size(scene).bytes == 2001 * 902 * 8
+    resources.check_resources(scene, "run", PDEEngine.output_size(scene))
+    finer = load_scene("lead-beads", {"output.interval": 1.0})
     with pytest.raises(SceneError, match=r"would need about .* of memory .* available"):
-        resources.check_resources(load_scene("lead-beads", {"output.interval": 1.0}), "run")
+        resources.check_resources(finer, "run", PDEEngine.output_size(finer))
 
 
 def test_a_record_cut_short_does_not_count(cli, tmp_path: Path) -> None:

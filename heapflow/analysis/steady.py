@@ -10,7 +10,7 @@ import xarray as xr
 from ..io.netcdf import annotate, global_attributes
 from ..model.grid import CellGrid
 from ..model.steady import SteadyModel, steady_model
-from ..scene.resources import check_resources
+from ..scene import OutputSize, check_resources
 
 if TYPE_CHECKING:
     from ..scene import Scene
@@ -65,7 +65,8 @@ def steady_profile(scene: Scene) -> xr.Dataset:
     only) ``wavelength``.  The source is treated as a point: the closed form
     knows no funnel radius.
     """
-    check_resources(scene, "steady")
+    values = len(scene.output.variables) + 2  # the fields, x and distance
+    check_resources(scene, "steady", OutputSize(scene.numerics.nx, values, "numerics.nx", what="cells"))
 
     grid = CellGrid.from_scene(scene)
     model = steady_model(scene)

@@ -8,11 +8,11 @@ scene's ``engine`` choices).
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+from ..scene import check_resources
 from .automaton import AutomatonEngine
-from .base import Emit, Engine, EngineError, Outcome, Progress, ResumeError, Snapshot, SteadyWindow
+from .base import Emit, Engine, EngineClass, EngineError, Outcome, Progress, ResumeError, Snapshot, SteadyWindow
 from .pde import PDEEngine
 
 if TYPE_CHECKING:
@@ -23,6 +23,7 @@ __all__ = [
     "AutomatonEngine",
     "Emit",
     "Engine",
+    "EngineClass",
     "EngineError",
     "Outcome",
     "PDEEngine",
@@ -30,20 +31,27 @@ __all__ = [
     "ResumeError",
     "Snapshot",
     "SteadyWindow",
+    "engine_class",
     "make_engine",
 ]
 
 #: scene.engine -> the engine's class (called with the scene).
-ENGINES: dict[str, Callable[[Scene], Engine]] = {
+ENGINES: dict[str, EngineClass] = {
     PDEEngine.name: PDEEngine,
     AutomatonEngine.name: AutomatonEngine,
 }
 
 
-def make_engine(scene: Scene) -> Engine:
-    """The engine of ``scene`` (``scene.engine``), built for it; a KeyError names the unknown engine."""
+def engine_class(scene: Scene) -> EngineClass:
+    """The class of ``scene``'s engine (``scene.engine``); a KeyError names the unknown engine."""
     try:
-        factory = ENGINES[scene.engine]
+        return ENGINES[scene.engine]
     except KeyError:
         raise KeyError(f"no engine {scene.engine!r}; the engines are {', '.join(ENGINES)}") from None
-    return factory(scene)
+
+
+def make_engine(scene: Scene) -> Engine:
+    """The engine of ``scene``, built for it, after its output size passed the resource guard."""
+    cls = engine_class(scene)
+    check_resources(scene, "run", cls.output_size(scene))
+    return cls(scene)

@@ -51,6 +51,7 @@ import numba as nb
 import numpy as np
 
 from ..model import CellGrid
+from ..scene import OutputSize
 from .base import Emit, Outcome, Progress, ResumeError, Snapshot, SteadyWindow
 
 if TYPE_CHECKING:
@@ -203,6 +204,13 @@ class AutomatonEngine:
     title: ClassVar[str] = "heapflow automaton run"
     resumable: ClassVar[bool] = False
     steady_window: ClassVar[SteadyWindow] = "last"
+
+    @staticmethod
+    def output_size(scene: Scene) -> OutputSize:
+        """The run's snapshots: the fields and ``t`` on every column, every ``automaton.snapshot_every`` grains."""
+        columns = round(scene.cell.width / scene.material.jump_length)
+        snapshots = scene.automaton.grains // scene.automaton.snapshot_every + 1
+        return OutputSize(snapshots, columns * (len(scene.output.variables) + 1), "automaton.snapshot_every")
 
     def __init__(self, scene: Scene) -> None:
         self.auto = auto = Automaton.from_scene(scene)

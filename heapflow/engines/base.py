@@ -23,8 +23,19 @@ if TYPE_CHECKING:
     from numpy.typing import NDArray
 
     from ..model import CellGrid
+    from ..scene import OutputSize, Scene
 
-__all__ = ["Emit", "Engine", "EngineError", "Outcome", "Progress", "ResumeError", "Snapshot", "SteadyWindow"]
+__all__ = [
+    "Emit",
+    "Engine",
+    "EngineClass",
+    "EngineError",
+    "Outcome",
+    "Progress",
+    "ResumeError",
+    "Snapshot",
+    "SteadyWindow",
+]
 
 
 class EngineError(RuntimeError):
@@ -122,4 +133,14 @@ class Engine(Protocol):
 
     def run(self, emit: Emit) -> Outcome:
         """Compute, handing every snapshot to ``emit``, until the run stops."""
+        ...
+
+
+class EngineClass(Protocol):
+    """What the registry holds: an engine's class, which sizes a scene's run before building the engine."""
+
+    def __call__(self, scene: Scene) -> Engine: ...
+
+    def output_size(self, scene: Scene) -> OutputSize:
+        """The run's output, estimated before anything is computed (for the resource guard)."""
         ...

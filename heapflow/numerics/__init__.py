@@ -1,4 +1,4 @@
-"""Numerical methods on the model: compiled compositions of its kernels, the Jacobian, banded LU, BDF2.
+"""Numerical methods on the model: the Jacobian by coloured differences, banded LU, the compiled BDF2 loop.
 
 Knows the model and scene layers; imports neither py-pde nor any output library.
 """

@@ -190,6 +190,14 @@ def workspace(nf: int, n: int, b: int, kl: int, ku: int) -> Workspace:
 
 
 @jit
+def copy(source, target):  # pragma: no cover - compiled
+    """``target[:] = source`` for vectors of one size, by a loop (numba compiles a slice assignment's
+    shape check and its error message anew in every function: seconds of a cold start)."""
+    for i in range(source.size):
+        target[i] = source[i]
+
+
+@jit
 def keep_mass(d, res, nf):  # pragma: no cover - compiled
     """Make the Newton update's height components sum to ``-sum(res)`` over the height rows.
 
@@ -304,7 +312,7 @@ def newton(params, t, gamma, ws, kl, ku, rtol, atol, closed, loop, counts):  # p
     y, base, work = ws.y, ws.base, ws.work
     z, fz, res, zt, ft, rest, d = ws.z, ws.fz, ws.res, ws.zt, ws.ft, ws.rest, ws.d
     # every start and update keeps the mass exactly
-    z[:] = ws.zp
+    copy(ws.zp, z)
     deinterleave(z, work)
     interleave(evolution_rate(work, t, params), fz)
     counts.rhs_evaluations += 1
@@ -342,9 +350,9 @@ def newton(params, t, gamma, ws, kl, ku, rtol, atol, closed, loop, counts):  # p
                 break
             alpha *= 0.5
         if accepted:
-            z[:] = zt
-            fz[:] = ft
-            res[:] = rest
+            copy(zt, z)
+            copy(ft, fz)
+            copy(rest, res)
             rnorm = rtn
             if alpha * dnorm <= NEWTON_TOL:
                 return True, iteration, False
@@ -454,8 +462,8 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
         counts.rhs_evaluations += 1
         counts.rhs_evaluations += band(work, t, params, b, ws.jac, kl, ku)
         counts.jacobians += 1
-        y1[:] = y
-        y2[:] = y
+        copy(y, y1)
+        copy(y, y2)
         loop.h_prev = 0.0
         loop.h_prev2 = 0.0
         loop.gamma_lu = -1.0
@@ -509,10 +517,10 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
             continue
         # accept
         t = t + h
-        y2[:] = y1
-        y1[:] = y
-        y[:] = z
-        fy[:] = fz
+        copy(y1, y2)
+        copy(y, y1)
+        copy(z, y)
+        copy(fz, fy)
         loop.h_prev2 = h1
         loop.h_prev = h
         loop.history = min(history + 1, 2)

@@ -5,7 +5,7 @@ declares every key as a typed dataclass field, :mod:`.schema` what a key's metad
 holds, :mod:`.scene` the Scene, its loading, TOML and the one parser of overrides.
 """
 
-from .resources import check_resources, estimate_bytes
+from .resources import OutputSize, check_resources
 from .scene import (
     SCHEMA,
     SECTIONS,
@@ -49,6 +49,7 @@ __all__ = [
     "Material",
     "Numerics",
     "Output",
+    "OutputSize",
     "Scene",
     "SceneError",
     "Solver",
@@ -56,7 +57,6 @@ __all__ = [
     "builtin_scenes",
     "check_resources",
     "check_value",
-    "estimate_bytes",
     "key_spec",
     "load_scene",
     "parse_override",

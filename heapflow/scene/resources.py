@@ -1,15 +1,16 @@
 """Resource guards: refuse, before it starts, a job that would write or hold more than allowed.
 
-The estimate counts the float64 values a product writes: for a run, every
-snapshot's fields on the cell (plus the model state a partial file keeps for
---resume); for the steady profile, its fields once.  The same estimate bounds
-the memory heapflow needs to hand back the Dataset.
+Each product estimates its own size (an :class:`OutputSize`): an engine its run's
+snapshots (``heapflow.engines``: the fields on the cell, plus the model state a
+partial file keeps for --resume), the steady profile its fields once.  The guard
+compares it with ``output.max_bytes`` and with the memory available: the same
+estimate bounds the memory heapflow needs to hand back the Dataset.
 """
 
 from __future__ import annotations
 
-import math
 import os
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from .schema import SceneError
@@ -17,24 +18,28 @@ from .schema import SceneError
 if TYPE_CHECKING:
     from .scene import Scene
 
-__all__ = ["available_memory", "check_resources", "estimate_bytes"]
+__all__ = ["OutputSize", "available_memory", "check_resources"]
 
 
-def estimate_bytes(scene: Scene, product: str) -> tuple[int, str]:
-    """Upper bound of the bytes a product of ``scene`` writes, and how it was counted."""
-    fields = len(scene.output.variables)
-    if product == "steady":
-        nx = scene.numerics.nx
-        return 8 * nx * (fields + 2), f"{nx} cells x {fields + 2} values"
-    if scene.engine == "automaton":
-        columns = round(scene.cell.width / scene.material.jump_length)
-        snapshots = scene.automaton.grains // scene.automaton.snapshot_every + 1
-        per = columns * (fields + 1)
-    else:
-        nx = scene.numerics.nx
-        snapshots = math.floor(scene.numerics.t_end / scene.output.interval) + 1
-        per = nx * fields + 3 * (nx // 2 if scene.source.position == "center" else nx) + 2
-    return 8 * snapshots * per, f"{snapshots} snapshots x {per} values"
+@dataclass(frozen=True)
+class OutputSize:
+    """Upper bound of the float64 values a product writes: ``count`` snapshots (or cells) of ``per`` values.
+
+    ``key`` is the scene key that makes it smaller (named in the refusal).
+    """
+
+    count: int
+    per: int
+    key: str
+    what: str = "snapshots"
+
+    @property
+    def bytes(self) -> int:
+        return 8 * self.count * self.per
+
+    @property
+    def how(self) -> str:
+        return f"{self.count} {self.what} x {self.per} values"
 
 
 def available_memory() -> int:
@@ -53,22 +58,18 @@ def _gb(n: float) -> str:
     return f"{n / 1e9:.3g} GB"
 
 
-def check_resources(scene: Scene, product: str) -> None:
-    """Raise SceneError when the product would exceed ``output.max_bytes`` or half the available memory."""
-    need, how = estimate_bytes(scene, product)
-    key = (
-        "numerics.nx"
-        if product == "steady"
-        else ("automaton.snapshot_every" if scene.engine == "automaton" else "output.interval")
-    )
+def check_resources(scene: Scene, product: str, size: OutputSize) -> None:
+    """Raise SceneError when ``product`` (``"run"``, ``"steady"``) of ``size`` would exceed
+    ``output.max_bytes`` or half the available memory."""
+    need = size.bytes
     if need > scene.output.max_bytes:
         raise SceneError(
-            key,
-            f"the {product} would write up to {_gb(need)} ({how}), above output.max_bytes = "
+            size.key,
+            f"the {product} would write up to {_gb(need)} ({size.how}), above output.max_bytes = "
             f"{_gb(scene.output.max_bytes)}; write fewer snapshots or cells, or raise output.max_bytes",
         )
     memory = available_memory()
     if need > memory / 2:
         raise SceneError(
-            key, f"the {product} would need about {_gb(need)} of memory ({how}); {_gb(memory)} is available"
+            size.key, f"the {product} would need about {_gb(need)} of memory ({size.how}); {_gb(memory)} is available"
         )

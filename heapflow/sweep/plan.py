@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from ..engines import engine_class
 from ..scene import (
     KeySpec,
     Scene,
@@ -128,6 +129,6 @@ def plan(scene: Scene, vary: Mapping[str, Sequence[Any]]) -> tuple[dict[str, lis
     for flat, index in enumerate(np.ndindex(*shape)):
         overrides = {k: values[k][i] for k, i in zip(keys, index, strict=True)}
         member = scene.with_overrides(overrides)
-        check_resources(member, "run")
+        check_resources(member, "run", engine_class(member).output_size(member))
         members.append(Member(tuple(int(i) for i in index), flat, overrides, member))
     return values, members

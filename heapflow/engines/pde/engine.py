@@ -11,12 +11,14 @@ run cleanly ("User interrupted simulation"): it becomes an interrupted outcome.
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 from pde.solvers import Controller
 
 from ...model import HeapModel
+from ...scene import OutputSize
 from ..base import Emit, EngineError, Outcome, Progress, ResumeError, Snapshot, SteadyWindow
 from .pde import HeapPDE
 from .solvers import check_explicit_step, make_solver
@@ -44,6 +46,15 @@ class PDEEngine:
     title: ClassVar[str] = "heapflow run"
     resumable: ClassVar[bool] = True
     steady_window: ClassVar[SteadyWindow] = "detected"
+
+    @staticmethod
+    def output_size(scene: Scene) -> OutputSize:
+        """The run's snapshots: the fields on the cell, and the model state (three fields on the
+        computed half or whole cell) with ``t`` and the funnel's drop height, ``t_end / interval + 1`` times."""
+        nx = scene.numerics.nx
+        snapshots = math.floor(scene.numerics.t_end / scene.output.interval) + 1
+        per = nx * len(scene.output.variables) + 3 * (nx // 2 if scene.source.position == "center" else nx) + 2
+        return OutputSize(snapshots, per, "output.interval")
 
     def __init__(self, scene: Scene) -> None:
         self.scene = scene
