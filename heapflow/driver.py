@@ -17,10 +17,7 @@ reason, and ``heapflow run`` exits with 130.
 from __future__ import annotations
 
 import collections
-import contextlib
 import os
-import signal
-import threading
 import time
 from typing import TYPE_CHECKING, Any
 
@@ -30,6 +27,7 @@ import xarray as xr
 from .analysis import fit_translation, mass_balance_error, shape_deviation, steady_profile
 from .engines import EngineError, ResumeError, make_engine
 from .io import OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
+from .io.signals import sigterm_as_interrupt
 
 if TYPE_CHECKING:
     from .engines import Engine, Outcome, Snapshot
@@ -130,7 +128,7 @@ def run(
 
     started = time.perf_counter()
     try:
-        with _sigterm_as_interrupt():
+        with sigterm_as_interrupt():
             outcome = engine.run(emit)
     except EngineError as exc:
         kept = ""
@@ -174,23 +172,6 @@ def _progress_bar(engine: Engine) -> Any:
     # disable=None: silent when stderr is not a terminal (logs, CI)
     p = engine.progress
     return tqdm(total=p.total, unit=p.unit, desc=p.desc, leave=True, mininterval=0.5, disable=None)
-
-
-@contextlib.contextmanager
-def _sigterm_as_interrupt() -> Any:
-    """Within the block, SIGTERM stops the run like Ctrl-C (the engine then ends it cleanly)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _derived(

@@ -55,7 +55,7 @@ def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> xr.Dataset:
 @pytest.mark.parametrize(
     "how",
     [
-        # SIGTERM takes Ctrl-C's path (driver._sigterm_as_interrupt); its clean stop is checked in the
+        # SIGTERM takes Ctrl-C's path (io.signals.sigterm_as_interrupt); its clean stop is checked in the
         # default run by test_a_partial_file_is_neither_clobbered_nor_resumed_for_another_scene and
         # test_a_record_cut_short_does_not_count, the resume to the same state by the other two here
         pytest.param(signal.SIGTERM, marks=pytest.mark.slow),

@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
 import os
-import signal
-import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -21,6 +18,7 @@ from .netcdf import (
     partial_path,
     write_netcdf,
 )
+from .signals import deferred_interrupts
 
 if TYPE_CHECKING:
     from ..model.grid import CellGrid
@@ -33,31 +31,6 @@ __all__ = ["TIME_SERIES", "SnapshotFile", "SnapshotMemory", "finish_run"]
 
 #: Output variables that are time series of one value (the rest are fields on x).
 TIME_SERIES = ("drop_height",)
-
-
-@contextlib.contextmanager
-def _uninterrupted() -> Any:
-    """Hold Ctrl-C and SIGTERM while a record or the file's end is written; act on them afterwards.
-
-    A KeyboardInterrupt raised inside the netCDF library could leave a record or
-    the header half-written; raised here, after the block, it finds the file whole.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    caught: list[int] = []
-
-    def hold(signum: int, frame: Any) -> None:
-        caught.append(signum)
-
-    previous = {sig: signal.signal(sig, hold) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    if caught:
-        raise KeyboardInterrupt
 
 
 class SnapshotFile:
@@ -165,7 +138,7 @@ class SnapshotFile:
 
     def append(self, t: float, fields: dict[str, np.ndarray], state: np.ndarray | None = None) -> None:
         k = self.count
-        with _uninterrupted():
+        with deferred_interrupts():
             for name in self.names:
                 self.nc[name][k, ...] = fields[name]
             if self.with_state and state is not None:
@@ -192,7 +165,7 @@ class SnapshotFile:
 
     def abandon(self, reason: str) -> Path:
         """Record why the run stopped early; keep the partial file for --resume."""
-        with _uninterrupted():
+        with deferred_interrupts():
             if self.nc.isopen():
                 self.nc.setncatts({"stop_reason": reason})
                 self.close()
