@@ -162,6 +162,43 @@ def test_newton_returns_converged_and_iterations() -> None:
     np.testing.assert_array_equal(ws.fz, np.ravel(evolution_rate(z, h, params), order="F"))
 
 
+LOOP_SCRIPT = """
+import sys
+import numpy as np
+from heapflow import load_scene
+from heapflow.model import HeapModel
+from heapflow.numerics import bdf2
+from heapflow.numerics.jacobian import HALF_BAND, band_limits
+
+model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 12}))
+state = model.initial_state()
+nf, n = state.shape
+kl, ku = band_limits(model)
+ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
+loop, counts = bdf2.new_loop_state(0.0, 1e-6), bdf2.new_counts()
+status = bdf2.integrate(state, 5.0, model.compiled_params(), 1e-6, 1e-9, 10**9, True, kl, ku, ws, loop, counts)
+np.savez(sys.argv[1], state=state, counts=counts.view(np.int64), status=status)
+"""
+
+
+def test_the_loop_runs_as_plain_python_with_the_same_numbers(tmp_path) -> None:
+    """The kernels, the Jacobian and the BDF2 loop are ordinary Python: with NUMBA_DISABLE_JIT=1 (as for
+    coverage) they run uncompiled and give the compiled loop's states and counts, bit for bit."""
+    import os
+    import subprocess
+    import sys
+
+    results = {}
+    for jit in ("0", "1"):
+        out = tmp_path / f"loop_{jit}.npz"
+        env = {**os.environ, "NUMBA_DISABLE_JIT": jit}
+        subprocess.run([sys.executable, "-c", LOOP_SCRIPT, str(out)], env=env, check=True, timeout=600)
+        results[jit] = np.load(out)
+    assert int(results["0"]["status"]) == 0 and results["0"]["counts"][0] > 10  # steps taken
+    for key in ("state", "counts", "status"):
+        np.testing.assert_array_equal(results["1"][key], results["0"][key])
+
+
 def test_the_transient_error_follows_the_tolerance() -> None:
     """Against scipy's BDF at rtol 1e-11 (its own error ~1e-12 of the relief), the height at
     t = 200 s (a growing heap, relief 4.5 cm, the front mid-cell) has a global error proportional to

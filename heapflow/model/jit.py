@@ -18,7 +18,8 @@ process, as without a cache.
 The cache is numba's own index-and-data format (``numba.core.caching``) with a locator of
 heapflow's: the index of each function holds one entry per type signature, so a model's
 composition of processes, a signature of parameter types (:mod:`heapflow.model.compiled`),
-is compiled once and loaded after.
+is compiled once and loaded after.  With ``NUMBA_DISABLE_JIT=1`` the functions stay plain
+Python (for coverage and debugging) and give the same numbers.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from typing import Any, ClassVar
 
 import numba as nb
 from numba.core.caching import CompileResultCacheImpl, FunctionCache, IndexDataCacheFile, _CacheLocator
+from numba.core.dispatcher import Dispatcher
 
 __all__ = ["KEEP", "SOURCES", "cache_dir", "fingerprint", "jit", "prune"]
 
@@ -181,7 +183,8 @@ def jit(function: Callable[..., Any] | None = None, **options: Any) -> Any:
 
     def decorate(func: Callable[..., Any]) -> Any:
         dispatcher = nb.njit(**options)(func)
-        dispatcher._cache = DiskCache(dispatcher.py_func)  # what enable_caching does, with our cache
+        if isinstance(dispatcher, Dispatcher):  # not with NUMBA_DISABLE_JIT=1 (plain Python, e.g. for coverage)
+            dispatcher._cache = DiskCache(dispatcher.py_func)  # type: ignore[attr-defined]  # as enable_caching does
         return dispatcher
 
     return decorate if function is None else decorate(function)

@@ -46,7 +46,8 @@ processes, :class:`heapflow.model.compiled.ModelParams`, and caches each special
 on disk (:mod:`heapflow.model.jit`).  Between calls it keeps its arrays in a
 :class:`Workspace`, its scalars in a record of :data:`LOOP_STATE` and its counts in a
 record of :data:`COUNTS` (:func:`new_loop_state`, :func:`new_counts`); Newton's method
-is :func:`newton`.
+is :func:`newton`.  With ``NUMBA_DISABLE_JIT=1`` it all runs as plain Python, with the
+same numbers (tests/test_implicit.py checks it).
 """
 
 from __future__ import annotations
@@ -126,16 +127,19 @@ COUNTS = np.dtype([(name, np.int64) for name in COUNTERS])
 
 
 def new_loop_state(t: float, tau: float) -> np.ndarray:
-    """A loop state that starts afresh at ``t`` with the first step ``tau`` (an array of one record)."""
-    loop = np.zeros(1, dtype=LOOP_STATE)
+    """A loop state that starts afresh at ``t`` with the first step ``tau`` (an array of one record).
+
+    A record array, so that its record has attributes in Python too (``NUMBA_DISABLE_JIT=1``).
+    """
+    loop = np.zeros(1, dtype=LOOP_STATE).view(np.recarray)
     loop["t"] = t
     loop["tau"] = tau
     return loop
 
 
 def new_counts() -> np.ndarray:
-    """Counters at zero (an array of one record of :data:`COUNTS`)."""
-    return np.zeros(1, dtype=COUNTS)
+    """Counters at zero (an array of one record of :data:`COUNTS`, a record array like :func:`new_loop_state`)."""
+    return np.zeros(1, dtype=COUNTS).view(np.recarray)
 
 
 class Workspace(NamedTuple):

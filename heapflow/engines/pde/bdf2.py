@@ -18,8 +18,8 @@ class BDF2Solver(SolverBase):
     """heapflow's stiff stepper (``"bdf2"``); see the module docstring.
 
     Args:
-        pde: a heapflow :class:`~heapflow.model.HeapPDE` (the loop needs the model's compiled
-            composition and its banded Jacobian).
+        pde: a heapflow :class:`~heapflow.engines.pde.HeapPDE` (the loop needs the model's compiled
+            parameters, :meth:`heapflow.model.HeapModel.compiled_params`, and its banded Jacobian).
         rtol, atol: tolerances of the local error, relative and absolute (m for the height).
         first_step: the first step (s).
         max_steps: steps allowed in the whole run (None: no limit); more raise :class:`StepperError`.
