@@ -148,7 +148,7 @@ def test_newton_returns_converged_and_iterations() -> None:
     bdf2.interleave(state, ws.y)
     bdf2.interleave(evolution_rate(state, 0.0, params), ws.fy)
     band(state, 0.0, params, b, ws.jac, kl, ku)
-    assert bdf2.predict(h, 0.0, 0.0, 0, ws) == h  # backward Euler: gamma = h, the predictor explicit Euler
+    assert bdf2.predict(h, 0.0, 0.0, 0, ws) == h  # backward Euler: step_factor = h, the predictor explicit Euler
     factor_shifted(ws.jac, b, h, ws.ab, kl, ku, ws.ipiv)
     converged, iterations, not_finite = bdf2.newton(params, h, h, ws, kl, ku, 1e-6, 1e-9, True, loop[0], counts[0])
     assert converged and not not_finite and 1 <= iterations <= 3

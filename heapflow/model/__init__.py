@@ -4,7 +4,7 @@ Knows the scene layer only.
 """
 
 from .grid import CellGrid
-from .heap import FIELDS, Domain, HeapModel
+from .heap import STATE_FIELDS, Domain, HeapModel
 from .steady import EnergyJumpModel, SteadyModel, steady_model
 
-__all__ = ["FIELDS", "CellGrid", "Domain", "EnergyJumpModel", "HeapModel", "SteadyModel", "steady_model"]
+__all__ = ["STATE_FIELDS", "CellGrid", "Domain", "EnergyJumpModel", "HeapModel", "SteadyModel", "steady_model"]

@@ -44,9 +44,11 @@ if TYPE_CHECKING:
 
     from ..scene import Scene
 
-__all__ = ["FIELDS", "Domain", "HeapModel"]
+__all__ = ["STATE_FIELDS", "Domain", "HeapModel"]
 
-FIELDS = ("height", "energy", "critical_slope")
+#: The state's fields, as py-pde labels them: the height h on the cells, and on the faces the energy e
+#: and the slope variable g, a length (the output's critical_slope is g / delta, not g).
+STATE_FIELDS = ("height", "energy", "slope_variable")
 
 
 @dataclass(frozen=True)

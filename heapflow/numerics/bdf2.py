@@ -12,12 +12,12 @@ with py-pde as ``"bdf2"``) runs it; it integrates, with ``w = h_n / h_{n-1}``,
 (backward Euler, ``z - y_n = h f(z)``, for the first two steps), all in one compiled
 loop (:func:`integrate`), derived in docs/model.md ("Time stepping"):
 
-* Newton's method on ``I - gamma J`` (``gamma`` the factor of ``f`` above), ``J`` the
+* Newton's method on ``I - step_factor J`` (``step_factor`` the factor of ``f`` above), ``J`` the
   model's banded Jacobian by coloured finite differences (:mod:`heapflow.numerics.jacobian`),
   factorised by a banded LU with partial pivoting (:func:`band_lu`, LAPACK's
   ``dgbtf2``) on the band the rates actually reach (:func:`band_limits`: 7 below and 3
   above the diagonal in the interleaved ordering ``(h_c, e_c, g_c)``); the factors are
-  kept while ``gamma`` changes by less than a factor 1.3, ``J`` while Newton contracts;
+  kept while ``step_factor`` changes by less than a factor 1.3, ``J`` while Newton contracts;
 * an Armijo line search on the scaled residual, so that Newton survives the switches,
   and a new Jacobian at the iterate when it contracts slowly;
 * the local error from the predictor's miss: Newton starts from the parabola through
@@ -103,7 +103,7 @@ LOOP_STATE = np.dtype(
         ("tau", np.float64),  # the next step to try
         ("h_prev", np.float64),  # the last accepted step
         ("h_prev2", np.float64),  # the one before
-        ("gamma_lu", np.float64),  # the factors in the workspace are those of I - gamma_lu J (<= 0: none)
+        ("step_factor_lu", np.float64),  # the factors in the workspace are those of I - step_factor_lu J (<= 0: none)
         ("history", np.int64),  # accepted steps behind the state, at most 2 (BDF2 from 2 on)
         ("fresh", np.bool_),  # the Jacobian was taken at the present step's start
         ("started", np.bool_),  # False: start afresh from the state handed in, at t, trying tau first
@@ -150,10 +150,10 @@ class Workspace(NamedTuple):
     y2: np.ndarray  # and the one before that (at t - h_prev - h_prev2)
     fy: np.ndarray  # the rates at y
     jac: np.ndarray  # the banded Jacobian, jac[b + i - j, j] (numerics.jacobian.band)
-    ab: np.ndarray  # the banded LU factors of I - gamma_lu J (numerics.banded)
+    ab: np.ndarray  # the banded LU factors of I - step_factor_lu J (numerics.banded)
     ipiv: np.ndarray  # their pivots
     work: np.ndarray  # a state in the model's layout (nf, n)
-    base: np.ndarray  # the formula's known part: z - base = gamma f(t + h, z)
+    base: np.ndarray  # the formula's known part: z - base = step_factor f(t + h, z)
     zp: np.ndarray  # the predictor
     z: np.ndarray  # Newton's iterate
     fz: np.ndarray  # the rates at z
@@ -269,9 +269,9 @@ def scaled_rms(v, y, z, rtol, atol):  # pragma: no cover - compiled
 
 @jit
 def predict(h, h1, h2, history, ws):  # pragma: no cover - compiled
-    """Set ``ws.base`` and the predictor ``ws.zp`` of the step ``h``; return ``gamma``.
+    """Set ``ws.base`` and the predictor ``ws.zp`` of the step ``h``; return ``step_factor``.
 
-    The formula is ``z - base = gamma f(t + h, z)``: BDF2 once two steps are behind (``zp`` the
+    The formula is ``z - base = step_factor f(t + h, z)``: BDF2 once two steps are behind (``zp`` the
     parabola through the last three states), backward Euler before (``zp`` the line through the
     last two, or explicit Euler).
     """
@@ -281,13 +281,13 @@ def predict(h, h1, h2, history, ws):  # pragma: no cover - compiled
         w = h / h1
         a1 = (1.0 + w) ** 2 / (1.0 + 2.0 * w)
         a2 = w * w / (1.0 + 2.0 * w)
-        gamma = h * (1.0 + w) / (1.0 + 2.0 * w)
+        step_factor = h * (1.0 + w) / (1.0 + 2.0 * w)
         l0, l1, l2 = parabola_weights(h, h1, h2)
         for i in range(m):
             base[i] = a1 * y[i] - a2 * y1[i]
             zp[i] = l0 * y[i] + l1 * y1[i] + l2 * y2[i]
     else:
-        gamma = h
+        step_factor = h
         for i in range(m):
             base[i] = y[i]
         if history == 1:
@@ -296,18 +296,18 @@ def predict(h, h1, h2, history, ws):  # pragma: no cover - compiled
         else:
             for i in range(m):
                 zp[i] = y[i] + h * fy[i]
-    return gamma
+    return step_factor
 
 
 @jit
-def newton(params, t, gamma, ws, kl, ku, rtol, atol, closed, loop, counts):  # pragma: no cover - compiled
-    """Solve ``R(z) = z - base - gamma f(t, z) = 0`` from the predictor: ``(converged, iterations, not_finite)``.
+def newton(params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts):  # pragma: no cover - compiled
+    """Solve ``R(z) = z - base - step_factor f(t, z) = 0`` from the predictor: ``(converged, iterations, not_finite)``.
 
-    Damped Newton on the factors of ``I - gamma J`` in ``ws``: from ``z = ws.zp`` each update
+    Damped Newton on the factors of ``I - step_factor J`` in ``ws``: from ``z = ws.zp`` each update
     solves with them (and, in a closed cell, keeps the mass exactly, :func:`keep_mass`) and is
     backtracked on the scaled residual (Armijo) unless it is already far below the tolerance;
     when Newton contracts slowly the Jacobian is taken anew at the iterate and refactorised
-    (``loop.gamma_lu``, ``loop.fresh`` follow).  On convergence ``ws.z`` holds the solution and
+    (``loop.step_factor_lu``, ``loop.fresh`` follow).  On convergence ``ws.z`` holds the solution and
     ``ws.fz`` its rates.  ``not_finite``: the last update was NaN or Inf.
     """
     nf, n = ws.work.shape
@@ -321,7 +321,7 @@ def newton(params, t, gamma, ws, kl, ku, rtol, atol, closed, loop, counts):  # p
     interleave(evolution_rate(work, t, params), fz)
     counts.rhs_evaluations += 1
     for i in range(m):
-        res[i] = z[i] - base[i] - gamma * fz[i]
+        res[i] = z[i] - base[i] - step_factor * fz[i]
     rnorm = scaled_rms(res, y, z, rtol, atol)
     refreshed = False
     dprev = -1.0
@@ -347,7 +347,7 @@ def newton(params, t, gamma, ws, kl, ku, rtol, atol, closed, loop, counts):  # p
             interleave(evolution_rate(work, t, params), ft)
             counts.rhs_evaluations += 1
             for i in range(m):
-                rest[i] = zt[i] - base[i] - gamma * ft[i]
+                rest[i] = zt[i] - base[i] - step_factor * ft[i]
             rtn = scaled_rms(rest, y, zt, rtol, atol)
             if math.isfinite(rtn) and rtn <= (1.0 - 1e-4 * alpha) * rnorm:
                 accepted = True
@@ -383,9 +383,9 @@ def newton(params, t, gamma, ws, kl, ku, rtol, atol, closed, loop, counts):  # p
             deinterleave(z, work)
             counts.rhs_evaluations += band(work, t, params, b, ws.jac, kl, ku)
             counts.jacobians += 1
-            factor_shifted(ws.jac, b, gamma, ws.ab, kl, ku, ws.ipiv)
+            factor_shifted(ws.jac, b, step_factor, ws.ab, kl, ku, ws.ipiv)
             counts.factorisations += 1
-            loop.gamma_lu = gamma
+            loop.step_factor_lu = step_factor
             refreshed = True
             loop.fresh = False
             dprev = -1.0
@@ -470,7 +470,7 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
         copy(y, y2)
         loop.h_prev = 0.0
         loop.h_prev2 = 0.0
-        loop.gamma_lu = -1.0
+        loop.step_factor_lu = -1.0
         loop.history = 0
         loop.fresh = True
         loop.started = True
@@ -487,14 +487,18 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
         history = loop.history
         h1 = loop.h_prev
         h2 = loop.h_prev2
-        gamma = predict(h, h1, h2, history, ws)
-        gamma_lu = loop.gamma_lu
-        if gamma_lu <= 0.0 or gamma > REFACTOR_RATIO * gamma_lu or gamma * REFACTOR_RATIO < gamma_lu:
-            factor_shifted(ws.jac, b, gamma, ws.ab, kl, ku, ws.ipiv)
+        step_factor = predict(h, h1, h2, history, ws)
+        step_factor_lu = loop.step_factor_lu
+        if (
+            step_factor_lu <= 0.0
+            or step_factor > REFACTOR_RATIO * step_factor_lu
+            or step_factor * REFACTOR_RATIO < step_factor_lu
+        ):
+            factor_shifted(ws.jac, b, step_factor, ws.ab, kl, ku, ws.ipiv)
             counts.factorisations += 1
-            loop.gamma_lu = gamma
+            loop.step_factor_lu = step_factor
         converged, iterations, newton_not_finite = newton(
-            params, t + h, gamma, ws, kl, ku, rtol, atol, closed, loop, counts
+            params, t + h, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts
         )
         counts.newton_iterations += iterations
         if converged:
@@ -509,7 +513,7 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
                 counts.rhs_evaluations += band(work, t, params, b, ws.jac, kl, ku)
                 counts.jacobians += 1
                 loop.fresh = True
-                loop.gamma_lu = -1.0
+                loop.step_factor_lu = -1.0
             continue
         err, order = local_error(h, h1, h2, history, ws, kl, ku, rtol, atol)
         if not math.isfinite(err):

@@ -8,7 +8,7 @@ import numpy as np
 from pde import CartesianGrid, FieldCollection, ScalarField
 from pde.pdes.base import PDEBase
 
-from ...model.heap import FIELDS, HeapModel
+from ...model.heap import STATE_FIELDS, HeapModel
 from ...numerics.jacobian import jacobian_sparsity
 
 if TYPE_CHECKING:
@@ -17,8 +17,8 @@ if TYPE_CHECKING:
 __all__ = ["HeapPDE"]
 
 
-class HeapPDE(PDEBase):  # type: ignore[misc]
-    """py-pde face of a :class:`HeapModel`: a PDE over a FieldCollection (height, energy, critical_slope).
+class HeapPDE(PDEBase):
+    """py-pde face of a :class:`HeapModel`: a PDE over a FieldCollection (height, energy, slope_variable).
 
     py-pde's numpy backend calls :meth:`evolution_rate`; its numba backend
     compiles :meth:`make_evolution_rate`.
@@ -35,7 +35,7 @@ class HeapPDE(PDEBase):  # type: ignore[misc]
         """A py-pde FieldCollection holding the model state (the initial state by default)."""
         grid = CartesianGrid([(0.0, self.model.domain.length)], self.model.domain.n)
         values = self.model.initial_state() if data is None else data
-        return FieldCollection([ScalarField(grid, values[i], label=name) for i, name in enumerate(FIELDS)])
+        return FieldCollection([ScalarField(grid, values[i], label=name) for i, name in enumerate(STATE_FIELDS)])
 
     def evolution_rate(self, state: Any, t: float = 0.0) -> Any:
         rate = state.copy()
