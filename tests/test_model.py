@@ -400,3 +400,21 @@ def test_an_unwritable_cache_falls_back_to_compiling_in_memory(tmp_path, monkeyp
     assert blocker.read_text() == "not a directory"
     again = _fresh_caller(tmp_path, monkeypatch)
     assert again(3.0) == 7.0 and not again.stats.cache_hits, "nothing was cached"
+
+
+def test_the_jump_law_is_one_law_in_every_form() -> None:
+    """delta(e) = delta_0 + beta max(e, 0): the scalar, its compiled twin, the array twin and the steady model's."""
+    from heapflow import EnergyJumpModel
+    from heapflow.model.processes import _jump, jump_length, jump_length_at
+
+    e = np.array([-0.02, 0.0, 1e-4, 0.013, 0.14])
+    delta0, beta = 1.1e-3, 0.1
+    scalar = np.array([jump_length_at(float(v), delta0, beta) for v in e])
+    np.testing.assert_array_equal(
+        scalar, [delta0, delta0, delta0 + beta * 1e-4, delta0 + beta * 0.013, delta0 + beta * 0.14]
+    )
+    np.testing.assert_array_equal(jump_length(e, delta0, beta), scalar)
+    np.testing.assert_array_equal([_jump(float(v), delta0, beta) for v in e], scalar)
+    model = EnergyJumpModel(0.5, 1e-3, delta0, 0.3, 0.05, jump_growth=beta)
+    np.testing.assert_array_equal(model.jump(e), scalar)
+    assert model.far_jump_length == jump_length_at(1e-3, delta0, beta)

@@ -47,12 +47,15 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, ClassVar, NamedTuple
+from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
 
 import numpy as np
 from numba.extending import overload
 
 from .jit import jit
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
 
 __all__ = [
     "CriticalStateFlow",
@@ -330,9 +333,13 @@ class SlopeClosure:
 # --------------------------------------------------------------------------
 
 
-@jit
-def _jump(e: float, delta0: float, beta: float) -> float:
+def jump_length_at(e: float, delta0: float, beta: float) -> float:
+    """``delta(e) = delta_0 + beta max(e, 0)`` (m) of one energy: the energy law's jump length, written
+    once (compiled as the kernels' ``_jump``; :func:`jump_length` is its twin on arrays)."""
     return delta0 + beta * max(e, 0.0)
+
+
+_jump = jit(jump_length_at)
 
 
 @jit
@@ -369,8 +376,8 @@ def _referred_jump_kernel(p, e, g):  # pragma: no cover - compiled
     return out
 
 
-def jump_length(e: np.ndarray | float, delta0: float, beta: float) -> np.ndarray:
-    """``delta(e) = delta_0 + beta max(e, 0)`` (m): the jump never shrinks below delta_0,
+def jump_length(e: ArrayLike, delta0: float, beta: float) -> np.ndarray:
+    """:func:`jump_length_at` on an array of energies (m): the jump never shrinks below delta_0,
     even where the paper's linear model lets the energy undershoot below zero."""
     return delta0 + beta * np.maximum(np.asarray(e, dtype=float), 0.0)
 
@@ -416,7 +423,7 @@ class EnergyJumpRelaxation:
         out = np.empty(s.size - 1)
         prev = e_in
         for j in range(out.size):
-            c = prev + 0.5 * dx * ((r - 1) * prev / (d0 + beta * max(prev, 0.0)) + r * (s[j] + s[j + 1]))
+            c = prev + 0.5 * dx * ((r - 1) * prev / jump_length_at(prev, d0, beta) + r * (s[j] + s[j + 1]))
             # e - k e / delta(e) increases with e and is 0 at e = 0: e_f has the sign of c
             if c < 0:
                 prev = c * d0 / (d0 - k)

@@ -40,6 +40,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy import special
 
+from .processes import jump_length, jump_length_at
+
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike, NDArray
 
@@ -260,19 +262,19 @@ class EnergyJumpModel(SteadyModel):
         )
 
     def jump(self, energy: ArrayLike) -> NDArray[np.float64]:
-        """``delta(e) = delta_0 + beta max(e, 0)`` (m)."""
-        return self.jump_length + self.jump_growth * np.maximum(np.asarray(energy, dtype=float), 0.0)
+        """``delta(e) = delta_0 + beta max(e, 0)`` (m), the transient model's law."""
+        return jump_length(energy, self.jump_length, self.jump_growth)
 
     @property
     def far_jump_length(self) -> float:
         """``delta(u)``: the jump length of grains at the trap energy, which sets the far field (m)."""
-        return self.jump_length + self.jump_growth * self.trap_energy
+        return jump_length_at(self.trap_energy, self.jump_length, self.jump_growth)
 
     def rhs(self, x: float, y: NDArray[np.float64]) -> list[float]:
         """``d(e, gamma, h)/dx``."""
         e, gam, _ = y
         r = self.restitution
-        delta = self.jump_length + self.jump_growth * max(e, 0.0)
+        delta = jump_length_at(e, self.jump_length, self.jump_growth)
         return [((r - 1) * e + r * gam) / delta, self.gamma * (self.trap_energy - e) / delta, -gam / delta]
 
     def solve(self, distance: ArrayLike) -> dict[str, NDArray[np.float64]]:
