@@ -8,10 +8,18 @@ installed console script itself: tests/test_cli.py, tests/test_reliability.py).
 
 from __future__ import annotations
 
-import contextlib
-import logging
 import os
 import sys
+
+# OpenBLAS's threads, on a machine whose cores are busy, make the small LAPACK calls of these tests
+# (expm of small matrices, the LU of a BDF step, least-squares fits) wait on each other: measured on
+# 2 cores under load, tests/test_steady.py's two property tests took 23.5 s with them and 0.75 s
+# without.  Set before numpy is imported; inherited by the subprocesses and dask workers.
+if "numpy" not in sys.modules:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import contextlib
+import logging
 import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
