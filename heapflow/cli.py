@@ -127,10 +127,11 @@ def _stamp(ds: Any, args: argparse.Namespace) -> Any:
 
 def _cmd_steady(args: argparse.Namespace) -> int:
     from .analysis import steady_profile
-    from .io import OutputFileError, write_netcdf
+    from .io import OutputFileError, output_folder, write_netcdf
 
     scene = _load(args)
     path = Path(args.output) if args.output else _default_output(scene, "-steady")
+    output_folder(path)  # a folder that exists, and no device or folder in the file's place
     if path.exists() and not args.overwrite:
         raise OutputFileError(f"output {str(path)!r}: exists; pass --overwrite to replace it")
     write_netcdf(_stamp(steady_profile(scene), args), path)

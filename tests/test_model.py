@@ -267,6 +267,8 @@ def _compiled_module(path, name: str, monkeypatch):  # type: ignore[no-untyped-d
     import importlib.util
     import sys
 
+    # no bytecode: a file rewritten within the same second at the same size would load its old .pyc
+    monkeypatch.setattr(sys, "dont_write_bytecode", True)
     spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)

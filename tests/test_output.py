@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -86,6 +87,24 @@ def test_failed_write_leaves_no_file(tmp_path: Path) -> None:
 def test_write_into_missing_folder_is_refused(tmp_path: Path) -> None:
     with pytest.raises(OutputFileError, match="does not exist"):
         write_netcdf(steady_profile(load_scene("lead-beads")), tmp_path / "no" / "s.nc")
+
+
+def test_a_target_that_is_not_a_regular_file_is_left_alone(tmp_path: Path, cli: Any) -> None:
+    """Outputs are renamed into place, which would replace a folder's entry or a device (as root, /dev/null)."""
+    import os
+    import stat
+
+    fifo = tmp_path / "pipe.nc"
+    os.mkfifo(fifo)
+    folder = tmp_path / "folder.nc"
+    folder.mkdir()
+    for target in (fifo, folder):
+        with pytest.raises(OutputFileError, match="not a regular file"):
+            write_netcdf(steady_profile(load_scene("lead-beads")), target)
+    assert stat.S_ISFIFO(fifo.stat().st_mode) and folder.is_dir()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["folder.nc", "pipe.nc"]  # no temporary left
+    cli("steady", "lead-beads", "-o", "/dev/null").assert_refused("not a regular file")
+    assert stat.S_ISCHR(os.stat("/dev/null").st_mode)
 
 
 def test_open_refuses_missing_corrupt_and_foreign_files(tmp_path: Path) -> None:

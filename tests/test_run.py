@@ -313,6 +313,8 @@ def test_every_time_stepper(solver: str, stepper_reference: xr.Dataset) -> None:
     with a BDF reference at rtol 1e-10.  The steppers run at rtol 1e-6 or, fixed-step, at half their
     stability limit, which gave errors up to 3e-7 of the relief here; 1e-5 leaves a factor 30."""
     ds = run(load_scene("lead-beads", {**STEPPER_CASE, "numerics.solver": solver}))
+    # mass: each step's rounding moves the volume by a few eps of it, and these runs take 100 to
+    # 300 steps: ~1e-13 (measured 7.7e-14 with py-pde's scipy stepper); 1e-12 leaves a factor 10
     assert float(ds["mass_balance_error"]) < 1e-12
     h, ref = ds["height"].isel(t=-1).values, stepper_reference["height"].isel(t=-1).values
     assert np.max(np.abs(h - ref)) < 1e-5 * np.ptp(ref)

@@ -108,10 +108,16 @@ def _umask() -> int:
 
 
 def output_folder(path: Path) -> Path:
-    """The folder an output ``path`` goes into; OutputFileError when it does not exist."""
+    """The folder an output ``path`` goes into; OutputFileError when it does not exist, or when
+    ``path`` is there and is not a regular file (a folder, a device such as /dev/null, a pipe):
+    outputs are renamed into place, which would replace it."""
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise OutputFileError(f"output {str(path)!r}: folder {str(folder)!r} does not exist")
+    if path.exists() and not path.is_file():
+        raise OutputFileError(
+            f"output {str(path)!r}: not a regular file (a folder, device or pipe); give the path of a file to write"
+        )
     return folder
 
 
