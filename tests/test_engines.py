@@ -308,8 +308,8 @@ def test_an_interrupted_member_is_not_done(
         interrupt_pour_after(monkeypatch, 3)
     path = str(tmp_path / "member.nc") if to_file else None
     result = run_member(scene.to_toml(), scene.name, path)
-    assert result["status"] == "interrupted", result
-    assert "translation_speed" not in result
+    assert result.status == "interrupted", result
+    assert "translation_speed" not in result.values and result.steady_shape is None
     if to_file:
         assert not (tmp_path / "member.nc").exists()
         with xr.open_dataset(tmp_path / "member.nc.part") as back:
@@ -321,5 +321,5 @@ def test_a_finished_automaton_member_is_done() -> None:
 
     scene = load_scene("lead-beads", AUTOMATON)
     result = run_member(scene.to_toml(), scene.name, None)
-    assert result["status"] == "done" and result["stop_reason"] == "poured automaton.grains = 20000 grains"
-    assert result["translation_speed"] == pytest.approx(scene.source.flux / scene.cell.width, rel=1e-9)
+    assert result.status == "done" and result.stop_reason == "poured automaton.grains = 20000 grains"
+    assert result.value("translation_speed") == pytest.approx(scene.source.flux / scene.cell.width, rel=1e-9)

@@ -18,6 +18,7 @@ import xarray as xr
 from heapflow import OutputFileError, SceneError, load_scene, run
 from heapflow.io.variables import VARIABLES
 from heapflow.sweep import RESULTS, STATUS, combine, parse_vary, plan, store_path, sweep
+from heapflow.sweep.member import MemberResult
 
 #: Fast members: 20 cells reach the steady state in about 0.6 s of one core.
 FAST = {"numerics.nx": 20}
@@ -101,16 +102,16 @@ def test_members_without_a_common_grid_keep_their_scalars_only() -> None:
     scene = load_scene("lead-beads")
     values, members = plan(scene, {"numerics.nx": [20, 40]})
     results = {
-        m.flat: {
-            "status": "done",
-            "message": "",
-            "stop_reason": "steady",
-            "wall": 1.0,
-            "x": np.arange(m.scene.numerics.nx, dtype=float),
-            "distance": np.arange(m.scene.numerics.nx, dtype=float),
-            "steady_shape": np.zeros(m.scene.numerics.nx),
-            **{name: 1.0 for name in RESULTS},
-        }
+        m.flat: MemberResult(
+            "done",
+            "",
+            1.0,
+            "steady",
+            dict.fromkeys(RESULTS, 1.0),
+            np.arange(m.scene.numerics.nx, dtype=float),
+            np.arange(m.scene.numerics.nx, dtype=float),
+            np.zeros(m.scene.numerics.nx),
+        )
         for m in members
     }
     ds = combine(scene, values, members, results)

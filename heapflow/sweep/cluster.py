@@ -3,26 +3,25 @@
 from __future__ import annotations
 
 import logging
-import math
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..io import write_netcdf
-from .member import run_member
+from .member import MemberResult, run_member
 from .plan import Member, SweepError
 from .store import (
-    _create_store,
-    _member_dataset,
-    _member_file,
-    _run_file,
+    create_store,
+    member_dataset,
+    member_file,
+    run_file,
 )
 
 if TYPE_CHECKING:
     from distributed import Client
 
 
-def _client(workers: int | None, scheduler: str | None, n_members: int) -> tuple[Client, Any]:
+def connect(workers: int | None, scheduler: str | None, n_members: int) -> tuple[Client, Any]:
     from distributed import Client, LocalCluster
 
     if scheduler is not None:
@@ -45,9 +44,9 @@ def _client(workers: int | None, scheduler: str | None, n_members: int) -> tuple
         raise
 
 
-def _run_members(
+def run_members(
     todo: list[Member],
-    results: dict[int, dict[str, Any]],
+    results: dict[int, MemberResult],
     store: Path | None,
     identity: dict[str, Any],
     *,
@@ -61,10 +60,10 @@ def _run_members(
     from distributed import as_completed
     from tqdm.auto import tqdm
 
-    client, cluster = _client(workers, scheduler, len(todo))
+    client, cluster = connect(workers, scheduler, len(todo))
     if store is not None:  # once the cluster is there: a sweep that cannot start leaves nothing behind
         try:
-            _create_store(store, identity)
+            create_store(store, identity)
         except BaseException:
             client.close()
             if cluster is not None:
@@ -81,7 +80,7 @@ def _run_members(
     try:
         futures = {}
         for member in todo:
-            run_path = str(_run_file(store, member)) if snapshots and store is not None else None
+            run_path = str(run_file(store, member)) if snapshots and store is not None else None
             future = client.submit(run_member, member.scene.to_toml(), member.scene.name, run_path, pure=False)
             futures[future] = member
         for future in as_completed(futures):
@@ -89,15 +88,15 @@ def _run_members(
             try:
                 result = future.result()
             except Exception as exc:  # the worker died, or the task could not run
-                result = {"status": "failed", "message": f"{type(exc).__name__}: {exc}", "wall": math.nan}
-            if result["status"] == "interrupted":
+                result = MemberResult("failed", f"{type(exc).__name__}: {exc}")
+            if result.status == "interrupted":
                 continue  # still pending: a rerun runs it
             results[member.flat] = result
             if store is not None:
-                write_netcdf(_member_dataset(member, result), _member_file(store, member))
+                write_netcdf(member_dataset(member, result), member_file(store, member))
             bar.update(1)
-            if result["status"] == "failed" and not bar.disable:
-                bar.write(f"heapflow sweep: member {member.label()} failed: {result['message']}")
+            if result.status == "failed" and not bar.disable:
+                bar.write(f"heapflow sweep: member {member.label()} failed: {result.message}")
     finally:
         bar.close()
         client.close()

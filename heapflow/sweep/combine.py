@@ -15,14 +15,15 @@ from ..scene import (
     KeySpec,
     Scene,
 )
-from .plan import RESULTS, STATUS, Member, _spec, dimension_name
+from .member import MemberResult
+from .plan import RESULTS, STATUS, Member, dimension_name, vary_spec
 
 
 def combine(
     scene: Scene,
     values: Mapping[str, list[Any]],
     members: list[Member],
-    results: Mapping[int, dict[str, Any]],
+    results: Mapping[int, MemberResult],
     *,
     history: str | None = None,
 ) -> xr.Dataset:
@@ -38,8 +39,8 @@ def combine(
     grids = {_grid_key(m.scene) for m in members}
     x = distance = None
     for found in results.values():
-        if found.get("x") is not None:
-            x, distance = found["x"], found["distance"]
+        if found.x is not None:
+            x, distance = found.x, found.distance
             break
     shared = len(grids) == 1 and x is not None
     shapes = np.full((*shape, len(x) if shared and x is not None else 0), math.nan)
@@ -48,17 +49,17 @@ def combine(
         if result is None:
             continue
         i = member.index
-        status[i] = STATUS[result["status"]]
-        message[i] = result["message"]
-        stop_reason[i] = result.get("stop_reason", "")
-        wall[i] = result["wall"]
+        status[i] = STATUS[result.status]
+        message[i] = result.message
+        stop_reason[i] = result.stop_reason
+        wall[i] = result.wall
         for name in RESULTS:
-            scalars[name][i] = result.get(name, math.nan)
-        if shared and result.get("steady_shape") is not None:
-            shapes[i] = result["steady_shape"]
+            scalars[name][i] = result.value(name)
+        if shared and result.steady_shape is not None:
+            shapes[i] = result.steady_shape
     coords: dict[str, Any] = {}
     for key, dim in zip(keys, dims, strict=True):
-        spec = _spec(key)
+        spec = vary_spec(key)
         array = np.array(values[key], dtype=object if spec.kind == "str" else None)
         coords[dim] = xr.Variable(dim, array, attrs=_coordinate_attributes(key, spec))
     data: dict[str, Any] = {

@@ -5,20 +5,52 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from typing import Any
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Literal
 
 from ..driver import INTERRUPTED, run
-from ..scene import (
-    scene_from_toml,
-)
+from ..scene import scene_from_toml
 from .plan import RESULTS
+
+if TYPE_CHECKING:
+    import numpy as np
+    from numpy.typing import NDArray
+
+__all__ = ["MemberResult", "MemberStatus", "run_member"]
+
+#: What became of a member's run ("interrupted" is never stored: the member stays pending).
+MemberStatus = Literal["done", "failed", "interrupted"]
+
+
+@dataclass(frozen=True)
+class MemberResult:
+    """One member's outcome: its status and message, and for a finished run its steady results.
+
+    ``values`` holds the scalar results of :data:`heapflow.sweep.RESULTS` the run had (the
+    others are NaN, :meth:`value`); ``x``, ``distance`` and ``steady_shape`` are the member's
+    grid and co-moving shape, None when the run had none.
+    """
+
+    status: MemberStatus
+    message: str = ""
+    wall: float = math.nan
+    stop_reason: str = ""
+    values: dict[str, float] = field(default_factory=dict)
+    x: NDArray[np.float64] | None = None
+    distance: NDArray[np.float64] | None = None
+    steady_shape: NDArray[np.float64] | None = None
+
+    def value(self, name: str) -> float:
+        """The scalar result ``name`` (one of RESULTS), NaN where the run has none."""
+        return self.values.get(name, math.nan)
+
 
 # --------------------------------------------------------------------------
 # what runs on a worker
 # --------------------------------------------------------------------------
 
 
-def run_member(scene_toml: str, name: str, path: str | None) -> dict[str, Any]:
+def run_member(scene_toml: str, name: str, path: str | None) -> MemberResult:
     """Run one member's scene (on a dask worker) and return its steady results, or its failure.
 
     The scene travels as TOML text; ``path``, when given, receives the member's full run file.
@@ -30,21 +62,19 @@ def run_member(scene_toml: str, name: str, path: str | None) -> dict[str, Any]:
             ds = run(scene_from_toml(scene_toml, name), path, progress=False, overwrite=True)
         except Exception as exc:
             message = f"{type(exc).__name__}: {exc}" + _warned(caught, "; ")
-            return {"status": "failed", "message": message, "wall": time.perf_counter() - started}
+            return MemberResult("failed", message, time.perf_counter() - started)
     if str(ds.attrs["stop_reason"]).startswith(INTERRUPTED):  # Ctrl-C (or SIGTERM) reached the worker: not a result
-        return {"status": "interrupted", "message": "", "wall": time.perf_counter() - started}
-    out: dict[str, Any] = {
-        "status": "done",
-        "message": _warned(caught, ""),
-        "stop_reason": str(ds.attrs["stop_reason"]),
-        "wall": time.perf_counter() - started,
-        "x": ds["x"].values,
-        "distance": ds["distance"].values,
-        "steady_shape": ds["steady_shape"].values if "steady_shape" in ds else None,
-    }
-    for result in RESULTS:
-        out[result] = float(ds[result]) if result in ds else math.nan
-    return out
+        return MemberResult("interrupted", "", time.perf_counter() - started)
+    return MemberResult(
+        "done",
+        _warned(caught, ""),
+        time.perf_counter() - started,
+        str(ds.attrs["stop_reason"]),
+        {result: float(ds[result]) for result in RESULTS if result in ds},
+        ds["x"].values,
+        ds["distance"].values,
+        ds["steady_shape"].values if "steady_shape" in ds else None,
+    )
 
 
 def _warned(caught: list[warnings.WarningMessage], lead: str) -> str:

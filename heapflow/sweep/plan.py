@@ -43,7 +43,7 @@ def dimension_name(key: str) -> str:
     return key.replace(".", "_")
 
 
-def _spec(key: str) -> KeySpec:
+def vary_spec(key: str) -> KeySpec:
     """The declaration of a key a sweep may vary (the scene layer's, refusing the keys of ``_NOT_VARIED``)."""
     if key in _NOT_VARIED:
         raise SceneError(key, "cannot be varied in a sweep; vary a number or a choice of the scene instead")
@@ -82,20 +82,20 @@ def parse_vary(text: str) -> tuple[str, list[Any]]:
         raise SceneError(
             text, "--vary must look like KEY=v1,v2,... or KEY=start:stop:count, e.g. source.drop_height=0.01:0.14:14"
         )
-    spec = _spec(key)
+    spec = vary_spec(key)
     raw = raw.strip()
     if spec.kind in ("float", "int") and ":" in raw and "," not in raw:
         return key, _range(key, spec, raw)
     return key, [parse_value(item) for item in raw.split(",")]
 
 
-def _check_vary(vary: Mapping[str, Sequence[Any]]) -> dict[str, list[Any]]:
+def check_vary(vary: Mapping[str, Sequence[Any]]) -> dict[str, list[Any]]:
     """Each key declared and variable, each value valid for its key, no value twice."""
     if not vary:
         raise SceneError("--vary", "nothing to vary; give at least one KEY=v1,v2,...")
     out: dict[str, list[Any]] = {}
     for key, values in vary.items():
-        spec = _spec(str(key))
+        spec = vary_spec(str(key))
         if isinstance(values, (str, bytes)) or not isinstance(values, Sequence | np.ndarray) or len(values) == 0:
             raise SceneError(str(key), f"got {values!r}; give a non-empty list of values, each {spec.allowed}")
         checked = [check_value(str(key), spec, v.item() if isinstance(v, np.generic) else v) for v in values]
@@ -122,7 +122,7 @@ class Member:
 def plan(scene: Scene, vary: Mapping[str, Sequence[Any]]) -> tuple[dict[str, list[Any]], list[Member]]:
     """The checked values and every member of the sweep, each member's scene validated and its
     resources checked (as :func:`heapflow.run` will), so that a bad member is refused before any run."""
-    values = _check_vary(vary)
+    values = check_vary(vary)
     keys = list(values)
     shape = tuple(len(values[k]) for k in keys)
     members = []

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -15,10 +14,11 @@ from ..io import OutputFileError, declared_attributes, global_attributes, output
 from ..scene import (
     Scene,
 )
+from .member import MemberResult
 from .plan import RESULTS, Member
 
 #: The store's record of which sweep it belongs to.
-_MANIFEST = "sweep.json"
+MANIFEST = "sweep.json"
 
 
 # --------------------------------------------------------------------------
@@ -31,41 +31,42 @@ def store_path(path: Path) -> Path:
     return path.with_name(path.name + ".members")
 
 
-def _member_file(store: Path, member: Member) -> Path:
+def member_file(store: Path, member: Member) -> Path:
     return store / f"member-{member.flat:06d}.nc"
 
 
-def _run_file(store: Path, member: Member) -> Path:
+def run_file(store: Path, member: Member) -> Path:
     return store / f"run-{member.flat:06d}.nc"
 
 
-def _identity(scene: Scene, values: Mapping[str, list[Any]]) -> dict[str, Any]:
+def store_identity(scene: Scene, values: Mapping[str, list[Any]]) -> dict[str, Any]:
     return {"scene": scene.to_toml(), "vary": [[k, v] for k, v in values.items()]}
 
 
-def _member_dataset(member: Member, result: dict[str, Any]) -> xr.Dataset:
-    data: dict[str, Any] = {name: ((), result.get(name, math.nan)) for name in RESULTS}
+def member_dataset(member: Member, result: MemberResult) -> xr.Dataset:
+    """The file of a finished (or failed) member in the store."""
+    data: dict[str, Any] = {name: ((), result.value(name)) for name in RESULTS}
     coords: dict[str, Any] = {}
-    if result.get("x") is not None:
-        coords = {"x": ("x", result["x"]), "distance": ("x", result["distance"])}
-        if result.get("steady_shape") is not None:
-            data["steady_shape"] = ("x", result["steady_shape"])
+    if result.x is not None:
+        coords = {"x": ("x", result.x), "distance": ("x", result.distance)}
+        if result.steady_shape is not None:
+            data["steady_shape"] = ("x", result.steady_shape)
     ds = xr.Dataset(data, coords=coords)
     for name in ds.variables:
         ds[name].attrs.update(declared_attributes(str(name)))
     ds.attrs.update(global_attributes(member.scene, f"heapflow sweep member {member.flat}", "sweep_member"))
     ds.attrs.update(
-        status=result["status"],
-        message=result["message"],
-        stop_reason=result.get("stop_reason", ""),
-        wall_time_seconds=repr(float(result["wall"])),
+        status=result.status,
+        message=result.message,
+        stop_reason=result.stop_reason,
+        wall_time_seconds=repr(float(result.wall)),
     )
     return ds
 
 
-def _read_member(store: Path, member: Member) -> dict[str, Any] | None:
+def read_member(store: Path, member: Member) -> MemberResult | None:
     """A finished member's result from the store, or None (not there, or made for another scene)."""
-    file = _member_file(store, member)
+    file = member_file(store, member)
     if not file.is_file():
         return None
     try:
@@ -74,28 +75,29 @@ def _read_member(store: Path, member: Member) -> dict[str, Any] | None:
         return None
     if ds.attrs.get("scene") != member.scene.to_toml():
         return None
-    out: dict[str, Any] = {
-        "status": str(ds.attrs["status"]),
-        "message": str(ds.attrs.get("message", "")),
-        "stop_reason": str(ds.attrs.get("stop_reason", "")),
-        "wall": float(ds.attrs.get("wall_time_seconds", "nan")),
-        "x": ds["x"].values if "x" in ds else None,
-        "distance": ds["distance"].values if "distance" in ds else None,
-        "steady_shape": ds["steady_shape"].values if "steady_shape" in ds else None,
-    }
-    for result in RESULTS:
-        out[result] = float(ds[result])
-    return out
+    status = str(ds.attrs["status"])
+    if status not in ("done", "failed"):
+        return None
+    return MemberResult(
+        "done" if status == "done" else "failed",
+        str(ds.attrs.get("message", "")),
+        float(ds.attrs.get("wall_time_seconds", "nan")),
+        str(ds.attrs.get("stop_reason", "")),
+        {name: float(ds[name]) for name in RESULTS},
+        ds["x"].values if "x" in ds else None,
+        ds["distance"].values if "distance" in ds else None,
+        ds["steady_shape"].values if "steady_shape" in ds else None,
+    )
 
 
-def _prepare(path: Path, identity: dict[str, Any], overwrite: bool) -> tuple[Path, xr.Dataset | None]:
+def prepare_store(path: Path, identity: dict[str, Any], overwrite: bool) -> tuple[Path, xr.Dataset | None]:
     """Make the member store ready; return it, and the finished output when there is nothing to do."""
     store = store_path(path)
     output_folder(path)
     if overwrite:
         path.unlink(missing_ok=True)
-        _remove_store(store)
-    manifest = store / _MANIFEST
+        remove_store(store)
+    manifest = store / MANIFEST
     if store.is_dir() and manifest.is_file():
         try:
             stored = json.loads(manifest.read_text(encoding="utf-8"))
@@ -126,9 +128,9 @@ def _prepare(path: Path, identity: dict[str, Any], overwrite: bool) -> tuple[Pat
     return store, None
 
 
-def _create_store(store: Path, identity: dict[str, Any]) -> None:
+def create_store(store: Path, identity: dict[str, Any]) -> None:
     """Make the member store with its manifest (what sweep it belongs to), unless it is there."""
-    manifest = store / _MANIFEST
+    manifest = store / MANIFEST
     if manifest.is_file():
         return
     store.mkdir(exist_ok=True)
@@ -137,11 +139,11 @@ def _create_store(store: Path, identity: dict[str, Any]) -> None:
     os.replace(tmp, manifest)
 
 
-def _remove_store(store: Path) -> None:
+def remove_store(store: Path) -> None:
     """Remove a member store: only the files a sweep writes there."""
     if not store.is_dir():
         return
-    for pattern in ("member-*.nc", "run-*.nc", "run-*.nc.part", ".member-*.part", ".run-*.part", _MANIFEST):
+    for pattern in ("member-*.nc", "run-*.nc", "run-*.nc.part", ".member-*.part", ".run-*.part", MANIFEST):
         for file in store.glob(pattern):
             file.unlink()
     with_others = any(store.iterdir())

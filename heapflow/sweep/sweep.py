@@ -29,14 +29,15 @@ from ..scene import (
     Scene,
     load_scene,
 )
-from .cluster import _run_members
+from .cluster import run_members
 from .combine import combine
+from .member import MemberResult
 from .plan import SweepError, plan
 from .store import (
-    _identity,
-    _prepare,
-    _read_member,
-    _remove_store,
+    prepare_store,
+    read_member,
+    remove_store,
+    store_identity,
 )
 
 # --------------------------------------------------------------------------
@@ -82,21 +83,21 @@ def sweep(
     if snapshots and path is None:
         raise SweepError("snapshots: the members' run files go next to the output; give a path")
     values, members = plan(scene, vary)
-    identity = _identity(scene, values)
+    identity = store_identity(scene, values)
     target = Path(path) if path is not None else None
-    results: dict[int, dict[str, Any]] = {}
+    results: dict[int, MemberResult] = {}
     store: Path | None = None
     if target is not None:
-        store, finished = _prepare(target, identity, overwrite)
+        store, finished = prepare_store(target, identity, overwrite)
         if finished is not None:
             return finished
         for member in members:
-            found = _read_member(store, member)
-            if found is not None and found["status"] == "done":
+            found = read_member(store, member)
+            if found is not None and found.status == "done":
                 results[member.flat] = found
     todo = [m for m in members if m.flat not in results]
     if todo:
-        _run_members(
+        run_members(
             todo,
             results,
             store,
@@ -111,7 +112,7 @@ def sweep(
     ds = combine(scene, values, members, results, history=history)
     if target is not None and store is not None:
         write_netcdf(ds, target)
-        if all(r["status"] == "done" for r in results.values()) and len(results) == len(members) and not snapshots:
-            _remove_store(store)
+        if all(r.status == "done" for r in results.values()) and len(results) == len(members) and not snapshots:
+            remove_store(store)
         ds = xr.load_dataset(target, engine="netcdf4")
     return ds
