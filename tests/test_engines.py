@@ -11,13 +11,13 @@ from __future__ import annotations
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 import pytest
 import xarray as xr
+from helpers import wait_for_snapshots
 
 from heapflow import OutputFileError, RunError, load_scene, run
 from heapflow.engines import (
@@ -239,23 +239,6 @@ def test_cli_exits_130_on_an_interrupted_run_of_either_engine(
         assert back.sizes["t"] == 3 and back.attrs["stop_reason"].startswith("interrupted (Ctrl-C or SIGTERM)")
 
 
-def wait_for_records(part: Path, count: int, proc: subprocess.Popen[str], timeout: float = 120.0) -> None:
-    import netCDF4
-
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, proc.communicate()
-        if part.exists():
-            try:
-                with netCDF4.Dataset(part) as nc:
-                    if len(nc.dimensions["t"]) >= count:
-                        return
-            except (OSError, KeyError, RuntimeError):
-                pass  # created but not yet through its header
-        time.sleep(0.05)
-    raise AssertionError(f"no {count} snapshots in {part} after {timeout} s")
-
-
 @pytest.mark.parametrize("how", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_stops_an_automaton_run_with_exit_130_and_a_partial_file(tmp_path: Path, how: signal.Signals) -> None:
     # a billion grains, a snapshot every 20000: minutes of pouring, stopped after a few snapshots
@@ -276,7 +259,7 @@ def test_a_signal_stops_an_automaton_run_with_exit_130_and_a_partial_file(tmp_pa
     )
     part = tmp_path / "a.nc.part"
     try:
-        wait_for_records(part, 3, proc)
+        wait_for_snapshots(part, 3, proc)
         proc.send_signal(how)
         _, err = proc.communicate(timeout=60)
     finally:

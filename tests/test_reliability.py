@@ -10,12 +10,12 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import xarray as xr
+from helpers import wait_for_snapshots
 
 from heapflow import OutputFileError, load_scene, open_output, run
 
@@ -27,24 +27,6 @@ def start_run(cwd: Path, *extra: str) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [sys.executable, "-m", "heapflow", *args], cwd=cwd, text=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE
     )
-
-
-def wait_for_snapshots(part: Path, count: int, proc: subprocess.Popen[str], timeout: float = 120.0) -> None:
-    """Poll the partial file (netCDF-3, readable while it grows) until it holds `count` snapshots."""
-    import netCDF4
-
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, proc.communicate()
-        if part.exists():
-            try:
-                with netCDF4.Dataset(part) as nc:
-                    if len(nc.dimensions["t"]) >= count:
-                        return
-            except (OSError, KeyError, RuntimeError):
-                pass  # created but not yet through its header
-        time.sleep(0.05)
-    raise AssertionError(f"no {count} snapshots in {part} after {timeout} s")
 
 
 @pytest.fixture(scope="module")

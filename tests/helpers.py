@@ -1,0 +1,25 @@
+"""Helpers shared by the tests that run heapflow in a subprocess and signal it."""
+
+from __future__ import annotations
+
+import subprocess
+import time
+from pathlib import Path
+
+
+def wait_for_snapshots(part: Path, count: int, proc: subprocess.Popen[str], timeout: float = 120.0) -> None:
+    """Poll the partial file (netCDF-3, readable while it grows) until it holds `count` snapshots."""
+    import netCDF4
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()
+        if part.exists():
+            try:
+                with netCDF4.Dataset(part) as nc:
+                    if len(nc.dimensions["t"]) >= count:
+                        return
+            except (OSError, KeyError, RuntimeError):
+                pass  # created but not yet through its header
+        time.sleep(0.05)
+    raise AssertionError(f"no {count} snapshots in {part} after {timeout} s")
