@@ -9,6 +9,12 @@ Each profile is fitted with the paper's form beyond its dip (`heapflow.fit_profi
 As in the paper, the profiles' tails are superimposed (shifted to coincide at the
 wall) before h(0), the surface next to the source, is read off.
 
+The figures' netCDF and PNG outputs are tracked (they are what docs/ shows), so a rerun must write the
+same bytes: they carry no history time stamp and no --out path (the `command` attribute is
+`python experiments/<script>.py` with the options that change the content, see `command()`), and
+the PNGs are made by the Agg backend at a fixed size and DPI.  After an edit of the code that changes
+a number, `git status` shows exactly the outputs that changed.
+
 """
 
 from __future__ import annotations
@@ -26,8 +32,13 @@ from heapflow import fit_profile, load_scene, steady_profile
 Z0_LEAD = np.arange(1.0, 15.0) / 100  # 1 to 14 cm, the paper's range
 Z0_GLASS = np.array([0.5, 1.0, 2.0, 3.0, 4.0, 5.0]) / 100
 NX_LEAD, NX_GLASS = 400, 800
-TITLE_LEAD = "lead beads, centre pour (model: r = 0.5, Gamma = 0.1, u = 0.108 cm, delta = 0.2 cm)"
-TITLE_GLASS = "glass beads, side pour (model: r = 0.7, Gamma = 0.01, u = 0.026 cm, delta = 0.025 cm)"
+
+
+def title(scene_name: str, words: str) -> str:
+    """A figure's title: what it shows in words, then the scene's key parameters but Z0 (which varies)."""
+    from heapflow.analysis.plotting import scene_caption
+
+    return f"{words}\n{scene_caption(load_scene(scene_name), leave_out=('source.drop_height',))}"
 
 
 def parser(doc: str) -> argparse.ArgumentParser:
@@ -36,13 +47,27 @@ def parser(doc: str) -> argparse.ArgumentParser:
     return out
 
 
+#: text sizes at the saved size (the figures are made to be shown as saved, at DPI)
+FONT = {"font.size": 11, "axes.titlesize": 11, "axes.labelsize": 11, "legend.fontsize": 10, "figure.titlesize": 12}
+DPI = 150
+
+
 def pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    plt.rcParams.update(FONT)
     return plt
+
+
+def colour_map() -> Any:
+    """viridis without its pale yellow end (hard to see on white): a sequential map for a family of curves."""
+    from matplotlib import colormaps
+    from matplotlib.colors import ListedColormap
+
+    return ListedColormap(colormaps["viridis"](np.linspace(0.0, 0.85, 256)), name="viridis_dark")
 
 
 def sweep(scene_name: str, z0s: np.ndarray, nx: int, overrides: dict[str, Any] | None = None) -> xr.Dataset:
@@ -74,8 +99,20 @@ def sweep(scene_name: str, z0s: np.ndarray, nx: int, overrides: dict[str, Any] |
         out[name] = fit[name]
     out.attrs["scene"] = scene_name
     out.attrs["overrides"] = repr(overrides or {})
-    out.attrs["command"] = "python " + " ".join(sys.argv)
+    out.attrs["command"] = command()
     return out
+
+
+def command() -> str:
+    """The command that made an output, without the folder it was written to: a rerun writes the same bytes
+    (no history time stamp, no --out path), so the tracked outputs stay clean when nothing changed."""
+    args, skip = [], False
+    for arg in sys.argv[1:]:
+        if skip or arg.startswith("--out"):
+            skip = arg == "--out"
+            continue
+        args.append(arg)
+    return " ".join(["python", f"experiments/{Path(sys.argv[0]).name}", *args])
 
 
 def report(name: str, data: xr.Dataset) -> str:
@@ -91,37 +128,49 @@ def report(name: str, data: xr.Dataset) -> str:
 
 
 def figure_profiles(data: xr.Dataset, title: str, path: Path, extra: xr.DataArray | None = None) -> None:
+    """Profiles coloured by Z0 (colour bar) with their fits dotted; beside them, h(0) against Z0."""
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+    from matplotlib.lines import Line2D
+
     from heapflow.analysis.fitting import paper_form
 
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, (ax, side) = plt.subplots(1, 2, figsize=(11, 5.2), width_ratios=[2.3, 1], layout="constrained")
+    cmap = colour_map()
+    z0s = data["drop_height"].values
+    norm = Normalize(z0s.min() * 100, z0s.max() * 100)
     d = data["distance"].values
-    side = d >= 0
-    order = np.argsort(d[side])
-    for k, z0 in enumerate(data["drop_height"].values):
-        h = data["height"].isel(drop_height=k).values[side][order]
-        ax.plot(d[side][order] * 100, h * 100, lw=1, label=f"Z0 = {z0 * 100:g} cm")
+    keep = d >= 0
+    order = np.argsort(d[keep])
+    for k, z0 in enumerate(z0s):
+        colour = cmap(norm(z0 * 100))
+        h = data["height"].isel(drop_height=k).values[keep][order]
+        ax.plot(d[keep][order] * 100, h * 100, lw=1.4, color=colour)
         origin = float(data["dip_extent"].isel(drop_height=k))
         x = np.linspace(origin, d.max(), 100)
         # the fitted form, placed by its least-squares amplitude on this profile
         shape = paper_form(
             x - origin, 0.0, float(data["theta_c"].isel(drop_height=k)), float(data["xi"].isel(drop_height=k))
         )
-        target = np.interp(x, d[side][order], h)
-        ax.plot(x * 100, (shape + np.mean(target - shape)) * 100, "k:", lw=0.8)
+        target = np.interp(x, d[keep][order], h)
+        ax.plot(x * 100, (shape + np.mean(target - shape)) * 100, ":", color="k", lw=0.9)
+    handles = [
+        Line2D([], [], color="0.3", lw=1.4, label="steady profile"),
+        Line2D([], [], color="k", ls=":", lw=0.9, label="paper's form fitted beyond the dip"),
+    ]
     if extra is not None:
-        ax.plot(
-            extra["distance"].values * 100, extra.values * 100, ".", ms=2, color="k", label="transient run, Z0 = 5 cm"
-        )
+        ax.plot(extra["distance"].values * 100, extra.values * 100, "o", ms=2.5, color="C3")
+        handles.append(Line2D([], [], color="C3", marker="o", ms=2.5, ls="", label="transient run, Z₀ = 5 cm"))
+    bar = fig.colorbar(ScalarMappable(norm, cmap), ax=ax, pad=0.01)
+    bar.set_label("drop height Z₀ (cm)")
     ax.set_xlabel("distance from the source (cm)")
     ax.set_ylabel("height, tails superimposed (cm)")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=6, ncol=2)
-    inset = ax.inset_axes([0.68, 0.62, 0.3, 0.33])
-    inset.plot(data["drop_height"] * 100, data["h0"] * 100, "o-", ms=3)
-    inset.set_xlabel("Z0 (cm)", fontsize=7)
-    inset.set_ylabel("h(0) (cm)", fontsize=7)
-    inset.tick_params(labelsize=6)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.legend(handles=handles, loc="outside lower center", ncol=len(handles), frameon=False)
+    side.plot(z0s * 100, data["h0"] * 100, "o-", ms=4, color="0.2")
+    side.set_xlabel("drop height Z₀ (cm)")
+    side.set_ylabel("h(0), surface next to the source (cm)")
+    side.set_title("the surface next to the source")
+    fig.suptitle(title)
+    fig.savefig(path, dpi=DPI)
     plt.close(fig)

@@ -9,9 +9,11 @@ Writes fig1_lead.png and fig1_lead.nc (the profiles, h(0), the fits) into --out.
 
 from __future__ import annotations
 
-from _figures import NX_LEAD, TITLE_LEAD, Z0_LEAD, figure_profiles, parser, report, sweep
+from _figures import NX_LEAD, Z0_LEAD, figure_profiles, parser, report, sweep, title
 
 from heapflow import load_scene, run
+
+LEAD_WORDS = "Fig. 1: steady profiles of the lead heap for drop heights Z₀ = 1 to 14 cm"
 
 
 def main() -> None:
@@ -30,7 +32,7 @@ def main() -> None:
             .assign_attrs(units="m", long_name="transient run's steady shape at Z0 = 5 cm, tail at the wall")
         )
     lead.to_netcdf(args.out / "fig1_lead.nc")
-    figure_profiles(lead, "Fig. 1: " + TITLE_LEAD, args.out / "fig1_lead.png", extra)
+    figure_profiles(lead, title("lead-beads", LEAD_WORDS), args.out / "fig1_lead.png", extra)
     print(report("lead", lead))
 
 

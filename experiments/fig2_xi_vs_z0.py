@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import xarray as xr
-from _figures import NX_GLASS, NX_LEAD, Z0_GLASS, Z0_LEAD, parser, pyplot, sweep
+from _figures import DPI, NX_GLASS, NX_LEAD, Z0_GLASS, Z0_LEAD, parser, pyplot, sweep
 
 
 def main() -> None:
@@ -28,17 +28,22 @@ def main() -> None:
     xi.attrs["command"] = lead.attrs["command"]
     xi.to_netcdf(args.out / "fig2_xi.nc")
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    fig, ax = plt.subplots(figsize=(7.5, 4.6), layout="constrained")
     for data, fmt, label in ((lead, "o-", "lead"), (glass, "s-", "glass")):
         ax.errorbar(
-            data["drop_height"] * 100, data["xi"] * 100, yerr=data["xi_stderr"] * 100, fmt=fmt, ms=3, label=label
+            data["drop_height"] * 100,
+            data["xi"] * 100,
+            yerr=data["xi_stderr"] * 100,
+            fmt=fmt,
+            ms=4,
+            capsize=2,
+            label=f"{label} beads",
         )
-    ax.set_xlabel("Z0 (cm)")
-    ax.set_ylabel("fitted xi (cm)")
-    ax.set_title("Fig. 2: xi against Z0 (the model's xi_+ does not depend on Z0)", fontsize=8)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(args.out / "fig2_xi.png", dpi=120)
+    ax.set_xlabel("drop height Z₀ (cm)")
+    ax.set_ylabel("fitted relaxation length ξ (cm)")
+    ax.set_title("Fig. 2: the fitted ξ against the drop height\n(the model's ξ₊ does not depend on Z₀)")
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
+    fig.savefig(args.out / "fig2_xi.png", dpi=DPI)
     plt.close(fig)
     for name, data in (("lead", lead), ("glass", glass)):
         slope = np.polyfit(data["drop_height"], data["xi"], 1)[0]

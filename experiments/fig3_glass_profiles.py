@@ -9,14 +9,16 @@ Writes fig3_glass.png and fig3_glass.nc into --out.
 
 from __future__ import annotations
 
-from _figures import NX_GLASS, TITLE_GLASS, Z0_GLASS, figure_profiles, parser, report, sweep
+from _figures import NX_GLASS, Z0_GLASS, figure_profiles, parser, report, sweep, title
+
+GLASS_WORDS = "Fig. 3: steady profiles of the glass heap for drop heights Z₀ = 0.5 to 5 cm, lowest flux"
 
 
 def main() -> None:
     args = parser(__doc__).parse_args()
     glass = sweep("glass-beads", Z0_GLASS, NX_GLASS)
     glass.to_netcdf(args.out / "fig3_glass.nc")
-    figure_profiles(glass, "Fig. 3: " + TITLE_GLASS, args.out / "fig3_glass.png")
+    figure_profiles(glass, title("glass-beads", GLASS_WORDS), args.out / "fig3_glass.png")
     print(report("glass", glass))
 
 

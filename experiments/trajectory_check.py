@@ -18,7 +18,10 @@ new layout.  For each case of ``CASES`` it computes the Dataset and keeps
 
 Check mode compares the set of variables, their shapes and dtypes, every value (max absolute
 and relative difference per variable, NaN where the reference has NaN), the text variables,
-the attributes and the scenes, prints a table and exits 1 on any mismatch.  What is left out
+the attributes and the scenes, prints a table and exits 1 on any mismatch.  A variable the
+reference has not got (a result added since, e.g. ``analytic_theta_c``), or an attribute of a
+known case it has not got, is listed as "new in this version" and does not fail; every variable
+and attribute of the reference must still be there and match exactly.  What is left out
 because it is not reproducible (wall-clock times, time stamps, the installed version
 string) is listed in ``EXCLUDED_VARIABLES`` and ``EXCLUDED_ATTRS``.
 
@@ -363,8 +366,8 @@ def compare(ref: xr.Dataset, new: xr.Dataset) -> tuple[list[Row], list[str]]:
     new_names = {str(n) for n in new.variables}
     for name in sorted(ref_names - new_names):
         problems.append(f"{name}: in the reference, not computed now")
-    for name in sorted(new_names - ref_names):
-        problems.append(f"{name}: computed now, not in the reference")
+    # variables computed now and not in the reference (a new result of this version) are listed by
+    # added_variables() and do not fail; every reference variable must still be computed and match
     # in the order computed, case by case (netCDF puts the dimension coordinates last)
     order = {case: i for i, case in enumerate(dict.fromkeys(_case_of(str(n)) for n in new.variables))}
     names = [str(n) for n in new.variables if str(n) in ref_names]
@@ -383,12 +386,46 @@ def compare(ref: xr.Dataset, new: xr.Dataset) -> tuple[list[Row], list[str]]:
     ref_attrs = {k: str(v) for k, v in ref.attrs.items() if SEP in k and k.split(SEP, 1)[1] not in skip}
     new_attrs = {k: str(v) for k, v in new.attrs.items() if SEP in k and k.split(SEP, 1)[1] not in skip}
     for key in sorted(ref_attrs.keys() | new_attrs.keys()):
+        if key not in ref_attrs and key.split(SEP, 1)[0] in {_case_of(str(n)) for n in ref.variables}:
+            continue  # an attribute added since, of a known case: listed by added_attributes(), not failed
         if ref_attrs.get(key) != new_attrs.get(key):
             problems.append(f"{key}: {new_attrs.get(key)!r} != reference {ref_attrs.get(key)!r}")
     for case in sorted({_case_of(k) for k in ref.attrs if k.endswith(f"{SEP}scene")}):
         if _scene(ref, case) != _scene(new, case):
             problems.append(f"{case}: the scene (heapflow.scene_of) differs from the reference's")
     return rows, problems
+
+
+def added_variables(ref: xr.Dataset, new: xr.Dataset) -> list[str]:
+    """The variables computed now that the reference has not got: new in this version, listed, not failed.
+
+    Only whole variables count; a reference variable with another shape, dtype or dimensions, a
+    missing one, or a changed or added attribute still fails (see :func:`compare`)."""
+    return sorted({str(n) for n in new.variables} - {str(n) for n in ref.variables})
+
+
+def added_attributes(ref: xr.Dataset, new: xr.Dataset) -> list[str]:
+    """The attributes (``case__attr__name``, ``case__text__name``) of a case the reference has, that the
+    reference has not got: new in this version, listed, not failed.  A changed or missing one fails."""
+    cases = {_case_of(str(n)) for n in ref.variables}
+    return sorted(
+        k for k in new.attrs if SEP in k and k not in ref.attrs and _case_of(k) in cases and not k.endswith("scene")
+    )
+
+
+def print_added(added: Sequence[str], attributes: Sequence[str], new: xr.Dataset) -> None:
+    if not added and not attributes:
+        return
+    print(
+        f"\nnew in this version ({len(added)} variables, {len(attributes)} attributes not in the reference; "
+        "listed, not compared):"
+    )
+    for name in added:
+        shape = "x".join(str(n) for n in new[name].shape) or "()"
+        value = f" = {float(new[name].values):.6g}" if new[name].ndim == 0 else ""
+        print(f"  {name:40s} {shape:>9s}{value}")
+    for key in attributes:
+        print(f"  {key:40s}    (attr) = {str(new.attrs[key])!r}")
 
 
 def _fmt(value: float) -> str:
@@ -457,11 +494,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows, problems = compare(ref, flat)
     print_table(rows, problems, (lambda r: not r.ok) if args.failures_only else (lambda r: True))
     print_summary(rows)
+    added = added_variables(ref, flat)
+    print_added(added, added_attributes(ref, flat), flat)
     failed = sum(not r.ok for r in rows)
     worst = max((r.rel_diff for r in rows if not math.isnan(r.rel_diff)), default=0.0)
     print(
         f"{len(rows)} variables compared, {failed} beyond {RTOL:g} * max|ref|, {len(problems)} other mismatches; "
-        f"largest relative difference {worst:.2e}"
+        f"largest relative difference {worst:.2e}; {len(added)} new variables"
     )
     if failed or problems:
         print("FAILED: the numbers differ from the reference")

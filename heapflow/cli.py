@@ -9,9 +9,12 @@ interrupted one with 130.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
-from collections.abc import Sequence
+import time
+import warnings
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -39,13 +42,36 @@ def _scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from .io import __version__
+class _Version(argparse.Action):
+    """``--version``, reading the version only when asked (``heapflow.io`` imports xarray and netCDF4)."""
 
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, *args: Any, **kwargs: Any) -> None:
+        from .io import __version__
+
+        print(f"heapflow {__version__}")  # to stdout, as argparse's version action
+        parser.exit()
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="heapflow", description="Granular heap growth in a Hele-Shaw cell.")
-    parser.add_argument("--version", action="version", version=f"heapflow {__version__}")
+    parser.add_argument("--version", action=_Version, help="show the version and exit")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    sub.add_parser("scenes", help="list the built-in scenes")
+    p = sub.add_parser("scenes", help="list the built-in scenes, or print one's TOML (--show NAME)")
+    p.add_argument(
+        "--show",
+        metavar="SCENE",
+        help="print the TOML of a built-in scene (or scene file) as written, to start one's own from: "
+        "copy it, or write base = NAME in a new file and only the keys that change",
+    )
+    p.add_argument(
+        "--resolved",
+        action="store_true",
+        help="with --show: print the complete scene, every key with its value and any base merged in "
+        "(what an output file stores)",
+    )
     p = sub.add_parser("steady", help="write the analytic steady profile of a scene")
     _scene_args(p)
     p = sub.add_parser("run", help="run a scene (the main job)")
@@ -71,18 +97,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p = sub.add_parser("show", help="summarise a heapflow netCDF file")
     p.add_argument("file", metavar="FILE.nc")
-    p = sub.add_parser("plot", help="profiles over time and the steady shape with its fit, as a PNG")
+    p = sub.add_parser(
+        "plot", help="a PNG: profiles over time and the steady shape with its fit (a sweep: every member's shape)"
+    )
     p.add_argument("file", metavar="FILE.nc")
     p.add_argument("-o", "--output", metavar="FIG.png", help="figure to write (default: FILE.png)")
-    p = sub.add_parser("fit", help="fit the paper's profile form to a file's steady shape (or last profile)")
+    p = sub.add_parser(
+        "fit", help="fit the paper's profile form to a file's steady shape (or last profile; every member of a sweep)"
+    )
     p.add_argument("file", metavar="FILE.nc")
     p.add_argument(
         "--exclude",
         type=float,
         default=0.0,
         metavar="M",
-        help="leave out points closer to the source than M metres (the funnel radius)",
+        help="leave out points closer to the source than M metres (a funnel's radius); the dip is left out anyway",
     )
+    p.add_argument("-o", "--output", metavar="FIT.nc", help="write the fit (of every member, for a sweep) as netCDF")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     return parser
 
 
@@ -108,8 +140,14 @@ def _default_output(scene: Any, suffix: str) -> Path:
 
 
 def _cmd_scenes(args: argparse.Namespace) -> int:
-    from .scene import builtin_scenes
+    from .scene import SceneError, builtin_scenes, load_scene, scene_text
 
+    if args.resolved and not args.show:
+        raise SceneError("--resolved", "goes with --show SCENE; give the scene to print")
+    if args.show:
+        text = load_scene(args.show).to_toml() if args.resolved else scene_text(args.show)
+        sys.stdout.write(text if text.endswith("\n") else text + "\n")
+        return 0
     scenes = builtin_scenes()
     width = max(len(name) for name in scenes)
     for name, title in scenes.items():
@@ -127,16 +165,40 @@ def _stamp(ds: Any, args: argparse.Namespace) -> Any:
 
 def _cmd_steady(args: argparse.Namespace) -> int:
     from .analysis import steady_profile
-    from .io import OutputFileError, output_folder, write_netcdf
+    from .io import output_folder, write_netcdf
+    from .io.netcdf import output_exists
 
     scene = _load(args)
     path = Path(args.output) if args.output else _default_output(scene, "-steady")
     output_folder(path)  # a folder that exists, and no device or folder in the file's place
     if path.exists() and not args.overwrite:
-        raise OutputFileError(f"output {str(path)!r}: exists; pass --overwrite to replace it")
-    write_netcdf(_stamp(steady_profile(scene), args), path)
-    print(f"wrote {path}")
+        raise output_exists(path)
+    ds = _stamp(steady_profile(scene), args)
+    write_netcdf(ds, path)
+    try:  # the file is complete: a Ctrl-C while the results are printed does not undo that
+        print(_steady_summary(ds, path))
+    except KeyboardInterrupt:
+        print(f"wrote {path}")
     return 0
+
+
+def _steady_summary(ds: Any, path: Path) -> str:
+    """What ``heapflow steady`` found: theta_c, the eigenvalues' regime and the decay lengths."""
+    regime = str(ds.attrs.get("regime", "?"))
+    lines = [
+        f"wrote {path}: the steady profile ({ds.attrs.get('steady_solution', 'closed form')})",
+        f"  theta_c    {float(ds['theta_c']):.6g}  (angle of repose)",
+        f"  regime     {regime} eigenvalues: lambda_+ = {_complex(ds, 'plus')}, lambda_- = {_complex(ds, 'minus')}",
+        f"  xi_+-      xi_+ = {float(ds['xi_plus']):.6g} m, xi_- = {float(ds['xi_minus']):.6g} m",
+    ]
+    if "wavelength" in ds:
+        lines.append(f"  wavelength {float(ds['wavelength']):.6g} m")
+    return "\n".join(lines)
+
+
+def _complex(ds: Any, which: str) -> str:
+    re, im = float(ds[f"eigenvalue_{which}_real"]), float(ds[f"eigenvalue_{which}_imag"])
+    return f"{re:.6g}" if im == 0 else f"{re:.6g} {'+' if im > 0 else '-'} {abs(im):.6g}i"
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -145,14 +207,23 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     scene = _load(args)
     path = Path(args.output) if args.output else _default_output(scene, "")
-    ds = run(
-        scene,
-        path,
-        progress=not args.quiet,
-        history=history_line(" ".join(["heapflow", *args.argv])),
-        overwrite=args.overwrite,
-        resume=args.resume,
-    )
+    started = time.perf_counter()
+    ds = None
+    try:
+        ds = run(
+            scene,
+            path,
+            progress=not args.quiet,
+            history=history_line(" ".join(["heapflow", *args.argv])),
+            overwrite=args.overwrite,
+            resume=args.resume,
+        )
+        if not str(ds.attrs["stop_reason"]).startswith(INTERRUPTED) and not args.quiet:
+            print(_run_summary(ds, scene, path, time.perf_counter() - started))
+    except KeyboardInterrupt:
+        if ds is None or str(ds.attrs["stop_reason"]).startswith(INTERRUPTED):
+            raise
+        print(f"wrote {path}")  # the file is complete: a late Ctrl-C does not undo that
     reason = str(ds.attrs["stop_reason"])
     if reason.startswith(INTERRUPTED):  # any engine's; its reason ends with what to do next
         _, _, advice = reason.partition("; ")
@@ -162,9 +233,55 @@ def _cmd_run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 130
-    if not args.quiet:
-        print(f"wrote {path}: {ds.sizes['t']} snapshots to t = {float(ds['t'][-1]):g} s; {ds.attrs['stop_reason']}")
     return 0
+
+
+def _run_summary(ds: Any, scene: Any, path: Path, wall: float) -> str:
+    """A run's results in a few lines: the state reached, the speed against W / width, the steady
+    shape's fitted theta_c and xi against the analytic ones, the deviation, the wall time and the file."""
+    lines = [f"wrote {path}: {ds.sizes['t']} snapshots to t = {float(ds['t'][-1]):g} s"]
+    reason = str(ds.attrs["stop_reason"])
+    if "steady_time" in ds:
+        lines.append(f"  state      steady since t = {float(ds['steady_time']):g} s")
+        lines.append(f"  stopped    {reason}")
+    elif ds.attrs.get("engine") == "automaton":
+        lines.append(f"  state      {reason}; steady window: {ds.attrs.get('steady_window', '?')}")
+    else:
+        lines.append(f"  state      NOT steady: {reason}")
+    if "translation_speed" in ds:
+        c, scale = float(ds["translation_speed"]), scene.source.flux / scene.cell.width
+        residual = f"; residual {float(ds['translation_residual']):.2g}" if "translation_residual" in ds else ""
+        lines.append(f"  speed      c = {c:.6g} m/s; W/width = {scale:.6g} m/s (ratio {c / scale:.6f}){residual}")
+    fit, problem = _fit_steady_shape(ds, scene) if "steady_shape" in ds else (None, "")
+    for key, name, unit in (("theta_c", "analytic_theta_c", ""), ("xi", "analytic_xi_plus", " m")):
+        exact = f"analytic {float(ds[name]):.6g}{unit}" if name in ds else ""
+        if fit is not None and key in fit:
+            error = next((fit[key + end] for end in ("_error", "_stderr") if key + end in fit), None)
+            pm = f" +- {float(error):.2g}" if error is not None else ""
+            lines.append(f"  {key:<10} {float(fit[key]):.6g}{pm}{unit} (fit of the steady shape); {exact}")
+        elif exact:
+            lines.append(f"  {key:<10} {exact} (no fit of the steady shape)")
+    if problem:
+        lines.append(f"  fit        {problem}")
+    if "deviation_from_analytic" in ds:
+        lines.append(f"  deviation  {float(ds['deviation_from_analytic']):.3g} of the relief from the analytic profile")
+    lines.append(f"  wall time  {wall:.1f} s")
+    return "\n".join(lines)
+
+
+def _fit_steady_shape(ds: Any, scene: Any) -> tuple[Any, str]:
+    """The paper's form fitted to the steady shape (points within the funnel radius left out), and
+    what went wrong ("" if nothing): a fit that fails or warns is reported, never fatal."""
+    from .analysis import fit_profile
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            fit = fit_profile(ds["steady_shape"], exclude=scene.source.radius, regime=_regime_of(ds))
+        except Exception as exc:  # the summary of a finished run must not fail on its fit
+            return None, f"failed: {exc}"
+    problem = "; ".join(sorted({str(w.message).splitlines()[0] for w in caught}))
+    return fit, f"warned: {problem}" if problem else ""
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
@@ -212,8 +329,54 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             print(f"  {where}: {member['message'].item()}", file=sys.stderr)
         return 1
     if not args.quiet:
-        print(f"wrote {path}: {total} members done")
+        try:  # the file is complete: a late Ctrl-C does not undo that
+            print(_sweep_summary(ds, path))
+        except KeyboardInterrupt:
+            print(f"wrote {path}")
     return 0
+
+
+#: The members' results in the sweep's table: variable, column title, format.
+_SWEEP_COLUMNS = (
+    ("translation_speed", "speed m/s", "{:.6g}"),
+    ("steady_time", "steady_time s", "{:g}"),
+    ("deviation_from_analytic", "deviation", "{:.3g}"),
+)
+
+#: Rows of the sweep's table at most; the rest are in the file.
+SWEEP_ROWS = 40
+
+
+def _sweep_summary(ds: Any, path: Path) -> str:
+    """``wrote FILE: N members, N done`` and a table of the members' results, one row per member."""
+    import numpy as np
+
+    dims = list(ds["status"].dims)
+    columns = [c for c in _SWEEP_COLUMNS if c[0] in ds]
+    header = [*dims, "status", *(title for _, title, _ in columns)]
+    statuses = str(ds["status"].attrs.get("flag_meanings", "pending done failed")).split()
+    rows = []
+    for index in np.ndindex(*ds["status"].shape):
+        member = ds.isel(dict(zip(dims, index, strict=True)))
+        row = [_table_value(member[d].item()) for d in dims]
+        flag = int(member["status"])
+        row.append(statuses[flag] if 0 <= flag < len(statuses) else "?")
+        for name, _, form in columns:
+            value = float(member[name])
+            row.append("-" if value != value else form.format(value))
+        rows.append(row)
+    shown = rows[:SWEEP_ROWS]
+    widths = [max(len(r[k]) for r in [header, *shown]) for k in range(len(header))]
+    lines = [f"wrote {path}: {ds.attrs['members_total']} members, {ds.attrs['members_done']} done"]
+    for row in [header, *shown]:
+        lines.append("  " + "  ".join(v.rjust(w) for v, w in zip(row, widths, strict=True)))
+    if len(rows) > SWEEP_ROWS:
+        lines.append(f"  ... {len(rows) - SWEEP_ROWS} more members in {path}")
+    return "\n".join(lines)
+
+
+def _table_value(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
@@ -224,13 +387,73 @@ def _cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def _write_fit(fit: Any, source: Any, args: argparse.Namespace) -> None:
+    """The fit as a heapflow netCDF file (-o): the source file's scene, the command in its history."""
+    from .io import OutputFileError, output_folder, write_netcdf
+
+    path = Path(args.output)
+    output_folder(path)
+    if path.exists() and not args.overwrite:
+        raise OutputFileError(f"output {str(path)!r}: exists; pass --overwrite to replace it")
+    if Path(args.file).resolve() == path.resolve():
+        raise OutputFileError(f"output {str(path)!r}: is the file being fitted; give another file")
+    keep = ("Conventions", "institution", "source", "references", "scene_name", "scene", "sweep_keys", "sweep_vary")
+    attrs = {key: source.attrs[key] for key in keep if key in source.attrs}
+    attrs.update(fit.attrs)
+    attrs.update(title=f"heapflow fit of {Path(args.file).name}", product="fit", fitted_file=str(args.file))
+    fit.attrs = attrs
+    write_netcdf(_stamp(fit, args), path)
+
+
+def _fit_sweep(ds: Any, args: argparse.Namespace) -> Any:
+    from .analysis.members import fit_members, members, varied
+    from .io import OutputFileError
+
+    try:
+        with _fit_warnings_in_one_line():
+            fit = fit_members(ds, exclude=args.exclude)
+    except ValueError as exc:
+        raise OutputFileError(f"file {args.file!r}: {exc}") from None
+    keys = varied(ds)
+    print(
+        f"fit of every member's steady_shape in {args.file} ({fit.attrs['members_fitted']} fitted, "
+        f"{fit.attrs['members_not_fitted']} not): {fit.attrs['form']}"
+    )
+    head = [f"{v.key} [{v.units}]" if v.units not in ("", "1") else v.key for v in keys]
+    head += ["theta_c [1]", "+-", "xi [m]", "+-", "rms [m]"]
+    rows = []
+    for index in members(ds):
+        member = fit.isel(index)
+        row = [_cell(v.values[index[v.dim]]) for v in keys]
+        row += [f"{float(member[name]):.6g}" for name in ("theta_c", "theta_c_stderr", "xi", "xi_stderr", "fit_rms")]
+        rows.append(row)
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(head)]
+    print("  " + "  ".join(h.rjust(w) for h, w in zip(head, widths, strict=True)))
+    for row in rows:
+        print("  " + "  ".join(c.rjust(w) for c, w in zip(row, widths, strict=True)))
+    return fit
+
+
+def _cell(value: Any) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
     from .analysis import fit_profile
+    from .analysis.members import is_sweep
     from .io import OutputFileError, open_output
 
     if not (args.exclude >= 0 and args.exclude < float("inf")):
         raise OutputFileError(f"--exclude: got {args.exclude!r}; allowed: a distance >= 0 in m")
+    if args.output and Path(args.output).suffix.lower() != ".nc":
+        raise OutputFileError(f"-o {args.output!r}: the fit is written as netCDF; give a .nc file")
     with open_output(args.file) as ds:
+        if is_sweep(ds):
+            fit = _fit_sweep(ds.load(), args)
+            if args.output:
+                _write_fit(fit, ds, args)
+                print(f"wrote {args.output}")
+            return 0
         if "steady_shape" in ds:
             name, profile = "steady_shape", ds["steady_shape"]
         elif "height" in ds:
@@ -238,13 +461,21 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             name = "height" + (f" at t = {float(ds['t'][-1]):g} s" if "t" in ds["height"].dims else "")
         else:
             raise OutputFileError(f"file {args.file!r}: holds neither steady_shape nor height to fit")
+        regime = _regime_of(ds)
         try:
-            fit = fit_profile(profile.load(), exclude=args.exclude)
+            with _fit_warnings_in_one_line():
+                fit = fit_profile(profile.load(), exclude=args.exclude, regime=regime)
         except ValueError as exc:
             raise OutputFileError(f"file {args.file!r}: {exc}") from None
+        if args.output:
+            _write_fit(fit, ds, args)
     print(f"fit of {name} in {args.file}: {fit.attrs['form']}")
-    for key in ("theta_c", "xi", "amplitude"):
-        print(f"  {key:<10} {float(fit[key]):.6g} +- {float(fit[key + '_stderr']):.2g} [{fit[key].attrs['units']}]")
+    for key in ("theta_c", "xi", "wavelength", "amplitude", "oscillation_amplitude", "oscillation_phase"):
+        if key in fit:
+            value, error, units = float(fit[key]), float(fit[key + "_stderr"]), fit[key].attrs["units"]
+            print(f"  {key:<10} {value:.6g} +- {error:.2g} [{units}]")
+    if "fit_misfit" in fit:
+        print(f"  misfit     {float(fit['fit_misfit']):.2g} of the fitted points' relief (rms)")
     print(
         f"  dip        depth {float(fit['dip_depth']):.4g} m, rim at {float(fit['dip_extent']):.4g} m from the source"
     )
@@ -252,7 +483,39 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         f"  fitted     {int(fit['fit_points'])} points from {float(fit['fit_start']):.4g} m, "
         f"x counted from {float(fit['fit_origin']):.4g} m; rms residual {float(fit['fit_rms']):.3g} m"
     )
+    if args.output:
+        print(f"wrote {args.output}")
     return 0
+
+
+def _regime_of(ds: Any) -> str | None:
+    """The eigenvalue regime of the scene a file was made from (it chooses the fitted form), or None."""
+    from .io import scene_of
+    from .model import steady_model
+
+    try:
+        return str(steady_model(scene_of(ds)).regime)
+    except Exception:  # a file without a readable scene: the form is chosen from the data
+        return None
+
+
+@contextlib.contextmanager
+def _fit_warnings_in_one_line() -> Iterator[None]:
+    """A fit's warnings (a poor fit, xi below the point spacing) as one line each on stderr, repeats counted."""
+    from .analysis import FitWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", FitWarning)
+        yield
+    seen: dict[str, int] = {}
+    for w in caught:
+        if issubclass(w.category, FitWarning):
+            text = str(w.message).splitlines()[0]
+            seen[text] = seen.get(text, 0) + 1
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    for text, count in seen.items():
+        print(f"heapflow: warning: {text}" + (f" ({count} fits)" if count > 1 else ""), file=sys.stderr)
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
@@ -262,30 +525,88 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     out = Path(args.output) if args.output else Path(args.file).with_suffix(".png")
     if out.suffix.lower() != ".png":
         raise OutputFileError(f"-o {str(out)!r}: the figure is written as PNG; give a .png file")
-    print(f"wrote {plot_file(args.file, out)}")
+    try:
+        print(f"wrote {plot_file(args.file, out)}")
+    except ValueError as exc:
+        raise OutputFileError(f"file {args.file!r}: cannot plot: {exc}") from None
     return 0
 
 
+def _units(var: Any) -> str:
+    """`` [units]``, or what the variable is when it has none (a flag, text)."""
+    if "units" in var.attrs:
+        return f" [{var.attrs['units']}]"
+    if "flag_meanings" in var.attrs:
+        values = var.attrs.get("flag_values", [])
+        return (
+            " [flag: "
+            + ", ".join(f"{v} {m}" for v, m in zip(values, str(var.attrs["flag_meanings"]).split(), strict=False))
+            + "]"
+        )
+    if var.dtype.kind in "OUS":
+        return " [text]"
+    return ""
+
+
 def summary(ds: Any, scene: Any) -> str:
-    """A short human summary of a heapflow Dataset."""
+    """A short human summary of a heapflow Dataset (of a sweep: what varies, instead of the base scene's values)."""
+    from .analysis.members import is_sweep, varied
+
+    keys = {v.key: v for v in varied(ds)} if is_sweep(ds) else {}
+
+    def val(key: str, text: str) -> str:
+        return text if key not in keys else f"{text.split(' = ')[0]} = (varied)"
+
+    m, s = scene.material, scene.source
     lines = [
         f"{ds.attrs.get('title', '')}",
-        f"  scene      {scene.name}: {scene.title}",
+        f"  scene      {scene.name}: {scene.title}" + (" (the base scene of the sweep)" if keys else ""),
         f"  made by    {ds.attrs.get('source', '?')} ({ds.attrs.get('product', '?')}); {ds.attrs.get('history', '')}",
-        f"  material   r = {scene.material.restitution:g}, u = {scene.material.trap_energy:g} m, "
-        f"delta = {scene.material.jump_length:g} m, Gamma = {scene.material.gamma:g}",
-        f"  source     Z0 = {scene.source.drop_height:g} m, W = {scene.source.flux:g} m2/s, "
-        f"{scene.source.position}, funnel {scene.source.funnel}, radius {scene.source.radius:g} m",
-        f"  cell       width {scene.cell.width:g} m, {scene.cell.boundary}, nx = {ds.sizes.get('x', '?')}",
+        "  material   "
+        + ", ".join(
+            [
+                val("material.restitution", f"r = {m.restitution:g}"),
+                val("material.trap_energy", f"u = {m.trap_energy:g} m"),
+                val("material.jump_length", f"delta = {m.jump_length:g} m"),
+                val("material.gamma", f"Gamma = {m.gamma:g}"),
+            ]
+        ),
+        "  source     "
+        + ", ".join(
+            [
+                val("source.drop_height", f"Z0 = {s.drop_height:g} m"),
+                val("source.flux", f"W = {s.flux:g} m2/s"),
+                val("source.position", f"position = {s.position}"),
+                val("source.funnel", f"funnel = {s.funnel}"),
+                val("source.radius", f"radius = {s.radius:g} m"),
+            ]
+        ),
+        "  cell       "
+        + ", ".join(
+            [
+                val("cell.width", f"width = {scene.cell.width:g} m"),
+                val("cell.boundary", f"boundary = {scene.cell.boundary}"),
+            ]
+        )
+        + f", nx = {ds.sizes.get('x', '?')}",
     ]
+    if keys:
+        lines.append("  varies     " + str(len(keys)) + " key" + ("s" if len(keys) > 1 else ""))
+        for v in keys.values():
+            shown = ", ".join(f"{x:g}" if isinstance(x, float) else str(x) for x in v.values)
+            units = f" [{v.units}]" if v.units not in ("", "1") else ""
+            lines.append(f"    {v.key} ({v.dim}){units}: {shown}  {v.long_name}")
+        other = [k for k in keys if k.split(".")[0] not in ("material", "source", "cell")]
+        for key in other:  # shown in no line above: say so, the base scene's value is not the members'
+            lines.append(f"    ({key} of the base scene, {scene.get(key)!r}, is not used)")
     if "t" in ds.coords and ds.sizes.get("t", 0):
         t = ds["t"].values
         lines.append(f"  times      {len(t)} snapshots, t = {t[0]:g} .. {t[-1]:g} s")
     lines.append("  variables")
     for name, var in ds.data_vars.items():
         dims = f"({', '.join(map(str, var.dims))})" if var.dims else ""
-        value = f" = {float(var.values):.6g}" if var.ndim == 0 else ""
-        lines.append(f"    {name}{dims}{value} [{var.attrs.get('units', '?')}]  {var.attrs.get('long_name', '')}")
+        value = f" = {float(var.values):.6g}" if var.ndim == 0 and var.dtype.kind in "fiu" else ""
+        lines.append(f"    {name}{dims}{value}{_units(var)}  {var.attrs.get('long_name', '')}")
     if "height" in ds and ds["height"].ndim >= 1:
         h = ds["height"]
         if "t" in h.dims:
@@ -294,7 +615,7 @@ def summary(ds: Any, scene: Any) -> str:
             f"  height     min {float(h.min()):.4g} m, max {float(h.max()):.4g} m, "
             f"relief {float(h.max() - h.min()):.4g} m"
         )
-    if ds.attrs.get("product") == "sweep":
+    if keys:
         sizes = " x ".join(f"{dim} ({ds.sizes[dim]})" for dim in ds["status"].dims)
         lines.append(
             f"  sweep      {ds.attrs['members_total']} members over {sizes}: {ds.attrs['members_done']} done, "
@@ -319,12 +640,50 @@ def summary(ds: Any, scene: Any) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``heapflow`` console script."""
-    from .driver import RunError
-    from .io import OutputFileError
-    from .scene import SceneError
-    from .sweep import SweepError
+    """Entry point of the ``heapflow`` console script.
 
+    Imports only what the command needs (``--help`` and ``scenes`` import neither numpy nor
+    py-pde); a Ctrl-C anywhere, imports included, is one line on stderr and exit status 130.
+    """
+    try:
+        _python_interrupts()
+        return _main(argv)
+    except KeyboardInterrupt:
+        return _interrupted()
+
+
+def _python_interrupts() -> None:
+    """Put Python's Ctrl-C handler (KeyboardInterrupt) back in place of the one the package sets
+    while the console script imports it (``heapflow._interrupted_at_start``)."""
+    import signal
+
+    handler = signal.getsignal(signal.SIGINT)
+    if (
+        getattr(handler, "__name__", "") == "_interrupted_at_start"
+        and getattr(handler, "__module__", "") == __package__
+    ):
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+def _interrupted() -> int:
+    try:
+        print("heapflow: interrupted", file=sys.stderr)
+    except KeyboardInterrupt:  # pragma: no cover - a second Ctrl-C while saying so
+        pass
+    return 130
+
+
+def _loaded(module: str, name: str) -> tuple[type[BaseException], ...]:
+    """The exception class ``heapflow.<module>.<name>`` if that module is imported, else ().
+
+    An error of a module not imported cannot have been raised, so the command line need not
+    import the heavy layers (io, driver, sweep) to recognise their errors."""
+    loaded = sys.modules.get(f"{__package__}.{module}")
+    found = getattr(loaded, name, None)
+    return (found,) if isinstance(found, type) and issubclass(found, BaseException) else ()
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
@@ -340,19 +699,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     try:
         return commands[args.command](args)
-    except (SceneError, OutputFileError, SweepError) as exc:
-        print(f"heapflow: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except RunError as exc:
-        print(f"heapflow: run failed: {exc}", file=sys.stderr)
-        return 1
     except KeyboardInterrupt:
-        print("heapflow: interrupted", file=sys.stderr)
-        return 130
+        return _interrupted()
     except BrokenPipeError:  # the reader went away (heapflow show f.nc | head): not an error of ours
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0
+    except Exception as exc:
+        if isinstance(exc, _loaded("io", "OutputFileError")):  # in the command line's terms: --overwrite
+            print(f"heapflow: error: {exc.cli_message()}", file=sys.stderr)  # type: ignore[attr-defined]
+            return EXIT_BAD_INPUT
+        if isinstance(exc, _loaded("scene", "SceneError") + _loaded("sweep", "SweepError")):
+            print(f"heapflow: error: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        if isinstance(exc, _loaded("driver", "RunError")):
+            print(f"heapflow: run failed: {exc}", file=sys.stderr)
+            return 1
+        raise
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -27,7 +27,8 @@ import xarray as xr
 from .analysis import fit_translation, mass_balance_error, shape_deviation, steady_profile
 from .engines import EngineError, ResumeError, make_engine
 from .io import OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
-from .io.signals import sigterm_as_interrupt
+from .io.signals import deferred_interrupts, sigterm_as_interrupt
+from .model import steady_model
 
 if TYPE_CHECKING:
     from .engines import Engine, Outcome, Snapshot
@@ -94,7 +95,9 @@ def run(
     # sized first (a run too large is refused before it is built); the pde engine checks an explicit step
     engine = make_engine(scene)
     if resume and not engine.resumable:
-        raise OutputFileError(f"--resume: {engine.name} runs are not resumable; run again")
+        raise OutputFileError.naming(
+            lambda option: f"{option('resume')}: {engine.name} runs are not resumable; run again"
+        )
     attrs = global_attributes(scene, f"{engine.title}: {scene.name}", "run")
     if history:
         attrs["history"] = history
@@ -109,7 +112,8 @@ def run(
                 recorded.add(snap)
         except ResumeError as exc:
             sink.abandon(str(sink.nc.getncattr("stop_reason")))
-            raise OutputFileError(f"--resume: {exc}") from None
+            why = str(exc)
+            raise OutputFileError.naming(lambda option: f"{option('resume')}: {why}") from None
     elif path is not None:
         sink = SnapshotFile(path, attrs, engine.grid, engine.names, state_shape=engine.state_shape, overwrite=overwrite)
     else:
@@ -124,7 +128,7 @@ def run(
             if sink.count > count:
                 recorded.add(snap)
                 if bar is not None:
-                    bar.update(snap.progress - bar.n)
+                    _advance(bar, snap)
 
     started = time.perf_counter()
     try:
@@ -151,12 +155,22 @@ def run(
         raise KeyboardInterrupt
     if outcome.interrupted and isinstance(sink, SnapshotFile):
         return xr.load_dataset(sink.abandon(reason), engine="netcdf4")
-    derived = _derived(scene, engine, recorded, outcome)
-    run_attrs = {"stop_reason": reason, **outcome.attrs, "wall_time_seconds": f"{wall:.3f}"}
-    unavailable = [n for n in scene.output.variables if n not in engine.names]
-    if unavailable:
-        run_attrs["unavailable_variables"] = ", ".join(unavailable)
-    return finish_run(sink, engine.grid, derived, {**attrs, **run_attrs})
+    # The engine has finished: a Ctrl-C from here on is held until the file is complete and then
+    # dropped, so a run whose output is written never ends as interrupted (nor leaves a "running" .part).
+    ds: xr.Dataset | None = None
+    try:
+        with deferred_interrupts():
+            derived = _derived(scene, engine, recorded, outcome)
+            run_attrs = {"stop_reason": reason, **outcome.attrs, "wall_time_seconds": f"{wall:.3f}"}
+            unavailable = [n for n in scene.output.variables if n not in engine.names]
+            if unavailable:
+                run_attrs["unavailable_variables"] = ", ".join(unavailable)
+            ds = finish_run(sink, engine.grid, derived, {**attrs, **run_attrs})
+    except KeyboardInterrupt:
+        if ds is None:  # pragma: no cover - the block holds Ctrl-C; only a failure leaves no Dataset
+            raise
+    assert ds is not None
+    return ds
 
 
 def _interrupted_reason(engine: Engine, outcome: Outcome) -> str:
@@ -171,7 +185,25 @@ def _progress_bar(engine: Engine) -> Any:
 
     # disable=None: silent when stderr is not a terminal (logs, CI)
     p = engine.progress
+    if p.unit == "%":  # a fraction of the way (the pde engine's: toward the steady state), no rate
+        return tqdm(
+            total=p.total,
+            desc=p.desc,
+            leave=True,
+            mininterval=0.5,
+            disable=None,
+            bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}{postfix}]",
+        )
     return tqdm(total=p.total, unit=p.unit, desc=p.desc, leave=True, mininterval=0.5, disable=None)
+
+
+def _advance(bar: Any, snap: Snapshot) -> None:
+    """Move the bar to the snapshot's progress (never back) and show its status."""
+    if snap.status:
+        bar.set_postfix_str(snap.status, refresh=False)
+    if snap.progress > bar.n:
+        bar.n = min(snap.progress, bar.total) if bar.total is not None else snap.progress
+    bar.update(0)  # redraws at most every mininterval; the last state is drawn on close
 
 
 def _derived(
@@ -180,6 +212,9 @@ def _derived(
     out: dict[str, tuple[tuple[str, ...], Any]] = {}
     if scene.cell.boundary == "walls" and history.times:
         out["mass_balance_error"] = ((), mass_balance_error(history.times, history.area, scene.source.flux))
+    model = steady_model(scene)  # the analytic constants the results are compared with, for every engine
+    out["analytic_theta_c"] = ((), model.theta_c)
+    out["analytic_xi_plus"] = ((), model.xi_plus)
     if len(history.window) < 2:
         return out
     if engine.steady_window == "detected":

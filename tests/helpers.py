@@ -8,8 +8,14 @@ from pathlib import Path
 
 
 def wait_for_snapshots(part: Path, count: int, proc: subprocess.Popen[str], timeout: float = 120.0) -> None:
-    """Poll the partial file (netCDF-3, readable while it grows) until it holds `count` snapshots."""
+    """Poll the partial file (netCDF-3, readable while it grows) until it holds `count` complete snapshots.
+
+    The record count grows before a record's time is written (the time goes last), so the
+    records are counted as `heapflow.io.complete_records` counts them, as a reader of the file would.
+    """
     import netCDF4
+
+    from heapflow.io import complete_records
 
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -17,7 +23,7 @@ def wait_for_snapshots(part: Path, count: int, proc: subprocess.Popen[str], time
         if part.exists():
             try:
                 with netCDF4.Dataset(part) as nc:
-                    if len(nc.dimensions["t"]) >= count:
+                    if complete_records(nc["t"][:]) >= count:
                         return
             except (OSError, KeyError, RuntimeError):
                 pass  # created but not yet through its header

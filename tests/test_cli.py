@@ -3,6 +3,7 @@ with the installed console script run as a user would, in a subprocess, by two s
 
 from __future__ import annotations
 
+import pickle
 import shutil
 import subprocess
 import sys
@@ -134,3 +135,122 @@ def test_malformed_scene_file(cli, tmp_path: Path) -> None:
 def test_show_refuses_non_netcdf(cli, tmp_path: Path) -> None:
     (tmp_path / "x.nc").write_text("hello")
     cli("show", "x.nc", cwd=tmp_path).assert_refused("not a readable netCDF file")
+
+
+# --------------------------------------------------------------------------
+# scenes --show, scene files with a base, list values in the comma form
+# --------------------------------------------------------------------------
+
+
+def test_scenes_show_prints_a_builtin_as_written_and_resolved(cli, tmp_path: Path) -> None:
+    from heapflow import load_scene, scene_of
+    from heapflow.scene import scene_from_toml
+
+    builtin = Path(__file__).parents[1] / "heapflow" / "scene" / "builtin"
+    shown = cli("scenes", "--show", "lead-beads")
+    assert shown.returncode == 0 and shown.stderr == "", shown.stderr
+    assert shown.stdout == (builtin / "lead-beads.toml").read_text()
+    # it is a scene to start from: saved and loaded it is the built-in
+    (tmp_path / "copy.toml").write_text(shown.stdout)
+    assert load_scene(tmp_path / "copy.toml").to_toml() == load_scene("lead-beads").to_toml()
+    # a file that starts from it, and the complete scene it resolves to (as an output file stores it)
+    (tmp_path / "mine.toml").write_text('base = "lead-beads"\n[material]\nrestitution = 0.6\n')
+    resolved = cli("scenes", "--show", "mine.toml", "--resolved", cwd=tmp_path)
+    assert resolved.returncode == 0, resolved.stderr
+    assert "base" not in resolved.stdout and "restitution = 0.6\n" in resolved.stdout and "max_steps" in resolved.stdout
+    assert scene_from_toml(resolved.stdout).material == load_scene("lead-beads", {"material.restitution": 0.6}).material
+    steady = cli("steady", "mine.toml", "-o", "m.nc", cwd=tmp_path)
+    assert steady.returncode == 0, steady.stderr
+    with xr.open_dataset(tmp_path / "m.nc") as ds:
+        assert ds.attrs["scene"] == resolved.stdout and "base" not in ds.attrs["scene"]
+        assert scene_of(ds).material.restitution == 0.6
+
+
+@pytest.mark.parametrize(
+    ("args", "fragment"),
+    [
+        (("scenes", "--show", "copper-beads"), "no built-in scene of that name; built-in scenes: glass-beads"),
+        (("scenes", "--resolved"), "--resolved: goes with --show SCENE"),
+        (("steady", "cycle.toml"), "closes a cycle (cycle.toml -> cycle.toml)"),
+    ],
+)
+def test_scenes_show_and_base_refusals(cli, tmp_path: Path, args: tuple[str, ...], fragment: str) -> None:
+    (tmp_path / "cycle.toml").write_text('base = "cycle.toml"\n')
+    cli(*args, cwd=tmp_path).assert_refused(fragment)
+
+
+def test_set_takes_a_list_in_the_comma_form(cli, tmp_path: Path) -> None:
+    for value, expected in (("height,energy", '["height", "energy"]'), ("height", '["height"]')):
+        proc = cli(
+            "steady", "lead-beads", "--set", f"output.variables={value}", "-o", "s.nc", "--overwrite", cwd=tmp_path
+        )
+        assert proc.returncode == 0, proc.stderr
+        with xr.open_dataset(tmp_path / "s.nc") as ds:
+            assert f"variables = {expected}\n" in ds.attrs["scene"]
+    refused = cli("steady", "lead-beads", "--set", "output.variables=height,heat", cwd=tmp_path)
+    refused.assert_refused("output.variables: got ['height', 'heat']; allowed: a non-empty list")
+    assert '["height", "energy"] (or height,energy in --set)' in refused.stderr
+
+
+# --------------------------------------------------------------------------
+# an output error names what to do in the caller's terms: flags here, arguments from Python
+# --------------------------------------------------------------------------
+
+
+def test_output_errors_name_flags_on_the_command_line_and_arguments_from_python(cli, tmp_path: Path) -> None:
+    from heapflow import OutputFileError, load_scene, run, sweep
+
+    scene = load_scene("lead-beads", {"numerics.nx": 20, "numerics.t_end": 30.0})
+    small = ("--set", "numerics.nx=20", "--set", "numerics.t_end=30", "--quiet")
+    (tmp_path / "done.nc").write_text("a finished run")
+    (tmp_path / "cut.nc.part").write_text("an interrupted run")
+    assert cli("steady", "lead-beads", "-o", "s.nc", cwd=tmp_path).returncode == 0
+    cases = [  # (command line, Python call, the flag's message, the argument's message)
+        (
+            ("run", "lead-beads", "-o", "done.nc", *small),
+            lambda: run(scene, tmp_path / "done.nc"),
+            "exists; pass --overwrite to replace it, or give -o NEW.nc to keep it",
+            "exists; pass overwrite=True to replace it, or give another path to keep it",
+        ),
+        (
+            ("run", "lead-beads", "-o", "cut.nc", *small),
+            lambda: run(scene, tmp_path / "cut.nc"),
+            "pass --resume to continue it or --overwrite to start again",
+            "pass resume=True to continue it or overwrite=True to start again",
+        ),
+        (
+            ("run", "lead-beads", "-o", "new.nc", "--resume", *small),
+            lambda: run(scene, tmp_path / "new.nc", resume=True),
+            "--resume: no interrupted run at",
+            "resume=True: no interrupted run at",
+        ),
+        (
+            ("run", "lead-beads", "-o", "new.nc", "--resume", "--set", "engine=automaton", "--quiet"),
+            lambda: run(load_scene("lead-beads", {"engine": "automaton"}), tmp_path / "new.nc", resume=True),
+            "--resume: automaton runs are not resumable",
+            "resume=True: automaton runs are not resumable",
+        ),
+        (
+            ("steady", "lead-beads", "-o", "s.nc"),
+            None,
+            "exists; pass --overwrite to replace it, or give -o NEW.nc to keep it",
+            None,
+        ),
+        (
+            ("sweep", "lead-beads", "--vary", "source.drop_height=0.01,0.02", "-o", "s.nc", *small),
+            lambda: sweep(scene, {"source.drop_height": [0.01, 0.02]}, tmp_path / "s.nc", progress=False),
+            "holds another sweep or file; pass --overwrite to replace it, or give -o NEW.nc",
+            "holds another sweep or file; pass overwrite=True to replace it, or give another path",
+        ),
+    ]
+    for args, call, flag_text, argument_text in cases:
+        cli(*args, cwd=tmp_path).assert_refused(flag_text)
+        if call is None:
+            continue
+        with pytest.raises(OutputFileError) as info:
+            call()
+        assert argument_text in str(info.value), str(info.value)
+        assert "--" not in str(info.value) and info.value.cli_message().count("--") >= 1
+        again = pickle.loads(pickle.dumps(info.value))  # as dask carries it from a worker: both renderings
+        assert (str(again), again.cli_message()) == (str(info.value), info.value.cli_message())
+    assert (tmp_path / "done.nc").read_text() == "a finished run"  # nothing was replaced

@@ -303,3 +303,113 @@ def test_parse_override(text: str, expected: tuple[str, object]) -> None:
 def test_parse_override_needs_an_equals_sign() -> None:
     with pytest.raises(SceneError, match="KEY=VALUE"):
         parse_override("material.restitution")
+
+
+# --------------------------------------------------------------------------
+# list-valued keys in the comma form (--set output.variables=height,energy)
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("output.variables=height,energy", ["height", "energy"]),
+        ("output.variables=height", ["height"]),
+        ("output.variables= height , slope ", ["height", "slope"]),
+        ('output.variables="height","energy"', ["height", "energy"]),
+        ('output.variables=["height", "energy"]', ["height", "energy"]),
+    ],
+)
+def test_every_list_valued_key_takes_the_comma_form(text: str, expected: list[str]) -> None:
+    key, value = parse_override(text)
+    assert (key, value) == ("output.variables", expected)
+    assert load_scene("lead-beads", {key: value}).output.variables == tuple(expected)
+    list_keys = [f"{s}.{k}" for s, specs in SCHEMA.items() for k, spec in specs.items() if spec.kind == "list[str]"]
+    assert list_keys == ["output.variables"]  # every list-valued key: the comma form is the kind's, not the key's
+    # a value that is not a list stays what it was for every other key (the sweep's --vary reads these)
+    assert parse_value("height,energy") == "height,energy" and parse_value("0.5") == 0.5
+
+
+def test_a_refused_list_shows_both_forms() -> None:
+    with pytest.raises(SceneError) as info:
+        load_scene("lead-beads", {"output.variables": list(parse_override("output.variables=height,heat")[1])})
+    message = str(info.value)
+    assert message.startswith("output.variables: got ['height', 'heat']; allowed: a non-empty list without repeats")
+    assert '["height", "energy"]' in message and "height,energy in --set" in message
+    with pytest.raises(SceneError, match="got 'height'"):  # a bare string in a file or from Python is no list
+        load_scene("lead-beads", {"output.variables": "height"})
+
+
+def test_parse_override_refuses_an_unknown_key() -> None:
+    with pytest.raises(SceneError, match=r"^output.variable: unknown key; allowed keys in \[output\]"):
+        parse_override("output.variable=height")
+
+
+# --------------------------------------------------------------------------
+# base: a scene file that starts from another scene
+# --------------------------------------------------------------------------
+
+
+def test_a_scene_file_starts_from_a_builtin_and_stores_the_complete_scene(tmp_path: Path) -> None:
+    path = _write(tmp_path, 'base = "lead-beads"\ntitle = "mine"\n[material]\nrestitution = 0.6\n')
+    scene = load_scene(path)
+    lead = load_scene("lead-beads")
+    assert scene.name == str(path) and scene.title == "mine"
+    assert scene.material.restitution == 0.6 and scene.material.gamma == lead.material.gamma
+    assert scene.numerics == lead.numerics and scene.description == lead.description
+    stored = scene.to_toml()
+    assert (
+        "base" not in stored.split("[")[0]
+        and stored == lead.with_overrides({"material.restitution": 0.6, "title": "mine"}).to_toml()
+    )
+    assert scene_from_toml(stored) == dataclasses.replace(scene, name="<string>")
+    # overrides come last, over the base and the file
+    assert load_scene(path, {"material.restitution": 0.7}).material.restitution == 0.7
+
+
+def test_a_base_is_a_path_relative_to_the_file_and_bases_chain(tmp_path: Path) -> None:
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "a.toml").write_text('base = "glass-beads"\n[numerics]\nnx = 60\n')
+    (tmp_path / "sub" / "b.toml").write_text('base = "../a.toml"\n[source]\ndrop_height = 0.02\n')
+    scene = load_scene(tmp_path / "sub" / "b.toml")
+    glass = load_scene("glass-beads")
+    assert scene.numerics.nx == 60 and scene.source.drop_height == 0.02
+    assert scene.source.position == glass.source.position and scene.material == glass.material
+
+
+@pytest.mark.parametrize(
+    ("files", "fragment"),
+    [
+        ({"a.toml": 'base = "a.toml"\n'}, "closes a cycle (a.toml -> a.toml)"),
+        (
+            {"a.toml": 'base = "b.toml"\n', "b.toml": 'base = "./a.toml"\n'},
+            "closes a cycle (a.toml -> b.toml -> a.toml)",
+        ),
+        ({"a.toml": "base = 3\n"}, "base: got 3; allowed: a built-in scene name (glass-beads, lead-beads)"),
+        ({"a.toml": 'base = "copper-beads"\n'}, "scene 'copper-beads': no built-in scene of that name"),
+        ({"a.toml": 'base = "gone.toml"\n'}, "not found"),
+        ({"a.toml": 'base = "lead-beads"\n[material]\ngama = 0.1\n'}, "material.gama: unknown key"),
+        ({"a.toml": 'base = "lead-beads"\n[material]\nrestitution = 2.0\n'}, "material.restitution: got 2.0"),
+        ({"a.toml": 'base = "b.toml"\n', "b.toml": "[material\n"}, "malformed TOML"),
+    ],
+)
+def test_bad_bases_refused_in_one_line(tmp_path: Path, files: dict[str, str], fragment: str) -> None:
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+    with pytest.raises(SceneError) as info:
+        load_scene(tmp_path / "a.toml")
+    message = str(info.value).replace(str(tmp_path) + "/", "")
+    assert fragment in message and "\n" not in message, message
+
+
+def test_base_is_only_a_file_key() -> None:
+    with pytest.raises(SceneError, match="must be dotted"):
+        load_scene("lead-beads", {"base": "glass-beads"})
+    assert "base" not in TOP_LEVEL and "base" not in load_scene("lead-beads").to_dict()
+
+
+def test_scene_text_is_the_builtin_file_as_written() -> None:
+    from heapflow.scene import scene_text
+
+    assert scene_text("lead-beads") == LEAD_TOML
+    assert scene_from_toml(scene_text("glass-beads")).to_toml() == load_scene("glass-beads").to_toml()

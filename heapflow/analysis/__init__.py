@@ -3,17 +3,20 @@
 ``heapflow.analysis.plotting`` (the only module that imports matplotlib) is not imported here.
 """
 
-from .fitting import detect_dip, fit_profile, paper_form
+from .fitting import FitWarning, detect_dip, fit_profile, fitted_curve, oscillating_form, paper_form
 from .steady import steady_dataset, steady_profile
 from .translation import Translation, comoving_shape, fit_translation, mass_balance_error, shape_deviation
 
 __all__ = [
+    "FitWarning",
     "Translation",
     "comoving_shape",
     "detect_dip",
     "fit_profile",
     "fit_translation",
+    "fitted_curve",
     "mass_balance_error",
+    "oscillating_form",
     "paper_form",
     "shape_deviation",
     "steady_dataset",

@@ -54,7 +54,8 @@ class Snapshot:
     ``height``: the height on the whole cell grid, for the driver's history (whatever
     ``output.variables`` holds); ``state``: the full state a resumable engine continues
     from (``model_state`` in the partial file), else None; ``progress``: how far the run
-    is, in :attr:`Progress.unit`.
+    is, in :attr:`Progress.unit` (the bar never moves back); ``status``: a short text the
+    progress bar shows beside it (the pde engine's translation residual), or "".
     """
 
     t: float
@@ -62,6 +63,7 @@ class Snapshot:
     height: NDArray[np.float64]
     state: NDArray[np.float64] | None = None
     progress: float = 0.0
+    status: str = ""
 
 
 #: The driver's callback: takes one snapshot (to the sink, the history, the progress bar).
@@ -86,7 +88,12 @@ class Outcome:
 
 @dataclass(frozen=True)
 class Progress:
-    """The progress bar's scale: ``total`` in ``unit``, titled ``desc``."""
+    """The progress bar's scale: ``total`` in ``unit``, titled ``desc``.
+
+    ``unit = "%"`` (the pde engine: the way to the steady state, see
+    :meth:`heapflow.engines.pde.trackers.SteadyTranslationTracker.fraction`) draws a bar of
+    percentages with no rate; a run that ends as planned (steady, or its ceiling) ends at ``total``.
+    """
 
     total: float
     unit: str

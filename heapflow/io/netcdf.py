@@ -13,6 +13,7 @@ from __future__ import annotations
 import datetime as _dt
 import os
 import tempfile
+from collections.abc import Callable
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,7 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0+unknown"
 
 __all__ = [
+    "OPTIONS",
     "OutputFileError",
     "__version__",
     "annotate",
@@ -37,6 +39,7 @@ __all__ = [
     "global_attributes",
     "history_line",
     "open_output",
+    "output_exists",
     "output_folder",
     "partial_path",
     "scene_of",
@@ -49,8 +52,51 @@ REFERENCE = (
 )
 
 
+#: The options an output error may tell the user to give, as each interface names them: the
+#: argument of the Python call (``heapflow.run(..., overwrite=True)``) and the command-line flag.
+#: The one place that decides: :meth:`OutputFileError.naming` builds a message in both terms.
+OPTIONS: dict[str, tuple[str, str]] = {
+    "overwrite": ("overwrite=True", "--overwrite"),
+    "resume": ("resume=True", "--resume"),
+    "output": ("another path", "-o NEW.nc"),
+}
+
+
 class OutputFileError(ValueError):
-    """A file that is missing, unreadable, corrupt or not written by heapflow."""
+    """A file that is missing, unreadable, corrupt or not written by heapflow.
+
+    ``str(exc)`` is the message in the Python API's terms (``pass overwrite=True``); a message
+    that names an option also carries the command line's (``pass --overwrite``), which
+    :meth:`cli_message` gives and the ``heapflow`` command prints.
+    """
+
+    def __init__(self, message: str, *, cli: str | None = None) -> None:
+        super().__init__(message)
+        self.cli = message if cli is None else cli
+
+    def __reduce__(self) -> tuple[Any, ...]:  # pickled across dask like any exception, both messages kept
+        return (type(self), (str(self),), {"cli": self.cli})
+
+    def cli_message(self) -> str:
+        """The message in the command line's terms (flags instead of Python arguments)."""
+        return self.cli
+
+    @classmethod
+    def naming(cls, message: Callable[[Callable[[str], str]], str]) -> OutputFileError:
+        """The error whose ``message(option)`` names options by :data:`OPTIONS`' keys, e.g.
+        ``lambda option: f"... pass {option('overwrite')} to replace it"``: rendered once with the
+        Python names and once with the flags."""
+        return cls(message(lambda name: OPTIONS[name][0]), cli=message(lambda name: OPTIONS[name][1]))
+
+
+def output_exists(path: Path) -> OutputFileError:
+    """The refusal of an output that is there already: heapflow never replaces a result unasked."""
+    return OutputFileError.naming(
+        lambda option: (
+            f"output {str(path)!r}: exists; pass {option('overwrite')} to replace it, "
+            f"or give {option('output')} to keep it"
+        )
+    )
 
 
 def history_line(command: str) -> str:

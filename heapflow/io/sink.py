@@ -14,6 +14,7 @@ from .netcdf import (
     annotate,
     complete_records,
     declared_attributes,
+    output_exists,
     output_folder,
     partial_path,
     write_netcdf,
@@ -31,6 +32,11 @@ __all__ = ["TIME_SERIES", "SnapshotFile", "SnapshotMemory", "finish_run"]
 
 #: Output variables that are time series of one value (the rest are fields on x).
 TIME_SERIES = ("drop_height",)
+
+
+def _resume_error(message: str) -> OutputFileError:
+    """A refused resume: "resume=True: ..." from Python, "--resume: ..." on the command line."""
+    return OutputFileError.naming(lambda option: f"{option('resume')}: {message}")
 
 
 class SnapshotFile:
@@ -62,11 +68,13 @@ class SnapshotFile:
         output_folder(self.path)
         if not overwrite:
             if self.path.exists():
-                raise OutputFileError(f"output {str(self.path)!r}: exists; pass --overwrite to replace it")
+                raise output_exists(self.path)
             if self.part.exists():
-                raise OutputFileError(
-                    f"output {str(self.path)!r}: an interrupted run left {str(self.part)!r}; "
-                    "pass --resume to continue it or --overwrite to start again"
+                raise OutputFileError.naming(
+                    lambda option: (
+                        f"output {str(self.path)!r}: an interrupted run left {str(self.part)!r}; "
+                        f"pass {option('resume')} to continue it or {option('overwrite')} to start again"
+                    )
                 )
         try:
             self.nc = netCDF4.Dataset(self.part, "w", format="NETCDF3_64BIT_OFFSET")
@@ -106,23 +114,23 @@ class SnapshotFile:
         self.part = partial_path(self.path)
         if not self.part.is_file():
             if self.path.is_file():
-                raise OutputFileError(f"--resume: {str(self.path)!r} is a finished run; there is nothing to resume")
-            raise OutputFileError(f"--resume: no interrupted run at {str(self.part)!r}")
+                raise _resume_error(f"{str(self.path)!r} is a finished run; there is nothing to resume")
+            raise _resume_error(f"no interrupted run at {str(self.part)!r}")
         try:
             self.nc = netCDF4.Dataset(self.part, "a")
         except OSError as exc:
-            raise OutputFileError(f"--resume: {str(self.part)!r} is not a readable netCDF file ({exc})") from None
+            raise _resume_error(f"{str(self.part)!r} is not a readable netCDF file ({exc})") from None
         nc = self.nc
         if "scene" not in nc.ncattrs() or "model_state" not in nc.variables:
             nc.close()
-            raise OutputFileError(f"--resume: {str(self.part)!r} is not a partial heapflow run")
+            raise _resume_error(f"{str(self.part)!r} is not a partial heapflow run")
         if nc.getncattr("scene") != scene_toml:
             nc.close()
-            raise OutputFileError(f"--resume: {str(self.part)!r} was written for another scene; give that scene")
+            raise _resume_error(f"{str(self.part)!r} was written for another scene; give that scene")
         self.count = complete_records(nc["t"][:])  # later records were cut short; they get overwritten
         if self.count == 0:
             nc.close()
-            raise OutputFileError(f"--resume: {str(self.part)!r} holds no snapshot")
+            raise _resume_error(f"{str(self.part)!r} holds no snapshot")
         self.names = tuple(
             name
             for name, var in nc.variables.items()

@@ -25,35 +25,38 @@ class Variable:
 
 VARIABLES: dict[str, Variable] = {
     # coordinates
-    "x": Variable("m", "position across the cell", "cell centre, 0 at the left wall"),
+    "x": Variable("m", "position x", "position across the cell: cell centre, 0 at the left wall"),
     "distance": Variable("m", "distance from the source", "|x - x_source|; the source is at the centre or x = 0"),
     "t": Variable("s", "simulation time", "time since pouring started"),
     # fields
     "height": Variable(
         "m",
-        "height of the heap surface",
-        "transient run: above the floor of the cell; analytic steady profile: relative to the surface at the source",
+        "surface height",
+        "height of the heap surface; transient run: above the floor of the cell; analytic steady profile: relative to "
+        "the surface at the source",
     ),
     "energy": Variable(
         "m",
-        "kinetic energy per unit weight of the flowing grains",
-        "e / (m g); equals the drop height Z0 at the source and tends to the trap energy u",
+        "energy per unit weight",
+        "kinetic energy of the flowing grains per unit weight, e / (m g); equals the drop height Z0 at the source and "
+        "tends to the trap energy u",
     ),
     "slope": Variable(
         "1",
-        "downhill surface slope away from the source",
-        "-dh/d(distance) = gamma / delta; tends to theta_c",
+        "downhill slope",
+        "surface slope away from the source, -dh/d(distance) = gamma / delta; tends to theta_c",
     ),
     "critical_slope": Variable(
         "1",
-        "critical slope set by the energy field",
-        "g / delta (g / delta(e) with energy-dependent jumps); the surface flows where it is steeper than this "
+        "critical slope",
+        "set by the energy field: g / delta (g / delta(e) with energy-dependent jumps); the surface flows where it is "
+        "steeper than this "
         "(transient model)",
     ),
     "drop_height": Variable(
         "m",
-        "fall height of the grains onto the heap top",
-        "Z0(t) = Z0 - h(source, t) for a fixed funnel",
+        "fall height Z0(t)",
+        "fall height of the grains onto the heap top: Z0(t) = Z0 - h(source, t) for a fixed funnel",
     ),
     "model_state": Variable(
         "m",
@@ -64,13 +67,16 @@ VARIABLES: dict[str, Variable] = {
     # derived results of a run
     "translation_speed": Variable(
         "m s-1",
-        "speed at which the steady profile rises",
-        "least-squares c of h(x, t) = H(x) + c t over the steady window; W / width in a closed cell",
+        "rise speed",
+        "speed at which the steady profile rises: least-squares c of h(x, t) = H(x) + c t over the steady window; W / "
+        "width in a closed cell",
     ),
     "steady_shape": Variable(
-        "m", "co-moving steady shape of the heap", "H(x) - mean(H) of the least-squares rigid translation"
+        "m", "steady shape", "co-moving steady shape of the heap: H(x) - mean(H) of the least-squares rigid translation"
     ),
-    "steady_time": Variable("s", "time at which the state became steady", "first of the steady checks in a row"),
+    "steady_time": Variable(
+        "s", "steady time", "time at which the state became steady: the first of the steady checks in a row"
+    ),
     "translation_residual": Variable(
         "1",
         "misfit of the rigid translation",
@@ -79,10 +85,23 @@ VARIABLES: dict[str, Variable] = {
     "mass_balance_error": Variable(
         "1", "relative error of the mass balance", "max over t of |integral of h dx - W t| / (W t_end); closed cells"
     ),
+    "analytic_theta_c": Variable(
+        "1",
+        "analytic angle of repose theta_c of the scene",
+        "of the scene's steady model, as in the steady profile: (1 - r) u / (r delta) (delta(u) with "
+        "energy-dependent jumps); what the fitted theta_c of steady_shape is compared with",
+    ),
+    "analytic_xi_plus": Variable(
+        "m",
+        "analytic slow decay length xi_+ of the scene",
+        "of the scene's steady model, as in the steady profile: -delta / Re(lambda_+); what the fitted xi of "
+        "steady_shape is compared with",
+    ),
     "deviation_from_analytic": Variable(
         "1",
-        "deviation of the steady shape from the analytic profile",
-        "max |steady_shape - steady profile| / its relief, both means removed; the closed form, or the "
+        "deviation from the analytic profile",
+        "of the steady shape: max |steady_shape - steady profile| / its relief, both means removed; the closed form, "
+        "or the "
         "numerical profile for material.jump_law = energy; finite mobility and grid",
     ),
     # a sweep: one value per member, along a dimension per varied scene key
@@ -104,9 +123,9 @@ VARIABLES: dict[str, Variable] = {
     ),
     "member_wall_time": Variable("s", "wall time of the member's run", "on its worker, loading the scene included"),
     # constants of the steady model
-    "theta_c": Variable("1", "angle of repose (asymptotic slope)", "theta_c = (1 - r) u / (r delta)"),
-    "xi_plus": Variable("m", "decay length of the slow relaxation mode", "xi_+ = -delta / Re(lambda_+)"),
-    "xi_minus": Variable("m", "decay length of the fast relaxation mode", "xi_- = -delta / Re(lambda_-)"),
+    "theta_c": Variable("1", "angle of repose theta_c", "the asymptotic slope, theta_c = (1 - r) u / (r delta)"),
+    "xi_plus": Variable("m", "slow decay length xi_+", "of the slow relaxation mode: xi_+ = -delta / Re(lambda_+)"),
+    "xi_minus": Variable("m", "fast decay length xi_-", "of the fast relaxation mode: xi_- = -delta / Re(lambda_-)"),
     "eigenvalue_plus_real": Variable(
         "1",
         "real part of the eigenvalue lambda_+ of the relaxation matrix",
@@ -126,38 +145,65 @@ VARIABLES: dict[str, Variable] = {
     "wavelength": Variable(
         "m", "wavelength of the oscillatory relaxation", "2 pi delta / Im(lambda_+); complex regime only"
     ),
-    # a fit of the paper's profile form h = A - theta_c x - theta_c xi exp(-x/xi) (heapflow.fit_profile;
-    # its theta_c is the angle of repose above; each parameter also has <name>_stderr, its standard error)
+    # a fit of the paper's profile form h = A - theta_c x - theta_c xi exp(-x/xi), or of the complex regime's
+    # h = A - theta_c x + B exp(-x/xi) cos(2 pi x / wavelength + phi) (heapflow.fit_profile; its theta_c is the
+    # angle of repose above, its wavelength the wavelength above; each parameter also has <name>_stderr, its
+    # standard error)
     "xi": Variable(
         "m",
-        "relaxation length xi of the paper's profile form",
-        "h = A - theta_c x - theta_c xi exp(-x/xi): the slope theta_c (1 - exp(-x/xi)) relaxes to theta_c over xi",
+        "relaxation length xi",
+        "of the paper's profile form h = A - theta_c x - theta_c xi exp(-x/xi): the slope theta_c (1 - exp(-x/xi)) "
+        "relaxes to theta_c over xi; "
+        "in the oscillating form the decay length of the envelope B exp(-x/xi), the model's xi_+ = xi_-",
     ),
     "amplitude": Variable(
         "m",
-        "amplitude A of the paper's profile form",
-        "where the tail's straight line A - theta_c x meets the fit's origin (the source, or the rim of a dip)",
+        "amplitude A",
+        "of the paper's profile form h = A - theta_c x - theta_c xi exp(-x/xi): where the tail's straight line A - "
+        "theta_c x meets the fit's origin (the source, or the rim of a dip)",
     ),
     "fit_rms": Variable(
-        "m", "root mean square residual of the fit", "of the profile against the fitted form, over the points fitted"
+        "m",
+        "rms residual of the fit",
+        "root mean square, of the profile against the fitted form, over the points fitted",
+    ),
+    "fit_misfit": Variable(
+        "1",
+        "misfit of the fit: rms residual over the relief of the fitted points",
+        "fit_rms / (max - min of the profile over the points fitted); fit_profile warns above 1e-2",
+    ),
+    "oscillation_amplitude": Variable(
+        "m",
+        "amplitude B of the damped oscillation of the oscillating profile form",
+        "h = A - theta_c x + B exp(-x/xi) cos(2 pi x / wavelength + phi), B >= 0, at the fit's origin",
+    ),
+    "oscillation_phase": Variable(
+        "rad",
+        "phase phi of the damped oscillation of the oscillating profile form",
+        "h = A - theta_c x + B exp(-x/xi) cos(2 pi x / wavelength + phi), -pi < phi <= pi, x from the fit's origin",
     ),
     "fit_start": Variable(
         "m",
-        "distance from the source where the fit starts (exclusion zone and dip)",
-        "the larger of fit_profile's exclude and the rim's distance dip_extent",
+        "start of the fit",
+        "distance from the source where the fit starts (exclusion zone and dip): the larger of fit_profile's exclude "
+        "and the rim's distance dip_extent",
     ),
     "fit_points": Variable(
         "1", "number of points fitted", "profile points from fit_start on; the two sides of a centre pour averaged"
     ),
     "fit_origin": Variable(
         "m",
-        "distance from the source where the fitted x is 0: the source, or the rim of a dip",
-        "dip_extent: beyond a dip the surface is level at the rim, as the form assumes at its origin",
+        "origin of the fitted x",
+        "distance from the source where the fitted x is 0: the source, or the rim of a dip (dip_extent); beyond a dip "
+        "the surface is level at the rim, as the form assumes at its origin",
     ),
     "dip_depth": Variable(
         "m",
-        "height of the rim above the surface next to the source",
-        "0 when the top is at the source or the rim stands less than 1 % of the relief above it",
+        "depth of the central dip",
+        "height of the rim above the surface next to the source; 0 when the top is at the source or the rim stands "
+        "less than 1 % of the relief above it",
     ),
-    "dip_extent": Variable("m", "distance of the rim from the source", "0 without a central dip"),
+    "dip_extent": Variable(
+        "m", "distance of the rim", "distance of the rim of the central dip from the source; 0 without a dip"
+    ),
 }

@@ -7,6 +7,7 @@ holds, :mod:`.scene` the Scene, its loading, TOML and the one parser of override
 
 from .resources import OutputSize, check_resources
 from .scene import (
+    BASE,
     SCHEMA,
     SECTIONS,
     TOP_LEVEL,
@@ -17,6 +18,7 @@ from .scene import (
     parse_override,
     parse_value,
     scene_from_toml,
+    scene_text,
 )
 from .schema import KeySpec, SceneError, check_value
 from .sections import (
@@ -35,6 +37,7 @@ from .sections import (
 )
 
 __all__ = [
+    "BASE",
     "ENGINES",
     "JUMP_LAWS",
     "OUTPUT_FIELDS",
@@ -62,4 +65,5 @@ __all__ = [
     "parse_override",
     "parse_value",
     "scene_from_toml",
+    "scene_text",
 ]

@@ -3,7 +3,9 @@
 A scene is a TOML file with the sections ``[material]``, ``[source]``, ``[cell]``,
 ``[numerics]`` and ``[output]`` (plus the optional top-level strings ``title`` and
 ``description``).  SI units throughout (m, s); energies per unit weight are
-heights in m, as in the paper after dividing by ``m g``.
+heights in m, as in the paper after dividing by ``m g``.  A file may start from another
+scene with the top-level ``base = "lead-beads"`` (a built-in name, or a path relative to
+the file) and set only what it changes; the loaded scene is complete, without ``base``.
 
 Built-in scenes ship in ``heapflow/scene/builtin/*.toml`` and are named by their file
 stem.  Every key is declared once, as a typed field of its section's dataclass
@@ -32,6 +34,7 @@ from .schema import KeySpec, SceneError, check_value, choice, key_specs, text
 from .sections import JUMP_LAWS, Automaton, Cell, Dynamics, Engine, Material, Numerics, Output, Source
 
 __all__ = [
+    "BASE",
     "SCHEMA",
     "SECTIONS",
     "TOP_LEVEL",
@@ -45,6 +48,7 @@ __all__ = [
     "parse_override",
     "parse_value",
     "scene_from_toml",
+    "scene_text",
 ]
 
 
@@ -162,7 +166,7 @@ def _build(data: Mapping[str, Any], name: str) -> Scene:
         raise SceneError(name, "a scene must be a TOML table")
     for key in data:
         if key not in SCHEMA and key not in TOP_LEVEL:
-            allowed = ", ".join([*TOP_LEVEL, *(f"[{s}]" for s in SCHEMA)])
+            allowed = ", ".join([BASE, *TOP_LEVEL, *(f"[{s}]" for s in SCHEMA)])
             raise SceneError(key, f"unknown key or section; allowed at top level: {allowed}")
     top: dict[str, Any] = {}
     for key, spec in TOP_LEVEL.items():
@@ -263,22 +267,31 @@ def _apply_overrides(data: dict[str, Any], overrides: Mapping[str, Any]) -> None
             data.setdefault(section, {})[key] = value
 
 
-def parse_value(raw: str) -> Any:
-    """A command-line value: a TOML value (``0.6``, ``400``, ``"side"``, ``["height"]``), else a bare string."""
+def parse_value(raw: str, spec: KeySpec | None = None) -> Any:
+    """A command-line value: a TOML value (``0.6``, ``400``, ``"side"``, ``["height"]``), else a bare string.
+
+    For a list-valued key (``spec.kind == "list[str]"``) a value that is not a TOML list is the comma
+    form, ``height,energy`` (one item, ``height``, is a list of one), each item read like a value.
+    The sweep's ``--vary`` reads its values without a spec: it varies no list.
+    """
     raw = raw.strip()
     try:
-        return tomllib.loads(f"v = {raw}")["v"]
+        value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
-        return raw
+        value = raw
+    if spec is not None and spec.kind == "list[str]" and not isinstance(value, list):
+        return [parse_value(item) for item in raw.split(",")]
+    return value
 
 
 def parse_override(text: str) -> tuple[str, Any]:
-    """Parse a command-line ``KEY=VALUE``; VALUE is read by :func:`parse_value`."""
+    """Parse a command-line ``KEY=VALUE``; VALUE is read by :func:`parse_value` for the key's kind
+    (an unknown key is refused as by :func:`key_spec`)."""
     key, sep, raw = text.partition("=")
     key = key.strip()
     if not sep or not key:
         raise SceneError(text, "an override must look like KEY=VALUE, e.g. material.restitution=0.6")
-    return key, parse_value(raw)
+    return key, parse_value(raw, key_spec(key))
 
 
 # --------------------------------------------------------------------------
@@ -296,11 +309,16 @@ def builtin_scenes() -> dict[str, str]:
     return out
 
 
+def _is_builtin_name(name_or_path: str | Path) -> bool:
+    """A string without a "/" and without ".toml" names a built-in scene; anything else is a path."""
+    return isinstance(name_or_path, str) and "/" not in name_or_path and not name_or_path.endswith(".toml")
+
+
 def _read_source(name_or_path: str | Path) -> tuple[str, str, str]:
     """Return (name, origin, text) of a built-in scene or a TOML file."""
     text_name = str(name_or_path)
     builtin = resources.files("heapflow.scene.builtin").joinpath(f"{text_name}.toml")
-    if isinstance(name_or_path, str) and "/" not in text_name and not text_name.endswith(".toml"):
+    if _is_builtin_name(name_or_path):
         if builtin.is_file():
             return text_name, f"built-in scene {text_name}", builtin.read_text(encoding="utf-8")
         raise SceneError(
@@ -326,10 +344,78 @@ def _parse_toml(text: str, origin: str) -> dict[str, Any]:
         raise SceneError(origin, f"malformed TOML ({str(exc).splitlines()[0]})") from None
 
 
+def scene_text(name_or_path: str | Path) -> str:
+    """The TOML text of a built-in scene (``heapflow scenes --show NAME``) or of a scene file, as written."""
+    return _read_source(name_or_path)[2]
+
+
+#: The top-level key of a scene file that names the scene it starts from.
+BASE = "base"
+
+
+def _identity(name: str, origin: str) -> str:
+    """What makes two scene sources the same, for finding a cycle of bases."""
+    return origin if origin.startswith("built-in") else str(Path(name).resolve())
+
+
+def _merge(base: Mapping[str, Any], data: Mapping[str, Any]) -> dict[str, Any]:
+    """``data`` over ``base``: a table replaces the base's keys one by one, any other value the whole entry."""
+    out = dict(base)
+    for key, value in data.items():
+        below = out.get(key)
+        out[key] = {**below, **value} if isinstance(value, Mapping) and isinstance(below, Mapping) else value
+    return out
+
+
+def _resolve_base(
+    data: dict[str, Any], origin: str, folder: Path, chain: tuple[tuple[str, str], ...]
+) -> dict[str, Any]:
+    """The scene data with its ``base`` (and the base's base...) merged under it and the key removed.
+
+    ``chain`` holds the (identity, name) of the scenes that led here, to refuse a cycle.
+    """
+    if BASE not in data:
+        return data
+    data = dict(data)
+    base = data.pop(BASE)
+    if not isinstance(base, str) or not base.strip():
+        raise SceneError(
+            f"{origin}: {BASE}",
+            f"got {base!r}; allowed: a built-in scene name ({', '.join(builtin_scenes())}) "
+            "or the path of a .toml file, relative to this file's folder",
+        )
+    target: str | Path = base if _is_builtin_name(base) else folder / base
+    name, base_origin, text = _read_source(target)
+    identity = _identity(name, base_origin)
+    if any(identity == seen for seen, _ in chain):
+        cycle = " -> ".join([shown for _, shown in chain] + [name])
+        raise SceneError(f"{origin}: {BASE}", f"{base!r} closes a cycle ({cycle}); a scene cannot start from itself")
+    below = _parse_toml(text, base_origin)
+    below_folder = _builtin_folder() if base_origin.startswith("built-in") else Path(name).parent
+    below = _resolve_base(below, base_origin, below_folder, (*chain, (identity, name)))
+    return _merge(below, data)
+
+
+def _builtin_folder() -> Path:
+    return Path(str(resources.files("heapflow.scene.builtin")))
+
+
+def _load_data(name_or_path: str | Path) -> tuple[str, dict[str, Any]]:
+    """The name and the complete data of a scene: its TOML with every base merged under it."""
+    name, origin, text = _read_source(name_or_path)
+    data = _parse_toml(text, origin)
+    folder = _builtin_folder() if origin.startswith("built-in") else Path(name).parent
+    return name, _resolve_base(data, origin, folder, ((_identity(name, origin), name),))
+
+
 def scene_from_toml(text: str, name: str = "<string>") -> Scene:
-    """Validate TOML text into a Scene (as stored in an output file's ``scene`` attribute)."""
+    """Validate TOML text into a Scene (as stored in an output file's ``scene`` attribute).
+
+    A ``base`` in the text (never in a stored scene, which is complete) is resolved from the
+    current folder.
+    """
     data = _parse_toml(text, name)
-    return _build(data, name)
+    return _build(_resolve_base(data, name, Path("."), ()), name)
 
 
 def load_scene(
@@ -340,7 +426,10 @@ def load_scene(
     Parameters
     ----------
     name_or_path:
-        A built-in scene name (``heapflow scenes`` lists them) or a path to a TOML file.
+        A built-in scene name (``heapflow scenes`` lists them) or a path to a TOML file.  A file
+        may start from another scene, ``base = "lead-beads"`` (a built-in name, or a path relative
+        to the file's folder), and set only the keys it changes; the Scene is the complete,
+        resolved one (its :meth:`Scene.to_toml` has no ``base``).
     overrides:
         Dotted keys and values that replace the file's, e.g.
         ``{"material.restitution": 0.6}``; checked exactly like the file.
@@ -350,8 +439,7 @@ def load_scene(
     SceneError
         With a one-line message naming the key and what is allowed.
     """
-    name, origin, text = _read_source(name_or_path)
-    data = _parse_toml(text, origin)
+    name, data = _load_data(name_or_path)
     if overrides:
         items = overrides.items() if isinstance(overrides, Mapping) else overrides
         _apply_overrides(data, dict(items))

@@ -123,9 +123,17 @@ def text(description: str) -> Metadata:
     return {METADATA_KEY: KeyInfo("", description, "a string", _any)}
 
 
-def names(description: str, allowed: str, check: Callable[[tuple[str, ...]], bool]) -> Metadata:
-    """Metadata of a ``tuple[str, ...]`` key (a TOML list of strings)."""
-    return {METADATA_KEY: KeyInfo("", description, allowed, check)}
+def names(
+    description: str, allowed: str, check: Callable[[tuple[str, ...]], bool], example: tuple[str, ...]
+) -> Metadata:
+    """Metadata of a ``tuple[str, ...]`` key (a TOML list of strings).
+
+    The allowed text ends with both ways of writing ``example``: the TOML list of a file, and the
+    comma form that ``--set KEY=a,b`` also takes (:func:`heapflow.scene.parse_value`).
+    """
+    toml = "[" + quoted(example) + "]"
+    forms = f"{allowed}, written {toml} (or {','.join(example)} in --set)"
+    return {METADATA_KEY: KeyInfo("", description, forms, check)}
 
 
 def quoted(choices: tuple[str, ...]) -> str:

@@ -330,5 +330,6 @@ class Output:
             "fields written to the output file",
             "a non-empty list without repeats drawn from " + quoted(OUTPUT_FIELDS),
             _variables_ok,
+            example=("height", "energy"),
         ),
     )

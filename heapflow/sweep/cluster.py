@@ -35,6 +35,9 @@ def connect(workers: int | None, scheduler: str | None, n_members: int) -> tuple
         threads_per_worker=1,
         processes=True,
         dashboard_address=None,
+        # the scheduler serves its HTTP routes (health, metrics) even without a dashboard, on 8787 by
+        # default, warning "Port 8787 is already in use" when another cluster has it: any free port
+        scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
         silence_logs=logging.ERROR,
     )
     try:

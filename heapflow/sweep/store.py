@@ -104,9 +104,12 @@ def prepare_store(path: Path, identity: dict[str, Any], overwrite: bool) -> tupl
         except (OSError, ValueError):
             stored = None
         if stored != identity:
-            raise OutputFileError(
-                f"output {str(path)!r}: {str(store)!r} holds the members of another sweep (scene or --vary differ); "
-                "give that sweep to continue it, or pass --overwrite to start again"
+            raise OutputFileError.naming(
+                lambda option: (
+                    f"output {str(path)!r}: {str(store)!r} holds the members of another sweep "
+                    f"(scene or varied values differ); give that sweep to continue it, "
+                    f"pass {option('overwrite')} to start again, or give {option('output')}"
+                )
             )
         return store, None
     if path.exists():
@@ -116,14 +119,19 @@ def prepare_store(path: Path, identity: dict[str, Any], overwrite: bool) -> tupl
             raise OutputFileError(f"output {str(path)!r}: exists and is not a readable sweep file ({exc})") from None
         same = done.attrs.get("product") == "sweep" and done.attrs.get("scene") == identity["scene"]
         if not same or json.loads(str(done.attrs.get("sweep_vary", "null"))) != identity["vary"]:
-            raise OutputFileError(
-                f"output {str(path)!r}: exists and holds another sweep or file; pass --overwrite to replace it"
+            raise OutputFileError.naming(
+                lambda option: (
+                    f"output {str(path)!r}: exists and holds another sweep or file; "
+                    f"pass {option('overwrite')} to replace it, or give {option('output')}"
+                )
             )
         if int(done.attrs.get("members_done", -1)) == int(done["status"].size):
             return store, done
-        raise OutputFileError(
-            f"output {str(path)!r}: some members are not done and their store {str(store)!r} is gone; "
-            "pass --overwrite to run the sweep again"
+        raise OutputFileError.naming(
+            lambda option: (
+                f"output {str(path)!r}: some members are not done and their store {str(store)!r} "
+                f"is gone; pass {option('overwrite')} to run the sweep again"
+            )
         )
     return store, None
 

@@ -71,20 +71,32 @@ class PDEEngine:
         self.t_end = scene.numerics.t_end
         self.steady = SteadyTranslationTracker(model, self.interval, scene.numerics.steady_tol)
         self.window: int = self.steady.confirm + 1
-        self.progress = Progress(self.t_end, "s", "heapflow run")
+        # the way to the steady state, with t_end as the ceiling (see snapshot())
+        self.progress = Progress(100.0, "%", "heapflow run")
         self.t_start = 0.0
         self.initial: NDArray[np.float64] = model.initial_state()
         self.state_shape: tuple[int, int] | None = (int(self.initial.shape[0]), int(self.initial.shape[1]))
         self.resumed = False
 
     def snapshot(self, t: float, fields: dict[str, Any], data: NDArray[np.float64]) -> Snapshot:
-        return Snapshot(float(t), fields, self.model.domain.to_cell(data[0]), data, float(t))
+        """The snapshot at ``t``, with its progress: the steady tracker observes it first (its own
+        interrupt at the same time then changes nothing), and the percentage is the larger of the
+        way to the steady state (:meth:`SteadyTranslationTracker.fraction`) and of ``t / t_end``."""
+        steady = self.steady
+        steady.observe(float(t), data[0])
+        share = max(steady.fraction(), min(max(float(t) / self.t_end, 0.0), 1.0))
+        if steady.reached:
+            status = f"steady since t = {steady.steady_time:g} s"
+        elif steady.history and math.isfinite(steady.spread):
+            status = f"t = {t:g} s, residual {steady.spread:.1e} (tol {steady.tol:g})"
+        else:
+            status = f"t = {t:g} s"
+        return Snapshot(float(t), fields, self.model.domain.to_cell(data[0]), data, 100.0 * share, status)
 
     def restore(self, times: NDArray[np.float64], states: NDArray[np.float64]) -> list[Snapshot]:
         done = []
         for t, data in zip(times, states, strict=True):
-            self.steady.observe(float(t), data[0])
-            done.append(self.snapshot(float(t), {}, data))
+            done.append(self.snapshot(float(t), {}, data))  # observed by the steady tracker
         self.t_start, self.initial = float(times[-1]), states[-1]
         self.resumed = True
         if self.t_start >= self.t_end:

@@ -7,11 +7,13 @@
   cell never reaches (it rises at c = W / width everywhere);
 * :class:`FunnelTracker` (fixed funnel only) stops the run when the heap reaches the funnel.
 
-The progress bar is the driver's (:mod:`heapflow.driver`), the same for every engine.
+The progress bar is the driver's (:mod:`heapflow.driver`), the same for every engine; the
+pde engine measures it with :meth:`SteadyTranslationTracker.fraction`, the way to the steady state.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -101,7 +103,15 @@ class SteadyTranslationTracker(TrackerBase):
     cells; the state counts as steady when ``max |rate - mean(rate)|`` is below
     ``tol * W_side / L`` (the closed cell's speed, also the scale for an open
     one).  ``steady_time`` is the first check of the run of steady ones.
+
+    :meth:`observe` may be called for a time before the tracker's own interrupt (the pde
+    engine does, to put the progress of a snapshot on it): a time seen already changes nothing,
+    and :meth:`handle` stops the run once :attr:`reached`.
     """
+
+    #: Share of :meth:`fraction` for the spread falling to the tolerance; the rest is the
+    #: ``confirm`` steady checks in a row.
+    SPREAD_SHARE = 0.9
 
     def __init__(self, model: HeapModel, interrupts: float, tol: float, confirm: int = 3) -> None:
         super().__init__(interrupts=interrupts)
@@ -114,9 +124,11 @@ class SteadyTranslationTracker(TrackerBase):
         self.reached = False
         self.spread: float = np.inf
         self.history: list[tuple[float, float]] = []
+        self._largest = 0.0  # the largest spread seen: the start of the log scale of fraction()
 
     def handle(self, field: Any, t: float) -> None:
-        if self.observe(t, field.data[0]):
+        self.observe(t, field.data[0])
+        if self.reached:
             raise FinishedSimulation(
                 f"steady: the profile translated rigidly (dh/dt uniform to {self.spread:.1e} of W/width, "
                 f"tolerance {self.tol:g}) for {self.confirm} intervals since t = {self.steady_time:g} s"
@@ -131,6 +143,8 @@ class SteadyTranslationTracker(TrackerBase):
             rate = (h - self._prev[1]) / (t - self._prev[0])
             self.spread = float(np.max(np.abs(rate - rate.mean())) / self.scale)
             self.history.append((t, self.spread))
+            if np.isfinite(self.spread):
+                self._largest = max(self._largest, self.spread)
             if self.spread < self.tol:
                 self._streak += 1
                 if self._streak == 1:
@@ -144,6 +158,24 @@ class SteadyTranslationTracker(TrackerBase):
                 self.steady_time = None
         self._prev = (t, h)
         return False
+
+    def fraction(self) -> float:
+        """How far the run is toward the steady state, 0 to 1 (1 exactly once :attr:`reached`).
+
+        The spread on a log scale, from the largest one seen down to ``tol``
+        (:data:`SPREAD_SHARE` of the way), then the steady checks in a row (the rest).  Not
+        monotone by itself (the spread may rise again); the progress bar keeps its maximum.
+        """
+        if self.reached:
+            return 1.0
+        if not self.history or not np.isfinite(self.spread):
+            return 0.0
+        if self.spread <= self.tol or self._largest <= self.tol:
+            down = 1.0
+        else:
+            down = math.log(self._largest / self.spread) / math.log(self._largest / self.tol)
+        down = min(max(down, 0.0), 1.0)
+        return self.SPREAD_SHARE * down + (1.0 - self.SPREAD_SHARE) * min(self._streak, self.confirm) / self.confirm
 
 
 class FunnelTracker(TrackerBase):
