@@ -588,7 +588,7 @@ def summary(ds: Any, scene: Any) -> str:
                 val("cell.boundary", f"boundary = {scene.cell.boundary}"),
             ]
         )
-        + f", nx = {ds.sizes.get('x', '?')}",
+        + (f", nx = {ds.sizes['x']}" if "x" in ds.sizes else ""),  # a fit file has no grid
     ]
     if keys:
         lines.append("  varies     " + str(len(keys)) + " key" + ("s" if len(keys) > 1 else ""))
