@@ -10,13 +10,17 @@ dip (heapflow.fit_profile), as in Figs. 1 to 3; a profile whose rim reaches the 
 to fit and is stored as NaN.
 
 Writes jump_law_xi.png and jump_law_xi.nc (xi, theta_c, the dip's extent against Z0 and beta,
-lead and glass) into --out, and prints the fitted d xi / d Z0 for every beta.
+lead and glass) into --out, prints the fitted d xi / d Z0 for every beta, and (with the outputs in
+experiments/) writes the table into docs/paper-claims.md between its markers.
 
     python experiments/jump_law_xi.py [--out experiments]
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import _docs
 import numpy as np
 import xarray as xr
 from _figures import NX_GLASS, NX_LEAD, Z0_GLASS, Z0_LEAD, parser, pyplot
@@ -26,6 +30,9 @@ from heapflow import fit_profile, load_scene, steady_profile
 BETAS = {"lead": (0.0, 0.05, 0.1, 0.2, 0.3), "glass": (0.0, 0.005, 0.01, 0.02, 0.05)}
 SCENES = {"lead": ("lead-beads", Z0_LEAD, NX_LEAD), "glass": ("glass-beads", Z0_GLASS, NX_GLASS)}
 FITTED = ("xi", "xi_stderr", "theta_c", "dip_extent")
+DOC = Path(__file__).resolve().parents[1] / "docs" / "paper-claims.md"
+BEGIN = "<!-- jump_law_xi: begin (written by python experiments/jump_law_xi.py) -->"
+END = "<!-- jump_law_xi: end -->"
 
 
 def xi_sweep(material: str) -> xr.Dataset:
@@ -97,6 +104,10 @@ def main() -> None:
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
     merged = {}
+    rows = [
+        "| material | beta | fitted xi over Z0 (cm) | d xi / d Z0 | Z0 fitted | rim at (cm) |",
+        "| --- | ---: | --- | ---: | ---: | --- |",
+    ]
     for ax, material in zip(axes, ("lead", "glass"), strict=True):
         data = xi_sweep(material)
         data["xi_slope"] = ("jump_growth", slopes(data), {"units": "1", "long_name": "least-squares d xi / d Z0"})
@@ -118,6 +129,11 @@ def main() -> None:
                 f"{int(fitted.sum())}/{xi.size} Z0, d xi / d Z0 = {float(data['xi_slope'][i]):+.4f}, "
                 f"rim at {np.nanmin(rim) * 100:.2f} .. {np.nanmax(rim) * 100:.2f} cm"
             )
+            rows.append(
+                f"| {material} | {beta:g} | {np.nanmin(xi) * 100:.3f} .. {np.nanmax(xi) * 100:.3f} | "
+                f"{float(data['xi_slope'][i]):+.4f} | {int(fitted.sum())}/{xi.size} | "
+                f"{np.nanmin(rim) * 100:.2f} .. {np.nanmax(rim) * 100:.2f} |"
+            )
     fig.tight_layout()
     fig.savefig(args.out / "jump_law_xi.png", dpi=120)
     plt.close(fig)
@@ -127,6 +143,8 @@ def main() -> None:
             dims = {"jump_growth": f"jump_growth_{material}", "drop_height": f"z0_{material}"}
             out[f"{name}_{material}"] = var.rename({d: dims[str(d)] for d in var.dims})
     out.to_netcdf(args.out / "jump_law_xi.nc")
+    if args.out.resolve() == Path(__file__).resolve().parent:
+        _docs.write_between_markers(DOC, BEGIN, END, "\n".join(rows))
 
 
 if __name__ == "__main__":

@@ -33,6 +33,13 @@ Run from the repository root, with the tree to test first on the path (check tha
 
 It takes about 7 s with numba's cache warm and 30 s cold (compilation, measured on 2 cores); the
 reference is ``experiments/trajectory_reference.nc`` (``--reference PATH`` for another).
+
+History of the reference: written by the code before the layered restructuring (f4a4477); every
+case matched it bit for bit after the restructuring and after the workflow changes (30e4a37).  It
+was written anew when the funnel's landing zone changed the physics of scenes with a funnel
+radius (the glass-beads cases; every lead-beads and automaton case still matched the old
+reference bit for bit, and its values are kept in the new one).  Write it anew only for a
+deliberate change of the numbers, and say so in the commit.
 """
 
 from __future__ import annotations

@@ -109,9 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--exclude",
         type=float,
-        default=0.0,
+        default=None,
         metavar="M",
-        help="leave out points closer to the source than M metres (a funnel's radius); the dip is left out anyway",
+        help="leave out points closer to the source than M metres (default: the file's scene's funnel radius, "
+        "source.radius, where grains land); the dip is left out anyway",
     )
     p.add_argument("-o", "--output", metavar="FIT.nc", help="write the fit (of every member, for a sweep) as netCDF")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
@@ -265,6 +266,9 @@ def _run_summary(ds: Any, scene: Any, path: Path, wall: float) -> str:
         lines.append(f"  fit        {problem}")
     if "deviation_from_analytic" in ds:
         lines.append(f"  deviation  {float(ds['deviation_from_analytic']):.3g} of the relief from the analytic profile")
+    grid = float(ds["deviation_from_finite_mobility"]) if "deviation_from_finite_mobility" in ds else float("nan")
+    if grid == grid:  # NaN where the scene has no finite-mobility profile (open cell, funnel)
+        lines.append(f"  grid error {grid:.3g} of the relief from the finite-mobility steady profile")
     lines.append(f"  wall time  {wall:.1f} s")
     return "\n".join(lines)
 
@@ -443,7 +447,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from .analysis.members import is_sweep
     from .io import OutputFileError, open_output
 
-    if not (args.exclude >= 0 and args.exclude < float("inf")):
+    if args.exclude is not None and not (args.exclude >= 0 and args.exclude < float("inf")):
         raise OutputFileError(f"--exclude: got {args.exclude!r}; allowed: a distance >= 0 in m")
     if args.output and Path(args.output).suffix.lower() != ".nc":
         raise OutputFileError(f"-o {args.output!r}: the fit is written as netCDF; give a .nc file")
@@ -462,9 +466,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         else:
             raise OutputFileError(f"file {args.file!r}: holds neither steady_shape nor height to fit")
         regime = _regime_of(ds)
+        exclude = _funnel_radius_of(ds) if args.exclude is None else args.exclude
         try:
             with _fit_warnings_in_one_line():
-                fit = fit_profile(profile.load(), exclude=args.exclude, regime=regime)
+                fit = fit_profile(profile.load(), exclude=exclude, regime=regime)
         except ValueError as exc:
             raise OutputFileError(f"file {args.file!r}: {exc}") from None
         if args.output:
@@ -486,6 +491,16 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     if args.output:
         print(f"wrote {args.output}")
     return 0
+
+
+def _funnel_radius_of(ds: Any) -> float:
+    """The funnel radius of the scene a file was made from (the landing zone, fit's default --exclude), or 0."""
+    from .io import scene_of
+
+    try:
+        return float(scene_of(ds).source.radius)
+    except Exception:  # a file without a readable scene: nothing left out
+        return 0.0
 
 
 def _regime_of(ds: Any) -> str | None:
@@ -683,6 +698,27 @@ def _loaded(module: str, name: str) -> tuple[type[BaseException], ...]:
     return (found,) if isinstance(found, type) and issubclass(found, BaseException) else ()
 
 
+@contextlib.contextmanager
+def _heapflow_warnings_in_one_line() -> Iterator[None]:
+    """heapflow's own warnings (a model outside its validity, a poor fit) as one line each,
+    ``heapflow: warning: ...``; other libraries' warnings as Python shows them."""
+    shown = warnings.showwarning
+
+    def show(
+        message: Any, category: type[Warning], filename: str, lineno: int, file: Any = None, line: Any = None
+    ) -> None:
+        if category.__module__.split(".")[0] == "heapflow":
+            print(f"heapflow: warning: {str(message).splitlines()[0]}", file=sys.stderr)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = shown
+
+
 def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -698,7 +734,8 @@ def _main(argv: Sequence[str] | None) -> int:
         "plot": _cmd_plot,
     }
     try:
-        return commands[args.command](args)
+        with _heapflow_warnings_in_one_line():
+            return commands[args.command](args)
     except KeyboardInterrupt:
         return _interrupted()
     except BrokenPipeError:  # the reader went away (heapflow show f.nc | head): not an error of ours

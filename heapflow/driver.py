@@ -4,7 +4,8 @@
 streams the snapshots it emits to the netCDF file when a path is given (else to
 memory), and when it stops (steady, ``numerics.t_end``, a buried funnel, all grains
 poured, interrupted, failed) adds the derived results: ``translation_speed``,
-``steady_shape``, ``steady_time``, the fit residual, the mass balance (closed cells) and
+``steady_shape``, ``steady_time``, the fit residual, the mass balance (closed cells; open cells:
+inflow = outflow + storage, with the engine's ``outflow`` series) and
 the deviation from the analytic profile, with ``stop_reason`` as an attribute.
 
 The driver owns what is the same for every engine: the output sink, resume, SIGTERM as
@@ -28,7 +29,7 @@ from .analysis import fit_translation, mass_balance_error, shape_deviation, stea
 from .engines import EngineError, ResumeError, make_engine
 from .io import OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
 from .io.signals import deferred_interrupts, sigterm_as_interrupt
-from .model import steady_model
+from .model import finite_mobility_height, steady_model
 
 if TYPE_CHECKING:
     from .engines import Engine, Outcome, Snapshot
@@ -54,6 +55,7 @@ class _History:
         self.dx = dx
         self.times: list[float] = []
         self.area: list[float] = []
+        self.outflow: list[float] = []  # open cells: the outflow at every snapshot (m2/s)
         self.window: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=keep)
 
     def add(self, snap: Snapshot) -> None:
@@ -62,6 +64,8 @@ class _History:
         h = snap.height
         self.times.append(float(snap.t))
         self.area.append(float(h.sum() * self.dx))
+        if "outflow" in snap.fields:
+            self.outflow.append(float(snap.fields["outflow"]))
         self.window.append((float(snap.t), h.copy()))
 
     def heights(self) -> xr.DataArray:
@@ -99,6 +103,9 @@ def run(
             lambda option: f"{option('resume')}: {engine.name} runs are not resumable; run again"
         )
     attrs = global_attributes(scene, f"{engine.title}: {scene.name}", "run")
+    from .model.validity import validity_attributes  # the energy law's first jump against the cell
+
+    attrs.update(validity_attributes(scene, stacklevel=2))
     if history:
         attrs["history"] = history
     recorded = _History(engine.grid, engine.dx, keep=engine.window)
@@ -212,6 +219,9 @@ def _derived(
     out: dict[str, tuple[tuple[str, ...], Any]] = {}
     if scene.cell.boundary == "walls" and history.times:
         out["mass_balance_error"] = ((), mass_balance_error(history.times, history.area, scene.source.flux))
+    elif history.times and len(history.outflow) == len(history.times):  # open: inflow = outflow + storage
+        error = mass_balance_error(history.times, history.area, scene.source.flux, outflow=history.outflow)
+        out["mass_balance_error"] = ((), error)
     model = steady_model(scene)  # the analytic constants the results are compared with, for every engine
     out["analytic_theta_c"] = ((), model.theta_c)
     out["analytic_xi_plus"] = ((), model.xi_plus)
@@ -227,6 +237,8 @@ def _derived(
         out["translation_residual"] = ((), fit.residual)
         analytic = steady_profile(scene)["height"]
         out["deviation_from_analytic"] = ((), shape_deviation(fit.shape, analytic.drop_vars("distance")))
+        grid_reference = xr.DataArray(finite_mobility_height(scene, analytic["distance"].values), dims="x")  # NaN: open
+        out["deviation_from_finite_mobility"] = ((), shape_deviation(fit.shape, grid_reference))  # cell or funnel
     else:  # "last": the kept window is the steady one
         fit = fit_translation(history.heights())
         out["translation_speed"] = ((), fit.speed)

@@ -168,3 +168,91 @@ def test_slow_grains_at_the_centre_build_a_heap_not_a_tower() -> None:
     half = auto.columns // 2
     assert int(auto.heights[half]) - int(auto.heights[half + 2]) <= 4
     assert int(auto.heights[half - 1]) - int(auto.heights[half - 3]) <= 4
+
+
+@pytest.mark.parametrize("height_step", [1.0, 0.5, 0.1, 1 / 16])
+@pytest.mark.parametrize("case", ["centre-walls", "side-open", "jump-noise-open"])
+def test_grain_count_is_conserved_at_every_height_step(case: str, height_step: float) -> None:
+    """poured = in the cell + out, whatever the grain's height a = height_step * delta; the heights are a per grain."""
+    scene = load_scene("lead-beads", {"engine": "automaton", "automaton.height_step": height_step, **CONFIGS[case]})
+    auto = Automaton.from_scene(scene)
+    auto.pour(20_000)
+    assert auto.poured == 20_000 and int(auto.heights.sum()) + auto.outflow == auto.poured
+    assert auto.step == height_step * scene.material.jump_length
+    np.testing.assert_array_equal(auto.height(), auto.heights * auto.step)
+
+
+def test_default_height_step_is_the_square_grain() -> None:
+    """height_step = 1 (the default) gives a = delta exactly: the paper's automaton, bit for bit."""
+    scene = load_scene("lead-beads", {"engine": "automaton"})
+    assert scene.automaton.height_step == 1.0
+    auto = Automaton.from_scene(scene)
+    assert auto.step == scene.material.jump_length and auto.params[3] == scene.material.jump_length
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.5, 1.5])
+def test_height_step_outside_zero_one_is_refused(bad: float) -> None:
+    from heapflow.scene import SceneError
+
+    with pytest.raises(SceneError, match=r"automaton\.height_step"):
+        load_scene("lead-beads", {"engine": "automaton", "automaton.height_step": bad})
+
+
+def test_time_per_grain_is_its_area_over_the_flux(tmp_path) -> None:
+    """A grain is an area a * delta: t = grains * a * delta / W, and the heap's area is W t."""
+    a = 0.25
+    scene = load_scene(
+        "lead-beads",
+        {
+            "engine": "automaton",
+            "automaton.height_step": a,
+            "automaton.grains": 40_000,
+            "automaton.snapshot_every": 4000,
+        },
+    )
+    ds = run(scene, tmp_path / "auto.nc")
+    delta = scene.material.jump_length
+    np.testing.assert_allclose(ds["t"].values, np.arange(11) * 4000 * a * delta * delta / scene.source.flux)
+    area = ds["height"].sum("x").values * delta
+    np.testing.assert_allclose(area, scene.source.flux * ds["t"].values, rtol=1e-12)
+
+
+def open_slope(r: float, height_step: float, columns: int = 40) -> float:
+    """The stationary slope of a side-poured open heap (Z0 = u), as experiments/automaton_height_step.py fits it."""
+    u, delta = 1.08e-3, 2e-3
+    scene = load_scene(
+        "lead-beads",
+        {
+            "engine": "automaton",
+            "material.restitution": r,
+            "cell.width": columns * delta,
+            "source.position": "side",
+            "cell.boundary": "open",
+            "source.drop_height": u,
+            "automaton.height_step": height_step,
+        },
+    )
+    auto = Automaton.from_scene(scene)
+    grains = round(20 * columns * columns / height_step)
+    auto.pour(grains)
+    profiles = []
+    for _ in range(10):
+        auto.pour(grains // 10)
+        profiles.append(auto.height())
+    h = np.mean(profiles, axis=0)
+    x = (np.arange(columns) + 0.5) * delta
+    inner = slice(columns // 10, columns - columns // 10)
+    return float(-np.polyfit(x[inner], h[inner], 1)[0])
+
+
+@pytest.mark.parametrize("r", [0.5, 0.7])
+def test_slope_approaches_theta_c_as_the_height_step_shrinks(r: float) -> None:
+    """The lattice slope stays at or above theta_c = (1-r)u/(r delta) and within about one step per column
+    (a/delta) of it, so it tends to theta_c as a -> 0 (docs/model.md, the height step)."""
+    theta_c = (1 - r) * 1.08e-3 / (r * 2e-3)
+    excess = []
+    for a in (1.0, 0.25, 1 / 16):
+        slope = open_slope(r, a)
+        assert theta_c - 1e-3 <= slope <= theta_c + 1.05 * a, (a, slope)
+        excess.append(slope - theta_c)
+    assert excess[2] <= excess[1] < excess[0] and excess[2] < 0.2 * excess[0]  # a staircase: plateaus in a too

@@ -122,7 +122,9 @@ COMPLEX_SCENES = [
     ("lead-beads", {"material.gamma": 5.0}),  # wavelength 8.0 mm = 8 dx, xi = 8 mm
     ("lead-beads", {"material.gamma": 0.3, "numerics.nx": 50}),  # wavelength 42 mm, dx = 4 mm = xi / 2
     ("lead-beads", {"material.gamma": 1.0, "material.restitution": 0.8}),  # xi = 20 mm, wavelength 14 mm
-    ("glass-beads", {"material.gamma": 2.0}),  # side pour, wavelength 1.3 mm = 2.7 dx
+    # side pour, wavelength 1.3 mm = 2.7 dx; a point source: the closed form's constants (a funnel's landing
+    # zone changes them, docs/model.md)
+    ("glass-beads", {"material.gamma": 2.0, "source.radius": 0.0}),
 ]
 
 

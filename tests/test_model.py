@@ -21,6 +21,10 @@ VARIANTS = {
     "glass-open-fixed": ("glass-beads", {"numerics.nx": 64, "cell.boundary": "open", "source.funnel": "fixed"}),
     "glass-point": ("glass-beads", {"numerics.nx": 64, "source.radius": 0.0}),
     "lead-energy-jumps": ("lead-beads", {"material.jump_law": "energy", "material.jump_growth": 0.3}),
+    "lead-radius-energy-jumps": (
+        "lead-beads",
+        {"source.radius": 0.0125, "material.jump_law": "energy", "material.jump_growth": 0.3},
+    ),
     "glass-energy-jumps-open-fixed": (
         "glass-beads",
         {
@@ -172,7 +176,7 @@ def test_models_hold_only_what_their_scene_needs() -> None:
         "wall",
     )
     assert glass_open_fixed.process_names == (
-        "energy_relaxation",
+        "energy_relaxation_landing_zone",  # a funnel: grains bring their energy where they land
         "slope_closure",
         "critical_state_flow",
         "distributed_source",
@@ -333,6 +337,25 @@ def test_compiled_functions_are_cached_in_heapflow_cache_dir_and_an_edited_calle
     assert Path(edited.stats.cache_path) != directory
 
 
+def test_a_source_edited_after_import_never_files_stale_code_under_its_new_fingerprint(tmp_path, monkeypatch):
+    """A process compiles what it imported; if the file is edited before it saves, the entry must be filed
+    under the fingerprint of the imported source, so that the next process, importing the edited file,
+    compiles it afresh instead of loading the first process's code (the race of editing while running)."""
+    from heapflow.model import jit
+
+    monkeypatch.setenv("HEAPFLOW_CACHE_DIR", str(tmp_path / "cache"))
+    kernel_file = tmp_path / "heapflow_test_kernel.py"
+    kernel_file.write_text(KERNEL.format(value=2.0))
+    (tmp_path / "heapflow_test_caller.py").write_text(CALLER)
+    monkeypatch.setattr(jit, "SOURCES", (*jit.SOURCES, kernel_file))
+    first = _fresh_caller(tmp_path, monkeypatch)  # imported with value 2
+    kernel_file.write_text(KERNEL.format(value=5.0))  # edited before it compiles and saves
+    assert first(3.0) == 7.0  # it runs what it imported
+    later = _fresh_caller(tmp_path, monkeypatch)  # imports value 5
+    assert later(3.0) == 16.0, "the edited kernel, not the code compiled from the old one"
+    assert not later.stats.cache_hits
+
+
 def test_the_fingerprint_covers_every_compiled_source(tmp_path) -> None:
     """Every module of heapflow.model and heapflow.numerics (the kernels, the right-hand side, the Jacobian,
     the banded LU, the loop) is a source of the fingerprint, and an edit of any changes it."""
@@ -420,3 +443,18 @@ def test_the_jump_law_is_one_law_in_every_form() -> None:
     model = EnergyJumpModel(0.5, 1e-3, delta0, 0.3, 0.05, jump_growth=beta)
     np.testing.assert_array_equal(model.jump(e), scalar)
     assert model.far_jump_length == jump_length_at(1e-3, delta0, beta)
+
+
+@pytest.mark.parametrize("case", ["glass", "lead-radius", "lead-radius-energy-jumps"])
+def test_landing_zone_march_is_the_zero_of_its_rate(case: str) -> None:
+    """The landing zone's steady march solves its rate's discrete equations on a rough slope field
+    too (the footprint's edge inside a face interval: lead-radius R = 1 cm, dx = 1 mm; 1.25 cm)."""
+    model = model_of(case)
+    assert model.energy.name == "energy_relaxation_landing_zone"
+    n, dx = model.domain.n, model.domain.dx
+    s = np.random.default_rng(3).normal(0.0, 1.0, n + 1)
+    s[0] = 0.0
+    e_in = model.inflow.drop_height
+    e = model.energy.steady_march(s, e_in, dx)
+    rate = model.energy.rate(e, s, e_in, dx)
+    assert np.max(np.abs(rate)) < 1e-12 * model.energy.grain_speed / model.energy.jump_length * e_in

@@ -207,15 +207,17 @@ def test_side_pour_runs_on_the_full_cell() -> None:
     assert ds["x"].values[-1] == pytest.approx(0.2 - 0.001)
     assert abs(float(ds["translation_speed"]) / (scene.source.flux / scene.cell.width) - 1) < 1e-6
     assert float(ds["mass_balance_error"]) < 1e-9
-    assert float(ds["deviation_from_analytic"]) < 0.05  # 100 cells for a 1 cm decay length, and a 5 mm funnel
+    # 100 cells for a 1 cm decay length, against the 5 mm funnel's landing-zone profile (FunnelModel):
+    # measured 5.2e-2, the grid error of its steeper crater (1.55e-2 at nx = 200; tests/test_funnel.py)
+    assert float(ds["deviation_from_analytic"]) < 0.06
 
 
 def test_open_edges_reach_a_standing_steady_state() -> None:
     scene = load_scene("lead-beads", {"numerics.nx": 40, "cell.boundary": "open"})
     ds = run(scene)
-    assert ds.attrs["stop_reason"].startswith("steady")
+    assert ds.attrs["stop_reason"].startswith("stationary: outflow equals inflow")
     assert abs(float(ds["translation_speed"])) < 1e-6 * scene.source.flux / scene.cell.width
-    assert "mass_balance_error" not in ds  # grains leave: no closed-cell balance to report
+    assert "outflow" in ds and "mass_balance_error" in ds  # grains leave: inflow = outflow + storage
     assert float(ds["height"].isel(t=-1).min()) >= 0.0
 
 

@@ -83,8 +83,21 @@ def _fit_or_none(profile: xr.DataArray, exclude: float) -> xr.Dataset | None:
         return None
 
 
-def fit_members(ds: xr.Dataset, exclude: float = 0.0) -> xr.Dataset:
+def _member_radius(ds: xr.Dataset, index: dict[str, int]) -> float:
+    """A member's funnel radius (its scene's ``source.radius``), 0 when the file has no readable scene."""
+    from ..io.netcdf import scene_of
+
+    try:
+        return float(member_scene(ds, scene_of(ds), index).source.radius)
+    except Exception:
+        return 0.0
+
+
+def fit_members(ds: xr.Dataset, exclude: float | None = None) -> xr.Dataset:
     """``fit_profile`` of every member's steady shape, along the sweep's dimensions.
+
+    ``exclude`` (m): the points closer to the source that are left out; by default each member's
+    funnel radius, where its grains land (``source.radius``, which a sweep may vary).
 
     Returns the fit's variables (theta_c, xi, amplitude and their standard errors, the fit's
     rms residual, start and the dip, and whatever else ``fit_profile`` gives) with the sweep's
@@ -100,7 +113,8 @@ def fit_members(ds: xr.Dataset, exclude: float = 0.0) -> xr.Dataset:
     for index in members(ds):
         if int(ds["status"].isel(index)) != DONE:
             continue
-        fit = _fit_or_none(ds["steady_shape"].isel(index).load(), exclude)
+        skip = _member_radius(ds, index) if exclude is None else exclude
+        fit = _fit_or_none(ds["steady_shape"].isel(index).load(), skip)
         if fit is not None:
             fits[tuple(index[d] for d in dims)] = fit
     if not fits:

@@ -41,7 +41,16 @@ def steady_dataset(scene: Scene, grid: CellGrid, model: SteadyModel, fields: dic
     ds = xr.Dataset(data, coords=coords)
     ds.attrs.update(global_attributes(scene, f"heapflow analytic steady profile: {scene.name}", "steady_profile"))
     ds.attrs["regime"] = model.regime
-    if scene.material.jump_law == "energy":
+    from ..model.validity import validity_attributes  # the energy law's first jump against the cell
+
+    ds.attrs.update(validity_attributes(scene, stacklevel=3, unless_called_from="heapflow.driver"))
+    if scene.source.radius > 0:
+        ds.attrs["steady_solution"] = (
+            f"numerical: solve_ivp DOP853 of the ODEs with a landing zone (funnel radius {scene.source.radius:g} m: "
+            "grains bring their energy where they land, docs/model.md); theta_c, eigenvalues and decay lengths "
+            "are the far field's"
+        )
+    elif scene.material.jump_law == "energy":
         ds.attrs["steady_solution"] = (
             "numerical: solve_ivp DOP853 of the ODEs with delta(e) = jump_length + jump_growth * e; "
             "theta_c, eigenvalues and decay lengths are the far field's, with delta(u)"
@@ -54,16 +63,16 @@ def steady_dataset(scene: Scene, grid: CellGrid, model: SteadyModel, fields: dic
 def steady_profile(scene: Scene) -> xr.Dataset:
     """The steady profile of ``scene`` on its cell, as an xarray Dataset.
 
-    For ``material.jump_law = "constant"`` the closed form; for ``"energy"`` the
-    numerical solution of :class:`EnergyJumpModel` (the attribute ``steady_solution``
-    says which).
+    For a point source (``source.radius = 0``) and ``material.jump_law = "constant"`` the
+    closed form; for ``"energy"`` the numerical solution of :class:`EnergyJumpModel`; for a
+    funnel (``source.radius > 0``) the numerical solution of :class:`FunnelModel`, whose
+    grains bring their energy where they land (the attribute ``steady_solution`` says which).
 
     Variables: ``height`` (m, relative to the surface at the source),
     ``energy`` (m) and ``slope`` (downhill slope away from the source) on ``x``,
     with the coordinate ``distance``; scalars ``theta_c``, ``xi_plus``,
     ``xi_minus``, the eigenvalues' real and imaginary parts, and (complex regime
-    only) ``wavelength``.  The source is treated as a point: the closed form
-    knows no funnel radius.
+    only) ``wavelength``.
     """
     values = len(scene.output.variables) + 2  # the fields, x and distance
     check_resources(scene, "steady", OutputSize(scene.numerics.nx, values, "numerics.nx", what="cells"))

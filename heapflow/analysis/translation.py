@@ -24,7 +24,14 @@ from dataclasses import dataclass
 import numpy as np
 import xarray as xr
 
-__all__ = ["Translation", "comoving_shape", "fit_translation", "mass_balance_error", "shape_deviation"]
+__all__ = [
+    "Translation",
+    "comoving_shape",
+    "cumulative_outflow",
+    "fit_translation",
+    "mass_balance_error",
+    "shape_deviation",
+]
 
 
 @dataclass(frozen=True)
@@ -65,12 +72,37 @@ def fit_translation(height: xr.DataArray, t_from: float | None = None) -> Transl
     return Translation(speed, shape, residual, float(t[0]), float(t[-1]), int(t.size))
 
 
-def mass_balance_error(times: Sequence[float], area: Sequence[float], flux: float) -> float:
-    """``max_t |A(t) - W t| / (W t_last)`` for the area ``A(t)`` under the height (closed cell)."""
+def mass_balance_error(
+    times: Sequence[float], area: Sequence[float], flux: float, outflow: Sequence[float] | None = None
+) -> float:
+    """``max_t |A(t) - W t| / (W t_last)`` for the area ``A(t)`` under the height (closed cell).
+
+    With ``outflow`` (an open cell: the area flux out at each time, m2/s), the balance
+    inflow = outflow + storage, ``max_t |W (t - t_0) - O(t) - (A(t) - A(t_0))| / (W (t_last - t_0))``,
+    with ``O`` the outflow's cumulative trapezoidal integral (:func:`cumulative_outflow`).
+    """
+    if outflow is not None:
+        t = np.asarray(times, dtype=float)
+        a = np.asarray(area, dtype=float)
+        poured = flux * (t - t[0])
+        storage = a - a[0]
+        error = np.abs(poured - cumulative_outflow(times, outflow) - storage)
+        return float(np.max(error) / poured[-1]) if poured[-1] > 0 else float(np.max(error))
     t = np.asarray(times, dtype=float)
     a = np.asarray(area, dtype=float)
     scale = flux * t[-1]
     return float(np.max(np.abs(a - flux * t)) / scale) if scale > 0 else float(np.max(np.abs(a)))
+
+
+def cumulative_outflow(times: Sequence[float], outflow: Sequence[float]) -> np.ndarray:
+    """``O(t_k) = int_{t_0}^{t_k} q_out dt`` by the trapezoidal rule over the samples (m2), 0 at ``t_0``.
+
+    Second order in the sampling interval: its error is about ``dt^2 / 12`` of the integral of
+    ``|q_out''|``, so the balance it closes is as good as the outflow series is fine.
+    """
+    t = np.asarray(times, dtype=float)
+    q = np.asarray(outflow, dtype=float)
+    return np.concatenate(([0.0], np.cumsum(0.5 * (q[1:] + q[:-1]) * np.diff(t))))
 
 
 def shape_deviation(shape: xr.DataArray, reference: xr.DataArray) -> float:

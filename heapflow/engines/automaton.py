@@ -1,11 +1,13 @@
 """The lattice automaton of Alonso, Hovi and Herrmann (Phys. Rev. E 58, 1998), compiled with numba.
 
 A row of ``N = width / delta`` columns of width ``delta`` (``material.jump_length``)
-holds whole grains; each grain adds one height step ``a = delta`` (square grains
-in the cell's cross-section, so a grain is an area ``delta^2`` and the time
-per grain is ``delta^2 / W``).  Grains are poured one at a time with energy
-``e0 = Z0``; a grain on column ``c`` moving in direction ``dir`` jumps to
-``c' = c + dir`` and its energy per unit weight becomes
+holds whole grains; each grain adds one height step ``a = height_step * delta``
+(``automaton.height_step``, 1 by default: square grains in the cell's cross-section),
+so a grain is an area ``a delta`` and the time per grain is ``a delta / W``.
+Grains are poured one at a time with energy ``e0 = Z0``; a grain on column ``c``
+moving in direction ``dir`` jumps to ``c' = c + dir`` and its energy per unit weight
+becomes (heights in m, so the rule does not involve a; see docs/model.md for the
+limit a -> 0, in which the lattice slope tends to theta_c)
 
     e' = r (e + h_c - h_c')                    (the paper's Eq. 2, divided by m g)
 
@@ -144,7 +146,7 @@ class Automaton:
     def from_scene(cls, scene: Scene) -> Automaton:
         m, src, auto = scene.material, scene.source, scene.automaton
         columns = round(scene.cell.width / m.jump_length)
-        step = m.jump_length
+        step = auto.height_step * m.jump_length  # the height a grain adds to its column, a
         params = np.array(
             [
                 src.drop_height,
@@ -195,7 +197,8 @@ class AutomatonEngine:
     """The automaton of a scene as an engine (``engine = "automaton"``): a snapshot every
     ``automaton.snapshot_every`` grains, up to ``automaton.grains``.
 
-    Time is the grain count turned into seconds through the flux, ``t = grains * delta^2 / W``.
+    Time is the grain count turned into seconds through the flux, ``t = grains * a * delta / W``
+    (``a = automaton.height_step * delta``, the height of a grain).
     The steady window is the last half of the snapshots.  Not resumable (a run takes seconds):
     an interrupted run keeps its partial file, and is run again.
     """
@@ -223,7 +226,7 @@ class AutomatonEngine:
         self.names: tuple[str, ...] = tuple(n for n in scene.output.variables if n in ("height", "slope"))
         self.state_shape: tuple[int, int] | None = None
         self.dx: float = delta
-        self.grain_time = delta * delta / scene.source.flux
+        self.grain_time = auto.step * delta / scene.source.flux  # a grain is an area a * delta
         self.every = scene.automaton.snapshot_every
         self.total = scene.automaton.grains
         self.window: int = max(2, (self.total // self.every + 2) // 2)

@@ -58,6 +58,12 @@ VARIABLES: dict[str, Variable] = {
         "fall height Z0(t)",
         "fall height of the grains onto the heap top: Z0(t) = Z0 - h(source, t) for a fixed funnel",
     ),
+    "outflow": Variable(
+        "m2 s-1",
+        "outflow over the open edges",
+        "area flux of grains leaving the cell's cross-section over its open edges (both edges for a centre "
+        "pour), the model's edge flux at the snapshot; the inflow on the same scale is W; open cells only",
+    ),
     "model_state": Variable(
         "m",
         "full state of the transient model",
@@ -83,7 +89,11 @@ VARIABLES: dict[str, Variable] = {
         "max |h - H - c t| over the steady window, relative to the relief of the steady shape",
     ),
     "mass_balance_error": Variable(
-        "1", "relative error of the mass balance", "max over t of |integral of h dx - W t| / (W t_end); closed cells"
+        "1",
+        "relative error of the mass balance",
+        "closed cells: max over t of |integral of h dx - W t| / (W t_end); open cells: max over t of "
+        "|W (t - t_0) - O(t) - (A(t) - A(t_0))| / (W (t_end - t_0)), A the integral of h dx and O the "
+        "outflow integrated over the snapshots by the trapezoidal rule",
     ),
     "analytic_theta_c": Variable(
         "1",
@@ -103,6 +113,13 @@ VARIABLES: dict[str, Variable] = {
         "of the steady shape: max |steady_shape - steady profile| / its relief, both means removed; the closed form, "
         "or the "
         "numerical profile for material.jump_law = energy; finite mobility and grid",
+    ),
+    "deviation_from_finite_mobility": Variable(
+        "1",
+        "deviation from the finite-mobility steady profile",
+        "of the steady shape: max |steady_shape - translating state of the same scene at its mobility D| / its "
+        "relief, both means removed (FiniteMobilitySteady, the flux-corrected steady ODEs); the grid's error "
+        "alone; NaN for an open cell or a funnel (source.radius > 0)",
     ),
     # a sweep: one value per member, along a dimension per varied scene key
     "status": Variable(

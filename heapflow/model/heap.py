@@ -2,7 +2,8 @@
 
 :meth:`HeapModel.from_scene` picks only what the scene needs: a centre pour
 computes on the mirrored half cell, a side pour on the whole cell; a point
-source is a boundary flux and a funnel radius a distributed source; a tracking
+source is a boundary flux and a funnel radius a distributed source, whose grains bring their
+energy where they land (:class:`~heapflow.model.processes.LandingZoneRelaxation`); a tracking
 funnel is a constant inflow energy and a fixed funnel one that falls as the
 heap rises; a wall is a zero flux and an open edge an outflow.  The state is
 three arrays of ``N`` values: the height on the cells, the energy and the
@@ -32,6 +33,7 @@ from .processes import (
     EnergyJumpRelaxation,
     EnergyRelaxation,
     FixedFunnel,
+    LandingZoneRelaxation,
     OpenEdge,
     PointSource,
     SlopeClosure,
@@ -95,7 +97,7 @@ class HeapModel:
     """A transient heap model: a domain and one process of each kind."""
 
     domain: Domain
-    energy: EnergyRelaxation | EnergyJumpRelaxation
+    energy: EnergyRelaxation | EnergyJumpRelaxation | LandingZoneRelaxation
     closure: SlopeClosure | EnergyJumpClosure
     flow: CriticalStateFlow
     source: PointSource | DistributedSource
@@ -117,7 +119,7 @@ class HeapModel:
         source = DistributedSource(side_flux, src.radius) if src.radius > 0 else PointSource(side_flux)
         inflow: TrackingFunnel | FixedFunnel
         inflow = TrackingFunnel(src.drop_height) if src.funnel == "tracking" else FixedFunnel(src.drop_height)
-        energy: EnergyRelaxation | EnergyJumpRelaxation
+        energy: EnergyRelaxation | EnergyJumpRelaxation | LandingZoneRelaxation
         closure: SlopeClosure | EnergyJumpClosure
         if m.jump_law == "energy":  # delta(e) = delta_0 + beta max(e, 0): the two relaxation processes change
             energy = EnergyJumpRelaxation(m.restitution, m.jump_length, dyn.grain_speed, m.jump_growth)
@@ -125,6 +127,9 @@ class HeapModel:
         else:
             energy = EnergyRelaxation(m.restitution, m.jump_length, dyn.grain_speed)
             closure = SlopeClosure(m.gamma, m.trap_energy, m.jump_length, dyn.grain_speed)
+        if src.radius > 0:  # a funnel: grains bring their energy where they land (the closure is unchanged)
+            growth = m.jump_growth if m.jump_law == "energy" else 0.0
+            energy = LandingZoneRelaxation(m.restitution, m.jump_length, dyn.grain_speed, growth, src.radius)
         return cls(
             domain=domain,
             energy=energy,

@@ -95,9 +95,13 @@ class _Locator(_CacheLocator):
         self._py_file = py_file
         self._module = py_func.__module__
         self._sources = tuple(sorted({*SOURCES, Path(py_file).resolve()}))
+        # the sources as this process imported them (the function is being defined now): a stamp
+        # taken at save time instead would file code compiled from the imported source under the
+        # fingerprint of a file edited since, and a later process would load that stale code
+        self._stamp = fingerprint(self._sources)
 
     def get_source_stamp(self) -> str:
-        return fingerprint(self._sources)
+        return self._stamp
 
     def get_cache_path(self) -> str:
         return str(cache_dir() / (_PREFIX + self.get_source_stamp()))
@@ -115,7 +119,7 @@ class _Impl(CompileResultCacheImpl):
 
 
 class DiskCache(FunctionCache):
-    """numba's function cache with the directory and the stamp looked up at each load and save.
+    """numba's function cache: the directory looked up at each load and save, the stamp fixed at definition.
 
     An unreadable or unwritable directory is a miss: the function is compiled in memory.
     """

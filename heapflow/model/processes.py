@@ -17,6 +17,9 @@ Processes (docs/model.md derives them and their steady limit):
 * with ``material.jump_law = "energy"`` their variants :class:`EnergyJumpRelaxation` and
   :class:`EnergyJumpClosure`, in which the jump length grows with the energy,
   ``delta(e) = delta_0 + beta max(e, 0)``, and the critical slope is ``g / delta(e)``;
+* with a funnel (``source.radius > 0``) :class:`LandingZoneRelaxation` in place of either: grains
+  landing at ``xi < R`` bring their energy ``e_in`` where they land, an extra relaxation toward
+  ``e_in`` at the rate ``v w / Q = v / xi`` (``w`` the landing rate, ``Q`` the supply flux);
 * :class:`CriticalStateFlow`, the surface flux ``q = D F(s - g/delta) phi(h)``
   where ``F`` is a C1 ``max(0, .)`` and ``phi`` stops a bare floor from flowing;
   ``dh/dt = -dq/dxi``;
@@ -70,6 +73,8 @@ __all__ = [
     "EnergyRelaxationParams",
     "FixedFunnel",
     "FixedFunnelParams",
+    "LandingZoneRelaxation",
+    "LandingZoneRelaxationParams",
     "OpenEdge",
     "OpenEdgeParams",
     "PointSource",
@@ -85,10 +90,12 @@ __all__ = [
     "edge_flux",
     "energy_rate",
     "flow_fluxes",
+    "footprint_share",
     "inflow_energy",
     "referred_g",
     "smooth_ramp",
     "smooth_step",
+    "solve_jump_balance",
 ]
 
 
@@ -124,6 +131,14 @@ class EnergyJumpClosureParams(NamedTuple):
     jump_length: float  # delta_0
     grain_speed: float
     jump_growth: float  # beta
+
+
+class LandingZoneRelaxationParams(NamedTuple):
+    restitution: float
+    jump_length: float  # delta_0
+    grain_speed: float
+    jump_growth: float  # beta (0 for the constant jump law)
+    radius: float  # the funnel's footprint, 0 <= xi < radius
 
 
 class CriticalStateFlowParams(NamedTuple):
@@ -487,6 +502,133 @@ class EnergyJumpClosure:
 
 
 # --------------------------------------------------------------------------
+# the landing zone: grains landing over the funnel's footprint bring their energy
+# --------------------------------------------------------------------------
+
+
+def footprint_share(j: int, dx: float, radius: float) -> float:
+    """The fraction of the face interval ``[j dx, (j + 1) dx]`` that lies in the footprint ``[0, radius)``."""
+    return min(max(min((j + 1) * dx, radius) - j * dx, 0.0), dx) / dx
+
+
+_share = jit(footprint_share)
+
+
+def solve_jump_balance(c: float, k: float, d0: float, beta: float) -> float:
+    """The e solving ``e - k e / (d0 + beta max(e, 0)) = c`` for ``k <= 0`` (one face of a steady march).
+
+    The left side increases with e and is 0 at e = 0, so e has the sign of c; for c >= 0 it is
+    the non-negative root of ``beta e^2 + (d0 - k - beta c) e - c d0 = 0``, in a form that never
+    cancels; with beta = 0, ``c d0 / (d0 - k)``.
+    """
+    if c < 0 or beta == 0.0:
+        return c * d0 / (d0 - k)
+    b = d0 - k - beta * c
+    root = math.sqrt(b * b + 4 * beta * c * d0)
+    return 2 * c * d0 / (b + root) if b > 0 else (root - b) / (2 * beta)
+
+
+@jit
+def _landing_kernel(p, e, s, e_in, dx, out):  # pragma: no cover - compiled
+    r, delta0, v, beta, radius = p.restitution, p.jump_length, p.grain_speed, p.jump_growth, p.radius
+    prev = e_in
+    src_prev = (r - 1.0) * prev / _jump(prev, delta0, beta) + r * s[0]
+    mix_prev = -0.5 * src_prev  # the limit of (e_in - e) / xi at the source, for the regular solution
+    for j in range(e.size):
+        cur = e[j]
+        src = (r - 1.0) * cur / _jump(cur, delta0, beta) + r * s[j + 1]
+        mix = (e_in - cur) / ((j + 1) * dx)
+        out[j] = v * (-(cur - prev) / dx + 0.5 * (src + src_prev) + 0.5 * _share(j, dx, radius) * (mix + mix_prev))
+        prev = cur
+        src_prev = src
+        mix_prev = mix
+
+
+@dataclass(frozen=True)
+class LandingZoneRelaxation:
+    r"""The dissipation law with grains landing over the funnel's footprint ``0 <= xi < R``.
+
+    The energy e is the flux-weighted energy of the flowing grains.  Grains land at the rate
+    ``w = W_side / R`` per unit length with the energy ``e_in``, so the supply flux is
+    ``Q = W_side min(xi / R, 1)`` and (docs/model.md, "The landing zone")
+
+    ``de/dt = v [ -de/dxi + (w / Q) (e_in - e) + (r - 1) e / delta(e) + r s ]``,
+
+    ``w / Q = 1 / xi`` in the footprint and 0 beyond; steady: ``Q de/dxi = w (e_in - e) +
+    Q [(r - 1) e + r gamma] / delta(e)``.  ``delta(e) = delta_0 + beta max(e, 0)`` (beta = 0: the
+    constant jump law).  Discretised as the other energy laws, upwind with the sources averaged
+    over the face interval; the mixing term is weighted by the interval's share of the footprint,
+    and at the source it is its limit for a regular e, ``-(source at xi = 0) / 2``.
+    """
+
+    restitution: float
+    jump_length: float
+    grain_speed: float
+    jump_growth: float
+    radius: float
+    name: ClassVar[str] = "energy_relaxation_landing_zone"
+
+    @property
+    def params(self) -> LandingZoneRelaxationParams:
+        return LandingZoneRelaxationParams(
+            float(self.restitution),
+            float(self.jump_length),
+            float(self.grain_speed),
+            float(self.jump_growth),
+            float(self.radius),
+        )
+
+    def source(self, e: np.ndarray, s: np.ndarray) -> np.ndarray:
+        r = self.restitution
+        return (r - 1) * e / jump_length(e, self.jump_length, self.jump_growth) + r * s
+
+    def shares(self, n: int, dx: float) -> np.ndarray:
+        """Each face interval's share of the footprint (:func:`footprint_share`, on all intervals at once)."""
+        j = np.arange(n, dtype=float)
+        return np.clip(np.minimum((j + 1) * dx, self.radius) - j * dx, 0.0, dx) / dx
+
+    def mixing(self, faces: np.ndarray, src0: float, e_in: float, dx: float) -> np.ndarray:
+        """``(e_in - e) / xi`` on faces 0..N, its limit ``-src0 / 2`` on face 0."""
+        xi = np.arange(faces.size) * dx
+        mix = np.empty(faces.size)
+        mix[0] = -0.5 * src0
+        mix[1:] = (e_in - faces[1:]) / xi[1:]
+        return mix
+
+    def rate(self, e: np.ndarray, s: np.ndarray, e_in: float, dx: float) -> np.ndarray:
+        faces = np.concatenate(([e_in], e))
+        src = self.source(faces, s)
+        mix = self.mixing(faces, float(src[0]), e_in, dx)
+        phi = self.shares(e.size, dx)
+        return self.grain_speed * (
+            -(faces[1:] - faces[:-1]) / dx + 0.5 * (src[1:] + src[:-1]) + 0.5 * phi * (mix[1:] + mix[:-1])
+        )
+
+    def steady_march(self, s: np.ndarray, e_in: float, dx: float) -> np.ndarray:
+        """Energy on faces 1..N solving the discrete steady equation for face slopes s on faces 0..N.
+
+        Face by face: ``(1 + a) e_f - k e_f / delta(e_f) = C`` with ``a = dx phi / (2 xi_f)``,
+        ``k = dx (r - 1) / 2`` (:func:`solve_jump_balance` after dividing by ``1 + a``).
+        """
+        r, d0, beta = self.restitution, self.jump_length, self.jump_growth
+        k = 0.5 * dx * (r - 1)
+        out = np.empty(s.size - 1)
+        prev = e_in
+        src_prev = (r - 1) * prev / jump_length_at(prev, d0, beta) + r * s[0]
+        mix_prev = -0.5 * src_prev
+        for j in range(out.size):
+            xi = (j + 1) * dx
+            phi = footprint_share(j, dx, self.radius)
+            a = 0.5 * dx * phi / xi
+            c = prev + 0.5 * dx * (src_prev + r * s[j + 1] + phi * (mix_prev + e_in / xi))
+            prev = solve_jump_balance(c / (1 + a), k / (1 + a), d0, beta)
+            out[j] = prev
+            src_prev = (r - 1) * prev / jump_length_at(prev, d0, beta) + r * s[j + 1]
+            mix_prev = (e_in - prev) / xi
+        return out
+
+
+# --------------------------------------------------------------------------
 # the surface flow
 # --------------------------------------------------------------------------
 
@@ -741,7 +883,13 @@ def _dispatching(table: dict[type, Any]) -> Callable[[Callable[..., Any]], Calla
     return decorate
 
 
-@_dispatching({EnergyRelaxationParams: _energy_kernel, EnergyJumpRelaxationParams: _energy_jump_kernel})
+@_dispatching(
+    {
+        EnergyRelaxationParams: _energy_kernel,
+        EnergyJumpRelaxationParams: _energy_jump_kernel,
+        LandingZoneRelaxationParams: _landing_kernel,
+    }
+)
 def energy_rate(p, e, s, e_in, dx, out):
     """``out <- de/dt`` on the faces, for face slopes ``s`` (faces 0..N) and the inflow energy ``e_in``."""
 

@@ -47,7 +47,7 @@ if TYPE_CHECKING:
 
     from ..scene import Scene
 
-__all__ = ["EnergyJumpModel", "SteadyModel", "steady_model"]
+__all__ = ["EnergyJumpModel", "FunnelModel", "SteadyModel", "steady_model"]
 
 #: Below this |q| s the difference quotient b of the integrated exponential is
 #: summed as a series; there the direct quotient would lose up to
@@ -309,8 +309,94 @@ class EnergyJumpModel(SteadyModel):
         return {name: v.reshape(x.shape) for name, v in out.items()}
 
 
+@dataclass(frozen=True)
+class FunnelModel(EnergyJumpModel):
+    r"""The steady model with a funnel of radius R: grains land over ``0 <= x < R`` and bring their energy there.
+
+    Grains land evenly, at ``w = W_side / R`` per unit length with the energy ``Z0``; the
+    supply flux is ``Q(x) = W_side min(x / R, 1)`` and the flux-weighted energy of the flowing
+    grains obeys (docs/model.md, "The landing zone") ``d(Q e)/dx = w Z0 + Q [(r - 1) e + r gamma]
+    / delta(e)``, i.e.
+
+    .. math::
+
+        e' = \frac{Z_0 - e}{x}\,[x < R] + \frac{(r-1) e + r \gamma}{\delta(e)}, \qquad
+        \gamma' = \frac{\Gamma (u - e)}{\delta(e)}, \qquad
+        h' = -\frac{\gamma}{\delta(e)},
+
+    with ``gamma(0) = 0``, ``h(0) = 0``, and e regular at the source, ``e(0) = Z0`` with
+    ``e'(0) = (r - 1) Z0 / (2 delta(Z0))``: half the point source's slope.  Beyond R it is the
+    point source's system.  No closed form: :meth:`solve` integrates with scipy's DOP853 from a
+    series start at ``x_0 = 1e-6 R`` to R and on from R.  As R -> 0 it tends to the point
+    source (closed form for beta = 0) with an error O(R); the far field is unchanged.
+    """
+
+    radius: float = 0.0
+
+    @classmethod
+    def from_scene(cls, scene: Scene) -> FunnelModel:
+        m = scene.material
+        growth = m.jump_growth if m.jump_law == "energy" else 0.0
+        return cls(
+            m.restitution,
+            m.trap_energy,
+            m.jump_length,
+            m.gamma,
+            scene.source.drop_height,
+            jump_growth=growth,
+            radius=scene.source.radius,
+        )
+
+    def rhs_landing(self, x: float, y: NDArray[np.float64]) -> list[float]:
+        """``d(e, gamma, h)/dx`` inside the footprint (``0 < x < R``)."""
+        out = self.rhs(x, y)
+        out[0] += (self.drop_height - y[0]) / x
+        return out
+
+    def start(self, x: float) -> list[float]:
+        """The regular solution's Taylor start at small x: ``(e, gamma, h)`` to O(x^2)."""
+        z0, d0 = self.drop_height, jump_length_at(self.drop_height, self.jump_length, self.jump_growth)
+        slope_e = 0.5 * (self.restitution - 1) * z0 / d0
+        slope_g = self.gamma * (self.trap_energy - z0) / d0
+        return [z0 + slope_e * x, slope_g * x, -0.5 * slope_g * x * x / d0]
+
+    def solve(self, distance: ArrayLike) -> dict[str, NDArray[np.float64]]:
+        """Energy e (m), slope variable gamma (m), slope ``gamma / delta(e)`` and height h (m, 0 at the source)."""
+        from scipy.integrate import solve_ivp
+
+        x = np.asarray(distance, dtype=float)
+        if np.any(x < 0) or not np.all(np.isfinite(x)):
+            raise ValueError("distance must be finite and >= 0")
+        if self.radius <= 0:  # the point source: its closed form, or the energy law's ODEs
+            return super().solve(x) if self.jump_growth else SteadyModel.solve(self, x)
+        flat = x.reshape(-1)
+        x_max = max(float(flat.max()) if flat.size else 0.0, self.radius)
+        x0 = 1e-6 * self.radius
+        atol = self.rtol * max(self.drop_height, self.trap_energy) * np.ones(3)
+        values = np.empty((3, flat.size))
+        near = flat <= x0
+        values[:, near] = np.array([self.start(float(xi)) for xi in flat[near]]).T.reshape(3, -1)
+        y = self.start(x0)
+        for rhs, (a, b) in ((self.rhs_landing, (x0, self.radius)), (self.rhs, (self.radius, x_max))):
+            if b <= a:
+                continue
+            sol = solve_ivp(rhs, (a, b), y, method="DOP853", rtol=self.rtol, atol=atol, dense_output=True)
+            if not sol.success:  # pragma: no cover - smooth on each piece
+                raise RuntimeError(f"steady profile with a funnel: integration failed ({sol.message})")
+            inside = (flat > a) & (flat <= b)
+            if inside.any():
+                values[:, inside] = sol.sol(flat[inside])
+            y = list(sol.y[:, -1])
+        e, gam, h = values
+        out = {"energy": e, "gamma": gam, "slope": gam / self.jump(e), "height": h}
+        return {name: v.reshape(x.shape) for name, v in out.items()}
+
+
 def steady_model(scene: Scene) -> SteadyModel:
-    """The scene's steady model: the closed form for a constant jump length, else :class:`EnergyJumpModel`."""
+    """The scene's steady model: the closed form for a point source and a constant jump length,
+    :class:`FunnelModel` for a funnel (``source.radius > 0``), else :class:`EnergyJumpModel`."""
+    if scene.source.radius > 0:
+        return FunnelModel.from_scene(scene)
     if scene.material.jump_law == "energy":
         return EnergyJumpModel.from_scene(scene)
     return SteadyModel.from_scene(scene)

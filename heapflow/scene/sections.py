@@ -306,6 +306,15 @@ class Automaton:
             "threshold: u varies uniformly by +- amplitude * u; jump: probability of a double jump",
         ),
     )
+    height_step: float = field(
+        default=1.0,
+        metadata=number(
+            "1",
+            "with 0 < height_step <= 1",
+            lambda v: 0 < v <= 1,
+            "height a grain adds to its column, in jump lengths (a = height_step * delta; 1 = square grains)",
+        ),
+    )
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ RESULTS = (
     "translation_residual",
     "mass_balance_error",
     "deviation_from_analytic",
+    "deviation_from_finite_mobility",
 )
 
 #: The ``status`` flag of a member: its values and their meanings.

@@ -5,7 +5,9 @@ stepper's ``numerics.dt`` before any file is touched), and :meth:`PDEEngine.run`
 integrates it with the solver of ``numerics.solver``: a snapshot every
 ``output.interval`` (:class:`SnapshotTracker`), until the profile translates rigidly
 (:class:`SteadyTranslationTracker`), the heap reaches a fixed funnel
-(:class:`FunnelTracker`) or ``numerics.t_end``.  Ctrl-C inside py-pde's loop ends the
+(:class:`FunnelTracker`) or ``numerics.t_end``; with open edges the state may become
+stationary instead (the outflow equals the inflow), and every snapshot carries the
+``outflow`` of the cell (:func:`cell_outflow`).  Ctrl-C inside py-pde's loop ends the
 run cleanly ("User interrupted simulation"): it becomes an interrupted outcome.
 """
 
@@ -22,7 +24,7 @@ from ...scene import OutputSize
 from ..base import Emit, EngineError, Outcome, Progress, ResumeError, Snapshot, SteadyWindow
 from .pde import HeapPDE
 from .solvers import check_explicit_step, make_solver
-from .trackers import FunnelTracker, SnapshotTracker, SteadyTranslationTracker
+from .trackers import FunnelTracker, SnapshotTracker, SteadyTranslationTracker, cell_outflow
 
 if TYPE_CHECKING:
     from numpy.typing import NDArray
@@ -65,6 +67,9 @@ class PDEEngine:
         names: tuple[str, ...] = tuple(scene.output.variables)
         if scene.source.funnel == "fixed":
             names += ("drop_height",)
+        self.open = scene.cell.boundary == "open"
+        if self.open:  # the area flux out over the open edges, a time series
+            names += ("outflow",)
         self.names = names
         self.dx: float = self.grid.dx
         self.interval = scene.output.interval
@@ -91,6 +96,8 @@ class PDEEngine:
             status = f"t = {t:g} s, residual {steady.spread:.1e} (tol {steady.tol:g})"
         else:
             status = f"t = {t:g} s"
+        if self.open:  # also for the restored snapshots: the driver's history integrates it
+            fields = {**fields, "outflow": np.asarray(cell_outflow(self.model, data))}
         return Snapshot(float(t), fields, self.model.domain.to_cell(data[0]), data, 100.0 * share, status)
 
     def restore(self, times: NDArray[np.float64], states: NDArray[np.float64]) -> list[Snapshot]:
@@ -126,11 +133,16 @@ class PDEEngine:
             raise EngineError(f"failed at t = {t:g} s: {exc}") from exc
         reason = str(controller.info.get("stop_reason", "unknown"))
         steady_time = self.steady.steady_time if self.steady.reached else None
+        if self.open:
+            attrs_open = {"stationary_state_reached": "yes" if self.steady.stationary else "no"}
+        else:
+            attrs_open = {}
         attrs = {
             "steady_state_reached": "yes" if steady_time is not None else "no",
             "solver": scene.numerics.solver if scene.numerics.solver != "auto" else AUTO_SOLVER,
             "rhs_evaluations": str(solver.info.get("rhs_evaluations", solver.info.get("steps", ""))),
             "model_processes": ", ".join(model.process_names),
+            **attrs_open,
         }
         if self.resumed:
             attrs["resumed_at"] = f"{self.t_start:g} s"

@@ -4,7 +4,9 @@
   the whole cell) to a sink, after checking that the state is finite;
 * :class:`SteadyTranslationTracker` stops the run once the profile translates
   rigidly: py-pde's SteadyStateTracker waits for a zero rate, which a closed
-  cell never reaches (it rises at c = W / width everywhere);
+  cell never reaches (it rises at c = W / width everywhere); in an open cell a
+  rigid translation at c ~ 0 with the outflow equal to the inflow is a stationary
+  state, and the stop reason says so ("stationary: outflow equals inflow ...");
 * :class:`FunnelTracker` (fixed funnel only) stops the run when the heap reaches the funnel.
 
 The progress bar is the driver's (:mod:`heapflow.driver`), the same for every engine; the
@@ -29,6 +31,8 @@ __all__ = [
     "NonFiniteStateError",
     "SnapshotTracker",
     "SteadyTranslationTracker",
+    "cell_inflow",
+    "cell_outflow",
 ]
 
 
@@ -42,6 +46,23 @@ class ConservationError(ArithmeticError):
 
 #: Relative breach of the mass balance that stops a run (runs keep it to 1e-12 or so).
 MASS_TOLERANCE = 1e-6
+
+
+def cell_outflow(model: HeapModel, state: np.ndarray) -> float:
+    """The area flux (m2/s) out of the whole cell over its open edges, from the full ``state``.
+
+    The edge flux of the computed domain (:meth:`HeapModel.face_slopes`, with ``g`` as the flow
+    sees it); a centre pour computes the mirrored half, so the cell loses twice that (both edges).
+    0 for walls.  The cell's inflow on the same scale is ``W``: :func:`cell_inflow`.
+    """
+    h, e, g = state[0], state[1], state[2]
+    _, q_edge = model.face_slopes(h, model.closure.referred(e, g))
+    return float(q_edge) * (2.0 if model.domain.mirrored else 1.0)
+
+
+def cell_inflow(model: HeapModel) -> float:
+    """The source's area flux (m2/s) into the whole cell, ``W`` (both halves for a centre pour)."""
+    return float(model.source_flux) * (2.0 if model.domain.mirrored else 1.0)
 
 
 class SnapshotTracker(TrackerBase):
@@ -104,6 +125,12 @@ class SteadyTranslationTracker(TrackerBase):
     ``tol * W_side / L`` (the closed cell's speed, also the scale for an open
     one).  ``steady_time`` is the first check of the run of steady ones.
 
+    Open edges: when the steady checks are confirmed, the state is *stationary* if also the
+    mean rate (the translation speed) is below ``tol`` of ``W_side / L`` and the outflow
+    (:func:`cell_outflow`) equals the inflow ``W`` to ``tol``; the run then stops with
+    "stationary: outflow equals inflow (...)".  Otherwise (and always for walls) the stop
+    reason is the rigid translation's.
+
     :meth:`observe` may be called for a time before the tracker's own interrupt (the pde
     engine does, to put the progress of a snapshot on it): a time seen already changes nothing,
     and :meth:`handle` stops the run once :attr:`reached`.
@@ -116,6 +143,11 @@ class SteadyTranslationTracker(TrackerBase):
     def __init__(self, model: HeapModel, interrupts: float, tol: float, confirm: int = 3) -> None:
         super().__init__(interrupts=interrupts)
         self.scale = model.source_flux / model.domain.length
+        self.model = model
+        edge = getattr(model, "edge", None)  # (a stand-in model without one: walls)
+        self.open = edge is not None and not edge.conserves_mass
+        self.speed: float = np.nan  # the mean rate of the last check, over W_side / L
+        self.stationary = False
         self.tol = tol
         self.confirm = confirm
         self._prev: tuple[float, np.ndarray] | None = None
@@ -128,6 +160,17 @@ class SteadyTranslationTracker(TrackerBase):
 
     def handle(self, field: Any, t: float) -> None:
         self.observe(t, field.data[0])
+        if self.reached and self.open:
+            outflow, inflow = cell_outflow(self.model, field.data), cell_inflow(self.model)
+            mismatch = abs(outflow - inflow) / inflow
+            if abs(self.speed) < self.tol and mismatch < self.tol:
+                self.stationary = True
+                raise FinishedSimulation(
+                    f"stationary: outflow equals inflow (outflow {outflow:.6g} m2/s, inflow W = {inflow:.6g} m2/s, "
+                    f"relative difference {mismatch:.1e}; speed {self.speed:.1e} of W/width, dh/dt uniform to "
+                    f"{self.spread:.1e}, tolerance {self.tol:g}) for {self.confirm} intervals since "
+                    f"t = {self.steady_time:g} s"
+                )
         if self.reached:
             raise FinishedSimulation(
                 f"steady: the profile translated rigidly (dh/dt uniform to {self.spread:.1e} of W/width, "
@@ -142,6 +185,7 @@ class SteadyTranslationTracker(TrackerBase):
         if self._prev is not None:
             rate = (h - self._prev[1]) / (t - self._prev[0])
             self.spread = float(np.max(np.abs(rate - rate.mean())) / self.scale)
+            self.speed = float(rate.mean() / self.scale)
             self.history.append((t, self.spread))
             if np.isfinite(self.spread):
                 self._largest = max(self._largest, self.spread)
