@@ -89,8 +89,14 @@ def test_existing_output_is_not_overwritten(cli, tmp_path: Path) -> None:
     assert proc.returncode == 2 and "exists; pass --overwrite" in proc.stderr
 
 
+#: Runs that a test signals mid-way: a record every simulated second, each synced to disk (about 1300
+#: records to the steady state), so that the run is still going when the signal comes; at the
+#: default interval a warm run ends within a second, and a signal sent after 5 records can miss it.
+SLOW = ("--set", "output.interval=1")
+
+
 def test_a_partial_file_is_neither_clobbered_nor_resumed_for_another_scene(cli, tmp_path: Path) -> None:
-    proc = start_run(tmp_path)
+    proc = start_run(tmp_path, *SLOW)
     wait_for_snapshots(tmp_path / "run.nc.part", 3, proc)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
@@ -98,7 +104,7 @@ def test_a_partial_file_is_neither_clobbered_nor_resumed_for_another_scene(cli, 
     assert proc.returncode == 130 and len(err.splitlines()) == 1 and err.startswith("heapflow: interrupted"), err
     with open_output(tmp_path / "run.nc.part") as cut:
         assert cut.sizes["t"] >= 3 and cut.attrs["stop_reason"].startswith("interrupted")
-    again = cli("run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", cwd=tmp_path)
+    again = cli("run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", *SLOW, cwd=tmp_path)
     assert again.returncode == 2 and "pass --resume to continue it or --overwrite" in again.stderr
     other = cli("run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=20", "--resume", cwd=tmp_path)
     assert other.returncode == 2 and "written for another scene" in other.stderr
@@ -171,7 +177,7 @@ def test_a_record_cut_short_does_not_count(cli, tmp_path: Path) -> None:
     from heapflow.io import complete_records
 
     path = tmp_path / "run.nc"
-    proc = start_run(tmp_path)
+    proc = start_run(tmp_path, *SLOW)
     wait_for_snapshots(tmp_path / "run.nc.part", 5, proc)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
@@ -187,7 +193,9 @@ def test_a_record_cut_short_does_not_count(cli, tmp_path: Path) -> None:
         assert ds.sizes["t"] == k and float(ds["t"][-1]) < 1e30
     assert complete_records([0.0, 10.0, 9.969209968386869e36]) == 2
     assert complete_records([0.0, 10.0, 5.0]) == 2
-    resumed = cli("run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", "--resume", cwd=tmp_path)
+    resumed = cli(
+        "run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", *SLOW, "--resume", cwd=tmp_path
+    )
     assert resumed.returncode == 0, resumed.stderr
     with xr.open_dataset(path) as done:
-        assert np.all(np.diff(done["t"].values) == 10.0)
+        assert np.all(np.diff(done["t"].values) == 1.0)
