@@ -61,17 +61,7 @@ def stationary_slope(r: float, height_step: float) -> float:
             "automaton.height_step": float(height_step),
         },
     )
-    auto = Automaton.from_scene(scene)
-    grains = round(20 * COLUMNS * COLUMNS / height_step)
-    auto.pour(grains)  # reach the stationary open heap
-    profiles = []
-    for _ in range(20):
-        auto.pour(grains // 20)
-        profiles.append(auto.height())
-    h = np.mean(profiles, axis=0)
-    x = (np.arange(COLUMNS) + 0.5) * DELTA
-    inner = slice(COLUMNS // 10, COLUMNS - COLUMNS // 10)
-    return float(-np.polyfit(x[inner], h[inner], 1)[0])
+    return Automaton.from_scene(scene).stationary_slope(round(20 * COLUMNS * COLUMNS / height_step), DELTA)
 
 
 def slopes() -> xr.Dataset:

@@ -47,16 +47,7 @@ def stationary_slope(r: float, u: float, delta: float, columns: int, grains: int
             "source.drop_height": u,
         },
     )
-    auto = Automaton.from_scene(scene)
-    auto.pour(grains)  # reach the stationary open heap
-    profiles = []
-    for _ in range(20):
-        auto.pour(grains // 20)
-        profiles.append(auto.height())
-    h = np.mean(profiles, axis=0)
-    x = (np.arange(columns) + 0.5) * delta
-    inner = slice(columns // 10, columns - columns // 10)
-    return float(-np.polyfit(x[inner], h[inner], 1)[0])
+    return Automaton.from_scene(scene).stationary_slope(grains, delta)
 
 
 def staircase(points: int, out: Path) -> xr.Dataset:

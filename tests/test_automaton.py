@@ -232,17 +232,7 @@ def open_slope(r: float, height_step: float, columns: int = 40) -> float:
             "automaton.height_step": height_step,
         },
     )
-    auto = Automaton.from_scene(scene)
-    grains = round(20 * columns * columns / height_step)
-    auto.pour(grains)
-    profiles = []
-    for _ in range(10):
-        auto.pour(grains // 10)
-        profiles.append(auto.height())
-    h = np.mean(profiles, axis=0)
-    x = (np.arange(columns) + 0.5) * delta
-    inner = slice(columns // 10, columns - columns // 10)
-    return float(-np.polyfit(x[inner], h[inner], 1)[0])
+    return Automaton.from_scene(scene).stationary_slope(round(20 * columns * columns / height_step), delta, samples=10)
 
 
 @pytest.mark.parametrize("r", [0.5, 0.7])

@@ -182,6 +182,20 @@ class Automaton:
     def outflow(self) -> int:
         return int(self.counts[2])
 
+    def stationary_slope(self, grains: int, column_width: float, samples: int = 20) -> float:
+        """The mean slope of the stationary heap: pour ``grains`` to reach it, then ``samples`` times
+        ``grains // samples`` more, and fit a line to the mean profile over the middle 80 % of the cell
+        (``column_width``: the jump length, m)."""
+        self.pour(grains)
+        profiles = []
+        for _ in range(samples):
+            self.pour(grains // samples)
+            profiles.append(self.height())
+        h = np.mean(profiles, axis=0)
+        x = (np.arange(self.columns) + 0.5) * column_width
+        inner = slice(self.columns // 10, self.columns - self.columns // 10)
+        return float(-np.polyfit(x[inner], h[inner], 1)[0])
+
     def height(self) -> np.ndarray:
         """Column heights in m."""
         return self.heights * self.step
