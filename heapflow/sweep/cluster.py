@@ -38,7 +38,10 @@ def connect(workers: int | None, scheduler: str | None, n_members: int) -> tuple
         # the scheduler serves its HTTP routes (health, metrics) even without a dashboard, on 8787 by
         # default, warning "Port 8787 is already in use" when another cluster has it: any free port
         scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
-        silence_logs=logging.ERROR,
+        # the workers' own log stays quiet: a member's failure comes back with its future (as a failed
+        # member, or KilledWorker), and at shutdown a worker's last heartbeat can find the scheduler
+        # gone and log an ERROR with a traceback, which is noise, not a result (seen in CI)
+        silence_logs=logging.CRITICAL,
     )
     try:
         return Client(cluster), cluster
