@@ -65,8 +65,12 @@ def test_killed_run_keeps_its_snapshots_and_resumes_to_the_same_state(
     assert not part.exists()
     with xr.open_dataset(tmp_path / "run.nc") as done:
         assert done.attrs["stop_reason"].startswith("steady") and done.attrs["resumed_at"]
-        # the restarted integrator takes other steps, so steadiness may be confirmed an interval apart
-        assert abs(float(done["t"][-1]) - float(uninterrupted["t"][-1])) <= 2 * 10.0
+        # the restarted integrator takes other steps, so steadiness is confirmed at another time: the test
+        # compares dh/dt's non-uniformity with steady_tol = 1e-6, the level of the integration's own
+        # noise (rtol 1e-6), so when it falls below is set by that noise; measured up to 4 intervals
+        # later (40 s, CI) at this interval and up to 8 at 1 s intervals (t = 1280 s either way, restarts
+        # at t = 300 to 1300 s); 10 intervals leaves a factor 2.5.  The state itself is checked below.
+        assert abs(float(done["t"][-1]) - float(uninterrupted["t"][-1])) <= 10 * 10.0
         common = np.intersect1d(done["t"].values, uninterrupted["t"].values)
         assert common.size >= 120
         # the same states within the solver's tolerance (rtol 1e-6, atol 1e-9 on heights of ~0.1 m)
