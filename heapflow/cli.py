@@ -281,7 +281,7 @@ def _fit_steady_shape(ds: Any, scene: Any) -> tuple[Any, str]:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            fit = fit_profile(ds["steady_shape"], exclude=scene.source.radius, regime=_regime_of(ds))
+            fit = fit_profile(ds["steady_shape"], exclude=scene.source.radius, regime=_regime_of(scene))
         except Exception as exc:  # the summary of a finished run must not fail on its fit
             return None, f"failed: {exc}"
     problem = "; ".join(sorted({str(w.message).splitlines()[0] for w in caught}))
@@ -465,8 +465,9 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             name = "height" + (f" at t = {float(ds['t'][-1]):g} s" if "t" in ds["height"].dims else "")
         else:
             raise OutputFileError(f"file {args.file!r}: holds neither steady_shape nor height to fit")
-        regime = _regime_of(ds)
-        exclude = _funnel_radius_of(ds) if args.exclude is None else args.exclude
+        scene = _file_scene(ds)
+        regime = _regime_of(scene)
+        exclude = _funnel_radius(scene) if args.exclude is None else args.exclude
         try:
             with _fit_warnings_in_one_line():
                 fit = fit_profile(profile.load(), exclude=exclude, regime=regime)
@@ -493,25 +494,42 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
-def _funnel_radius_of(ds: Any) -> float:
-    """The funnel radius of the scene a file was made from (the landing zone, fit's default --exclude), or 0."""
+def _file_scene(ds: Any) -> Any:
+    """The scene a heapflow file was made from, or None when it has no readable one."""
     from .io import scene_of
 
     try:
-        return float(scene_of(ds).source.radius)
-    except Exception:  # a file without a readable scene: nothing left out
-        return 0.0
+        return scene_of(ds)
+    except Exception:  # a file without a readable scene
+        return None
 
 
-def _regime_of(ds: Any) -> str | None:
-    """The eigenvalue regime of the scene a file was made from (it chooses the fitted form), or None."""
-    from .io import scene_of
+def _funnel_radius(scene: Any) -> float:
+    """The funnel radius of ``scene`` (the landing zone: fit's default --exclude), 0 without a scene."""
+    return float(scene.source.radius) if scene is not None else 0.0
+
+
+def _funnel_radius_of(ds: Any) -> float:
+    """:func:`_funnel_radius` of the scene a file was made from."""
+    return _funnel_radius(_file_scene(ds))
+
+
+def _regime_of(scene: Any) -> str | None:
+    """The eigenvalue regime of ``scene`` (it chooses the fitted form), or None: the form is then chosen
+    from the data."""
     from .model import steady_model
 
-    try:
-        return str(steady_model(scene_of(ds)).regime)
-    except Exception:  # a file without a readable scene: the form is chosen from the data
+    if scene is None:
         return None
+    try:
+        return str(steady_model(scene).regime)
+    except Exception:  # a scene the steady model cannot solve
+        return None
+
+
+def _warning_line(text: str) -> str:
+    """A warning of heapflow's as the command line shows it: one line."""
+    return f"heapflow: warning: {text.splitlines()[0]}"
 
 
 @contextlib.contextmanager
@@ -530,7 +548,7 @@ def _fit_warnings_in_one_line() -> Iterator[None]:
         else:
             warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     for text, count in seen.items():
-        print(f"heapflow: warning: {text}" + (f" ({count} fits)" if count > 1 else ""), file=sys.stderr)
+        print(_warning_line(text) + (f" ({count} fits)" if count > 1 else ""), file=sys.stderr)
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
@@ -708,7 +726,7 @@ def _heapflow_warnings_in_one_line() -> Iterator[None]:
         message: Any, category: type[Warning], filename: str, lineno: int, file: Any = None, line: Any = None
     ) -> None:
         if category.__module__.split(".")[0] == "heapflow":
-            print(f"heapflow: warning: {str(message).splitlines()[0]}", file=sys.stderr)
+            print(_warning_line(str(message)), file=sys.stderr)
         else:
             shown(message, category, filename, lineno, file, line)
 
