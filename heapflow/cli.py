@@ -264,8 +264,19 @@ def _run_summary(ds: Any, scene: Any, path: Path, wall: float) -> str:
             lines.append(f"  {key:<10} {exact} (no fit of the steady shape)")
     if problem:
         lines.append(f"  fit        {problem}")
-    if "deviation_from_analytic" in ds:
-        lines.append(f"  deviation  {float(ds['deviation_from_analytic']):.3g} of the relief from the analytic profile")
+    deviation = float(ds["deviation_from_analytic"]) if "deviation_from_analytic" in ds else float("nan")
+    if deviation == deviation:  # NaN for an open cell, which the closed form does not describe
+        lines.append(f"  deviation  {deviation:.3g} of the relief from the analytic profile")
+    if "cumulative_outflow" in ds:  # open edges: what left, and the balance that counts it
+        out, poured = float(ds["cumulative_outflow"][-1]), scene.source.flux * float(ds["t"][-1])
+        balance = (
+            f"; inflow = outflow + storage to {float(ds['mass_balance_error']):.2g}"
+            if "mass_balance_error" in ds
+            else ""
+        )
+        lines.append(
+            f"  outflow    {out:.6g} m2 left over the open edges, {out / poured:.3f} of the poured area{balance}"
+        )
     grid = float(ds["deviation_from_finite_mobility"]) if "deviation_from_finite_mobility" in ds else float("nan")
     if grid == grid:  # NaN where the scene has no finite-mobility profile (open cell, funnel)
         lines.append(f"  grid error {grid:.3g} of the relief from the finite-mobility steady profile")

@@ -27,7 +27,7 @@ import xarray as xr
 
 from .analysis import fit_translation, mass_balance_error, shape_deviation, steady_profile
 from .engines import EngineError, ResumeError, make_engine
-from .io import OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
+from .io import TIME_SERIES, OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
 from .io.signals import deferred_interrupts, sigterm_as_interrupt
 from .model import finite_mobility_height, steady_model
 
@@ -56,6 +56,7 @@ class _History:
         self.times: list[float] = []
         self.area: list[float] = []
         self.outflow: list[float] = []  # open cells: the outflow at every snapshot (m2/s)
+        self.drained: list[float] = []  # and its integral from the start (m2)
         self.window: collections.deque[tuple[float, np.ndarray]] = collections.deque(maxlen=keep)
 
     def add(self, snap: Snapshot) -> None:
@@ -66,6 +67,8 @@ class _History:
         self.area.append(float(h.sum() * self.dx))
         if "outflow" in snap.fields:
             self.outflow.append(float(snap.fields["outflow"]))
+        if "cumulative_outflow" in snap.fields:
+            self.drained.append(float(snap.fields["cumulative_outflow"]))
         self.window.append((float(snap.t), h.copy()))
 
     def heights(self) -> xr.DataArray:
@@ -114,8 +117,9 @@ def run(
         sink = SnapshotFile.reopen(path, scene.to_toml())
         times = np.asarray(sink.nc["t"][: sink.count], dtype=float)  # the complete records only
         states = np.asarray(sink.nc["model_state"][: sink.count], dtype=float)
+        series = {n: np.asarray(sink.nc[n][: sink.count], dtype=float) for n in TIME_SERIES if n in sink.nc.variables}
         try:
-            for snap in engine.restore(times, states):
+            for snap in engine.restore(times, states, series):
                 recorded.add(snap)
         except ResumeError as exc:
             sink.abandon(str(sink.nc.getncattr("stop_reason")))
@@ -219,8 +223,8 @@ def _derived(
     out: dict[str, tuple[tuple[str, ...], Any]] = {}
     if scene.cell.boundary == "walls" and history.times:
         out["mass_balance_error"] = ((), mass_balance_error(history.times, history.area, scene.source.flux))
-    elif history.times and len(history.outflow) == len(history.times):  # open: inflow = outflow + storage
-        error = mass_balance_error(history.times, history.area, scene.source.flux, outflow=history.outflow)
+    elif history.times and len(history.drained) == len(history.times):  # open: inflow = outflow + storage
+        error = mass_balance_error(history.times, history.area, scene.source.flux, drained=history.drained)
         out["mass_balance_error"] = ((), error)
     model = steady_model(scene)  # the analytic constants the results are compared with, for every engine
     out["analytic_theta_c"] = ((), model.theta_c)
@@ -236,7 +240,10 @@ def _derived(
         out["steady_time"] = ((), outcome.steady_time)
         out["translation_residual"] = ((), fit.residual)
         analytic = steady_profile(scene)["height"]
-        out["deviation_from_analytic"] = ((), shape_deviation(fit.shape, analytic.drop_vars("distance")))
+        if scene.cell.boundary == "open":  # a stationary heap: the closed form (walls, translating) says nothing of it
+            out["deviation_from_analytic"] = ((), float("nan"))
+        else:
+            out["deviation_from_analytic"] = ((), shape_deviation(fit.shape, analytic.drop_vars("distance")))
         grid_reference = xr.DataArray(finite_mobility_height(scene, analytic["distance"].values), dims="x")  # NaN: open
         out["deviation_from_finite_mobility"] = ((), shape_deviation(fit.shape, grid_reference))  # cell or funnel
     else:  # "last": the kept window is the steady one

@@ -98,7 +98,7 @@ def test_the_pde_engine_refuses_a_resume_past_t_end() -> None:
     engine = PDEEngine(load_scene("lead-beads", {"numerics.nx": 20, "numerics.t_end": 20.0}))
     state = engine.model.initial_state()
     with pytest.raises(ResumeError, match=r"already reached numerics\.t_end = 20 s"):
-        engine.restore(np.array([0.0, 10.0, 20.0]), np.array([state, state, state]))
+        engine.restore(np.array([0.0, 10.0, 20.0]), np.array([state, state, state]), {})
 
 
 class FakeEngine:

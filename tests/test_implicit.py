@@ -176,7 +176,8 @@ nf, n = state.shape
 kl, ku = band_limits(model)
 ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
 loop, counts = bdf2.new_loop_state(0.0, 1e-6), bdf2.new_counts()
-status = bdf2.integrate(state, 5.0, model.compiled_params(), 1e-6, 1e-9, 10**9, True, kl, ku, ws, loop, counts)
+params = model.compiled_params()
+status = bdf2.integrate(state, 5.0, params, 1e-6, 1e-9, 10**9, True, kl, ku, ws, loop, counts, 0.0, 1.0)
 np.savez(sys.argv[1], state=state, counts=counts.view(np.int64), status=status)
 """
 

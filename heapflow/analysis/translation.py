@@ -73,20 +73,31 @@ def fit_translation(height: xr.DataArray, t_from: float | None = None) -> Transl
 
 
 def mass_balance_error(
-    times: Sequence[float], area: Sequence[float], flux: float, outflow: Sequence[float] | None = None
+    times: Sequence[float],
+    area: Sequence[float],
+    flux: float,
+    outflow: Sequence[float] | None = None,
+    drained: Sequence[float] | None = None,
 ) -> float:
     """``max_t |A(t) - W t| / (W t_last)`` for the area ``A(t)`` under the height (closed cell).
 
-    With ``outflow`` (an open cell: the area flux out at each time, m2/s), the balance
-    inflow = outflow + storage, ``max_t |W (t - t_0) - O(t) - (A(t) - A(t_0))| / (W (t_last - t_0))``,
-    with ``O`` the outflow's cumulative trapezoidal integral (:func:`cumulative_outflow`).
+    An open cell: the balance inflow = outflow + storage,
+    ``max_t |W (t - t_0) - O(t) - (A(t) - A(t_0))| / (W (t_last - t_0))``, with ``O`` the outflow
+    integrated from ``t_0``: from ``drained`` (the integral from any start, m2, e.g. a run's
+    ``cumulative_outflow``) or else the cumulative trapezoidal integral of ``outflow`` (the area
+    flux out at each time, m2/s; :func:`cumulative_outflow`).
     """
-    if outflow is not None:
+    if outflow is not None or drained is not None:
         t = np.asarray(times, dtype=float)
         a = np.asarray(area, dtype=float)
         poured = flux * (t - t[0])
         storage = a - a[0]
-        error = np.abs(poured - cumulative_outflow(times, outflow) - storage)
+        if drained is not None:
+            out = np.asarray(drained, dtype=float) - float(drained[0])
+        else:
+            assert outflow is not None
+            out = cumulative_outflow(times, outflow)
+        error = np.abs(poured - out - storage)
         return float(np.max(error) / poured[-1]) if poured[-1] > 0 else float(np.max(error))
     t = np.asarray(times, dtype=float)
     a = np.asarray(area, dtype=float)

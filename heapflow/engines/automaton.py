@@ -57,6 +57,8 @@ from ..scene import OutputSize
 from .base import Emit, Outcome, Progress, ResumeError, Snapshot, SteadyWindow
 
 if TYPE_CHECKING:
+    from collections.abc import Mapping
+
     from numpy.typing import NDArray
 
     from ..scene import Scene
@@ -246,7 +248,9 @@ class AutomatonEngine:
         self.window: int = max(2, (self.total // self.every + 2) // 2)
         self.progress = Progress(self.total, "grain", "heapflow automaton")
 
-    def restore(self, times: NDArray[np.float64], states: NDArray[np.float64]) -> list[Snapshot]:
+    def restore(
+        self, times: NDArray[np.float64], states: NDArray[np.float64], series: Mapping[str, NDArray[np.float64]]
+    ) -> list[Snapshot]:
         raise ResumeError("automaton runs are not resumable; run again")
 
     def run(self, emit: Emit) -> Outcome:

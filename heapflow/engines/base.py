@@ -14,7 +14,7 @@ driver turns into one) returns ``Outcome(interrupted=True)``; a failure raises
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, ClassVar, Literal, Protocol
 
@@ -130,8 +130,11 @@ class Engine(Protocol):
     window: int
     progress: Progress
 
-    def restore(self, times: NDArray[np.float64], states: NDArray[np.float64]) -> list[Snapshot]:
-        """Take the snapshots of an interrupted run (times and states); return them for the history.
+    def restore(
+        self, times: NDArray[np.float64], states: NDArray[np.float64], series: Mapping[str, NDArray[np.float64]]
+    ) -> list[Snapshot]:
+        """Take the snapshots of an interrupted run (times, states and the stored time series of
+        :data:`heapflow.io.TIME_SERIES` it has); return them for the history.
 
         :meth:`run` then continues after the last one.  Raises :class:`ResumeError` when
         there is nothing left to compute.

@@ -31,7 +31,7 @@ __all__ = ["TIME_SERIES", "SnapshotFile", "SnapshotMemory", "finish_run"]
 # --------------------------------------------------------------------------
 
 #: Output variables that are time series of one value (the rest are fields on x).
-TIME_SERIES = ("drop_height", "outflow")
+TIME_SERIES = ("drop_height", "outflow", "cumulative_outflow")
 
 
 def _resume_error(message: str) -> OutputFileError:

@@ -64,6 +64,13 @@ VARIABLES: dict[str, Variable] = {
         "area flux of grains leaving the cell's cross-section over its open edges (both edges for a centre "
         "pour), the model's edge flux at the snapshot; the inflow on the same scale is W; open cells only",
     ),
+    "cumulative_outflow": Variable(
+        "m2",
+        "outflow over the open edges integrated from the start",
+        "area of grains that have left the cell's cross-section over its open edges since t = 0: integrated by "
+        "the stepper with the heights (bdf2, the default: the BDF2 formula itself), else by the trapezoidal rule "
+        "over the snapshots (the file's outflow_integration says which); open cells only",
+    ),
     "model_state": Variable(
         "m",
         "full state of the transient model",
@@ -93,7 +100,7 @@ VARIABLES: dict[str, Variable] = {
         "relative error of the mass balance",
         "closed cells: max over t of |integral of h dx - W t| / (W t_end); open cells: max over t of "
         "|W (t - t_0) - O(t) - (A(t) - A(t_0))| / (W (t_end - t_0)), A the integral of h dx and O the "
-        "outflow integrated over the snapshots by the trapezoidal rule",
+        "cumulative_outflow",
     ),
     "analytic_theta_c": Variable(
         "1",

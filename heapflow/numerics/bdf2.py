@@ -107,6 +107,12 @@ LOOP_STATE = np.dtype(
         ("history", np.int64),  # accepted steps behind the state, at most 2 (BDF2 from 2 on)
         ("fresh", np.bool_),  # the Jacobian was taken at the present step's start
         ("started", np.bool_),  # False: start afresh from the state handed in, at t, trying tau first
+        # open cells: the outflow integrated by the formula itself (m2), at t, t - h_prev, the one before,
+        # and at the t_end of the last call (the interpolant's)
+        ("drained", np.float64),
+        ("drained1", np.float64),
+        ("drained2", np.float64),
+        ("drained_out", np.float64),
     ]
 )
 
@@ -126,14 +132,17 @@ COUNTERS = (
 COUNTS = np.dtype([(name, np.int64) for name in COUNTERS])
 
 
-def new_loop_state(t: float, tau: float) -> np.ndarray:
-    """A loop state that starts afresh at ``t`` with the first step ``tau`` (an array of one record).
+def new_loop_state(t: float, tau: float, drained: float = 0.0) -> np.ndarray:
+    """A loop state that starts afresh at ``t`` with the first step ``tau`` (an array of one record),
+    the outflow integrated so far ``drained`` (m2, open cells).
 
     A record array, so that its record has attributes in Python too (``NUMBA_DISABLE_JIT=1``).
     """
     loop = np.zeros(1, dtype=LOOP_STATE).view(np.recarray)
     loop["t"] = t
     loop["tau"] = tau
+    loop["drained"] = drained
+    loop["drained_out"] = drained
     return loop
 
 
@@ -437,13 +446,81 @@ def interpolate(s, h1, h2, history, ws, out):  # pragma: no cover - compiled
             out[i] = y1[i] + theta * (y[i] - y1[i])
 
 
+@jit
+def edge_outflow(fz, nf, inflow, dx):  # pragma: no cover - compiled
+    """The area flux (m2/s) out over the open edges at the rates ``fz``: ``inflow - dx sum_c dh_c/dt``.
+
+    The scheme is in flux form, so the fluxes between cells cancel in the sum and what is left is
+    the source's ``inflow`` less the edge flux, to round-off (tests/test_open_edges.py compares it
+    with the model's own edge flux).
+    """
+    total = 0.0
+    for i in range(0, fz.size, nf):
+        total += fz[i]
+    return inflow - dx * total
+
+
+@jit
+def keep_volume(params, t, step_factor, ws):  # pragma: no cover - compiled
+    """Make the converged step's residual carry no volume in an open cell: ``sum_c R_h(z) = 0``.
+
+    Newton stops within its tolerance, and in an open cell no update keeps the volume (the
+    outflow's derivative enters it, :func:`keep_mass` is for walls), so the heap's area would drift
+    from ``inflow t - Q`` by the residual's volume, 1e-9 to 1e-7 of the inflow over a run.  The
+    volume ``V = sum_c R_h`` is taken off the height components away from both edges (three cells
+    in from each, beyond the edge flux's stencil, so the outflow does not change), in proportion to
+    the residual there (where Newton left it; of the weightings tried, this, the step's change and
+    uniform, the one that disturbs a stationary state least); the fluxes between cells cancel in
+    ``sum_c f_h``, so the new residual's volume is zero to round-off.  The rates ``ws.fz`` are
+    evaluated anew at the corrected ``z``.  Returns the rate evaluations made (0 or 1).
+    """
+    nf, n = ws.work.shape
+    z, base, fz, work = ws.z, ws.base, ws.fz, ws.work
+    margin = 3
+    if n <= 2 * margin:
+        return 0
+    volume = 0.0
+    for c in range(n):
+        i = nf * c
+        volume += z[i] - base[i] - step_factor * fz[i]
+    size = 0.0
+    for c in range(margin, n - margin):
+        size += abs(z[nf * c] - base[nf * c] - step_factor * fz[nf * c])
+    if volume == 0.0:
+        return 0
+    cells = n - 2 * margin
+    for c in range(margin, n - margin):
+        i = nf * c
+        weight = abs(z[i] - base[i] - step_factor * fz[i]) / size if size > 0.0 else 1.0 / cells
+        z[i] -= volume * weight
+    deinterleave(z, work)
+    interleave(evolution_rate(work, t, params), fz)
+    return 1
+
+
+@jit
+def drained_next(h, h1, history, loop, step_factor, rate):  # pragma: no cover - compiled
+    """The outflow integrated to ``t + h`` by the step's own formula: ``Q_{n+1} - base_Q = step_factor O(z)``.
+
+    The heights obey the same formula and ``sum_c dh_c/dt dx = inflow - O``, so the heap's area
+    ``A`` and ``Q`` keep ``A + Q - inflow t`` constant up to the volume of Newton's residual (BDF2
+    and backward Euler integrate ``inflow t`` exactly).
+    """
+    if history >= 2:
+        w = h / h1
+        a1 = (1.0 + w) ** 2 / (1.0 + 2.0 * w)
+        a2 = w * w / (1.0 + 2.0 * w)
+        return a1 * loop.drained - a2 * loop.drained1 + step_factor * rate
+    return loop.drained + step_factor * rate
+
+
 # --------------------------------------------------------------------------
 # the loop
 # --------------------------------------------------------------------------
 
 
 @jit
-def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, loop_state, counters):
+def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, loop_state, counters, inflow, dx):
     """Step until ``t >= t_end``; write the state at ``t_end`` into ``state``; a code of :data:`STATUS`.
 
     ``params`` is the model's :class:`heapflow.model.compiled.ModelParams`, ``ws`` the
@@ -452,6 +529,9 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
     :data:`LOOP_STATE` record (``started = False``: start afresh from ``state`` at ``t`` with
     the first step ``tau``) and ``counters`` one of :data:`COUNTS`.  ``(kl, ku)``: the band
     of the factors.  The method is backward Euler for the first two steps and BDF2 after.
+    An open cell (``closed`` False) also integrates its outflow (:func:`edge_outflow`, with the
+    source's area flux ``inflow`` and the cell size ``dx``) by the same formula
+    (:func:`drained_next`): ``loop_state.drained_out`` is its value at ``t_end``.
     """
     loop = loop_state[0]
     counts = counters[0]
@@ -468,6 +548,8 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
         counts.jacobians += 1
         copy(y, y1)
         copy(y, y2)
+        loop.drained1 = loop.drained
+        loop.drained2 = loop.drained
         loop.h_prev = 0.0
         loop.h_prev2 = 0.0
         loop.step_factor_lu = -1.0
@@ -515,6 +597,8 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
                 loop.fresh = True
                 loop.step_factor_lu = -1.0
             continue
+        if not closed:
+            counts.rhs_evaluations += keep_volume(params, t + h, step_factor, ws)
         err, order = local_error(h, h1, h2, history, ws, kl, ku, rtol, atol)
         if not math.isfinite(err):
             status = NOT_FINITE
@@ -524,6 +608,11 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
             tau = h * max(0.2, 0.9 * err ** (-1.0 / (order + 1)))
             continue
         # accept
+        if not closed:
+            drained = drained_next(h, h1, history, loop, step_factor, edge_outflow(fz, work.shape[0], inflow, dx))
+            loop.drained2 = loop.drained1
+            loop.drained1 = loop.drained
+            loop.drained = drained
         t = t + h
         copy(y1, y2)
         copy(y, y1)
@@ -541,9 +630,17 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
     loop.t = t
     loop.tau = tau
     # the state at t_end: the interpolant of the last steps, which keeps the mass
+    loop.drained_out = loop.drained
     if status == OK and t > t_end and loop.history >= 1:
-        interpolate(t_end - t, loop.h_prev, loop.h_prev2, loop.history, ws, z)
+        s = t_end - t
+        interpolate(s, loop.h_prev, loop.h_prev2, loop.history, ws, z)
         deinterleave(z, state)
+        if loop.history >= 2 and loop.h_prev2 > 0.0:  # the same interpolant as the state's
+            l0, l1, l2 = parabola_weights(s, loop.h_prev, loop.h_prev2)
+            loop.drained_out = l0 * loop.drained + l1 * loop.drained1 + l2 * loop.drained2
+        else:
+            theta = (s + loop.h_prev) / loop.h_prev
+            loop.drained_out = loop.drained1 + theta * (loop.drained - loop.drained1)
     else:
         deinterleave(y, state)
     return status

@@ -23,6 +23,11 @@ class BDF2Solver(SolverBase):
         rtol, atol: tolerances of the local error, relative and absolute (m for the height).
         first_step: the first step (s).
         max_steps: steps allowed in the whole run (None: no limit); more raise :class:`StepperError`.
+
+    In an open cell the loop also integrates the outflow over the edges by the BDF2 formula of the
+    heights (:func:`heapflow.numerics.bdf2.drained_next`): :attr:`drained` is that integral (m2, the
+    computed domain's edge) at the end of the last call, from :attr:`drained` as set before the
+    first (a resumed run sets it to what it had).
     """
 
     name = "bdf2"
@@ -43,6 +48,8 @@ class BDF2Solver(SolverBase):
         self.rtol, self.atol = float(rtol), float(atol)
         self.first_step = float(first_step)
         self.max_steps = max_steps
+        #: The outflow over the computed domain's open edge integrated from the start (m2).
+        self.drained = 0.0
 
     def make_stepper(self, state: Any, dt: float | None = None) -> Any:
         model = self.pde.model  # type: ignore[attr-defined]
@@ -54,6 +61,7 @@ class BDF2Solver(SolverBase):
         counters = new_counts()
         max_steps = self.max_steps if self.max_steps is not None else np.iinfo(np.int64).max
         closed = bool(model.edge.conserves_mass)
+        inflow, dx = float(model.source_flux), float(model.domain.grid.dx)
         handed: dict[str, Any] = {"t": None, "y": None}
         info = self.info
         info.update(dt=dt, steps=0, restarts=0, dt_adaptive=True, stochastic=False, method=self.name)
@@ -62,11 +70,25 @@ class BDF2Solver(SolverBase):
             data = state_obj.data
             if handed["t"] != t_start or not np.array_equal(handed["y"], data):
                 # first call, or the state was changed from outside: start afresh from it
-                loop[:] = new_loop_state(t_start, dt if dt else self.first_step)
+                loop[:] = new_loop_state(t_start, dt if dt else self.first_step, self.drained)
                 info["restarts"] += 1
             status = integrate(
-                data, float(t_end), params, self.rtol, self.atol, max_steps, closed, kl, ku, ws, loop, counters
+                data,
+                float(t_end),
+                params,
+                self.rtol,
+                self.atol,
+                max_steps,
+                closed,
+                kl,
+                ku,
+                ws,
+                loop,
+                counters,
+                inflow,
+                dx,
             )
+            self.drained = float(loop["drained_out"][0])
             info.update({name: int(counters[name][0]) for name in COUNTERS})
             info["dt"] = float(loop["h_prev"][0])
             t_now, tau = float(loop["t"][0]), float(loop["tau"][0])

@@ -7,7 +7,10 @@ integrates it with the solver of ``numerics.solver``: a snapshot every
 (:class:`SteadyTranslationTracker`), the heap reaches a fixed funnel
 (:class:`FunnelTracker`) or ``numerics.t_end``; with open edges the state may become
 stationary instead (the outflow equals the inflow), and every snapshot carries the
-``outflow`` of the cell (:func:`cell_outflow`).  Ctrl-C inside py-pde's loop ends the
+``outflow`` of the cell (:func:`cell_outflow`) and its integral from the start,
+``cumulative_outflow``: integrated by the stepper with the heights where it can (bdf2,
+the default: by the BDF2 formula itself, so inflow = outflow + storage holds to Newton's
+tolerance), else by the trapezoidal rule over the snapshots.  Ctrl-C inside py-pde's loop ends the
 run cleanly ("User interrupted simulation"): it becomes an interrupted outcome.
 """
 
@@ -27,6 +30,8 @@ from .solvers import check_explicit_step, make_solver
 from .trackers import FunnelTracker, SnapshotTracker, SteadyTranslationTracker, cell_outflow
 
 if TYPE_CHECKING:
+    from collections.abc import Mapping
+
     from numpy.typing import NDArray
 
     from ...model import CellGrid
@@ -68,8 +73,11 @@ class PDEEngine:
         if scene.source.funnel == "fixed":
             names += ("drop_height",)
         self.open = scene.cell.boundary == "open"
-        if self.open:  # the area flux out over the open edges, a time series
-            names += ("outflow",)
+        if self.open:  # the area flux out over the open edges, and its integral: time series
+            names += ("outflow", "cumulative_outflow")
+        # both edges of a centre pour: the computed half's edge flux counts twice
+        self.edges = 2.0 if model.domain.mirrored else 1.0
+        self.last_outflow: tuple[float, float, float] | None = None  # (t, outflow, cumulative) of the last snapshot
         self.names = names
         self.dx: float = self.grid.dx
         self.interval = scene.output.interval
@@ -83,10 +91,15 @@ class PDEEngine:
         self.state_shape: tuple[int, int] | None = (int(self.initial.shape[0]), int(self.initial.shape[1]))
         self.resumed = False
 
-    def snapshot(self, t: float, fields: dict[str, Any], data: NDArray[np.float64]) -> Snapshot:
+    def snapshot(
+        self, t: float, fields: dict[str, Any], data: NDArray[np.float64], drained: float | None = None
+    ) -> Snapshot:
         """The snapshot at ``t``, with its progress: the steady tracker observes it first (its own
         interrupt at the same time then changes nothing), and the percentage is the larger of the
-        way to the steady state (:meth:`SteadyTranslationTracker.fraction`) and of ``t / t_end``."""
+        way to the steady state (:meth:`SteadyTranslationTracker.fraction`) and of ``t / t_end``.
+
+        Open cells: ``drained`` is the outflow integrated to ``t`` (m2, the whole cell) where the
+        stepper or the file has it; else the last snapshot's plus the trapezoid since."""
         steady = self.steady
         steady.observe(float(t), data[0])
         share = max(steady.fraction(), min(max(float(t) / self.t_end, 0.0), 1.0))
@@ -97,13 +110,25 @@ class PDEEngine:
         else:
             status = f"t = {t:g} s"
         if self.open:  # also for the restored snapshots: the driver's history integrates it
-            fields = {**fields, "outflow": np.asarray(cell_outflow(self.model, data))}
+            outflow = cell_outflow(self.model, data)
+            if drained is None:
+                if self.last_outflow is None:
+                    drained = 0.0
+                else:
+                    t0, outflow0, drained0 = self.last_outflow
+                    drained = drained0 + 0.5 * (outflow0 + outflow) * (float(t) - t0)
+            self.last_outflow = (float(t), outflow, drained)
+            fields = {**fields, "outflow": np.asarray(outflow), "cumulative_outflow": np.asarray(drained)}
         return Snapshot(float(t), fields, self.model.domain.to_cell(data[0]), data, 100.0 * share, status)
 
-    def restore(self, times: NDArray[np.float64], states: NDArray[np.float64]) -> list[Snapshot]:
+    def restore(
+        self, times: NDArray[np.float64], states: NDArray[np.float64], series: Mapping[str, NDArray[np.float64]]
+    ) -> list[Snapshot]:
         done = []
-        for t, data in zip(times, states, strict=True):
-            done.append(self.snapshot(float(t), {}, data))  # observed by the steady tracker
+        stored = series.get("cumulative_outflow")
+        for k, (t, data) in enumerate(zip(times, states, strict=True)):
+            drained = float(stored[k]) if stored is not None and self.open else None
+            done.append(self.snapshot(float(t), {}, data, drained))  # observed by the steady tracker
         self.t_start, self.initial = float(times[-1]), states[-1]
         self.resumed = True
         if self.t_start >= self.t_end:
@@ -113,8 +138,14 @@ class PDEEngine:
     def run(self, emit: Emit) -> Outcome:
         model, scene = self.model, self.scene
 
+        solver, dt = make_solver(self.pde, model, scene)
+        # the stepper integrates the outflow (bdf2), from what a resumed run had
+        exact = self.open and hasattr(solver, "drained")
+        if exact and self.last_outflow is not None:
+            solver.drained = self.last_outflow[2] / self.edges
+
         def take(t: float, fields: dict[str, Any], data: NDArray[np.float64]) -> None:
-            emit(self.snapshot(t, fields, data))
+            emit(self.snapshot(t, fields, data, solver.drained * self.edges if exact else None))
 
         snapshots = SnapshotTracker(
             model, self.names, take, self.interval, after=self.t_start if self.resumed else None
@@ -124,7 +155,6 @@ class PDEEngine:
             trackers.append(FunnelTracker(model, self.interval))
         trackers.append(self.steady)
         state = self.pde.make_state(self.initial)
-        solver, dt = make_solver(self.pde, model, scene)
         controller = Controller(solver, t_range=(self.t_start, self.t_end), tracker=trackers)
         try:
             controller.run(state, dt=dt)
@@ -134,7 +164,10 @@ class PDEEngine:
         reason = str(controller.info.get("stop_reason", "unknown"))
         steady_time = self.steady.steady_time if self.steady.reached else None
         if self.open:
-            attrs_open = {"stationary_state_reached": "yes" if self.steady.stationary else "no"}
+            attrs_open = {
+                "stationary_state_reached": "yes" if self.steady.stationary else "no",
+                "outflow_integration": "by the stepper's formula (bdf2)" if exact else "trapezoidal over the snapshots",
+            }
         else:
             attrs_open = {}
         attrs = {
