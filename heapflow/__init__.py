@@ -40,7 +40,7 @@ import types  # noqa: E402
 from typing import TYPE_CHECKING, Any  # noqa: E402
 
 if TYPE_CHECKING:
-    from .analysis import detect_dip, fit_profile, steady_profile
+    from .analysis import detect_dip, fit_profile, steady_profile, translating_state
     from .driver import RunError, run
     from .io import OutputFileError, __version__, open_output, scene_of, write_netcdf
     from .model import EnergyJumpModel, SteadyModel, steady_model
@@ -52,6 +52,7 @@ _LAZY: dict[str, str] = {
     "detect_dip": ".analysis",
     "fit_profile": ".analysis",
     "steady_profile": ".analysis",
+    "translating_state": ".analysis",
     "RunError": ".driver",
     "run": ".driver",
     "OutputFileError": ".io",
@@ -87,6 +88,7 @@ __all__ = [
     "steady_model",
     "steady_profile",
     "sweep",
+    "translating_state",
     "write_netcdf",
 ]
 

@@ -72,8 +72,19 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --show: print the complete scene, every key with its value and any base merged in "
         "(what an output file stores)",
     )
-    p = sub.add_parser("steady", help="write the analytic steady profile of a scene")
+    p = sub.add_parser(
+        "steady",
+        help="write the steady profile of a scene: the analytic one, or the transient model's translating state",
+    )
     _scene_args(p)
+    p.add_argument(
+        "--model",
+        choices=("analytic", "transient"),
+        default="analytic",
+        help="analytic: the paper's steady profile (closed form, or the energy law's and the funnel's ODEs); "
+        "transient: the translating state of the transient model (what a run reaches, with its finite mobility, "
+        "grid, walls or open edge), solved directly, with its linear stability (default: analytic)",
+    )
     p = sub.add_parser("run", help="run a scene (the main job)")
     _scene_args(p)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
@@ -94,6 +105,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     where.add_argument("--scheduler", metavar="ADDRESS", help="run on an existing dask cluster, e.g. tcp://host:8786")
     p.add_argument("--snapshots", action="store_true", help="keep every member's full run file in FILE.nc.members/")
+    p.add_argument(
+        "--steady",
+        action="store_true",
+        help="solve each member's translating state directly (heapflow steady --model transient) instead of running "
+        "it: milliseconds a member, each started from its neighbour's along the varied keys",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     p = sub.add_parser("show", help="summarise a heapflow netCDF file")
     p.add_argument("file", metavar="FILE.nc")
@@ -165,22 +182,52 @@ def _stamp(ds: Any, args: argparse.Namespace) -> Any:
 
 
 def _cmd_steady(args: argparse.Namespace) -> int:
-    from .analysis import steady_profile
     from .io import output_folder, write_netcdf
     from .io.netcdf import output_exists
 
     scene = _load(args)
-    path = Path(args.output) if args.output else _default_output(scene, "-steady")
+    transient = args.model == "transient"
+    path = Path(args.output) if args.output else _default_output(scene, "-translating" if transient else "-steady")
     output_folder(path)  # a folder that exists, and no device or folder in the file's place
     if path.exists() and not args.overwrite:
         raise output_exists(path)
-    ds = _stamp(steady_profile(scene), args)
-    write_netcdf(ds, path)
+    if transient:
+        from .analysis import translating_state
+
+        started = time.perf_counter()
+        try:
+            ds = _stamp(translating_state(scene), args)
+        except RuntimeError as exc:  # no start converged: the scene, not the input, is the problem
+            print(f"heapflow: error: {exc}", file=sys.stderr)
+            return 1
+        wall = time.perf_counter() - started
+        write_netcdf(ds, path)
+        summary = _translating_summary(ds, path, wall)
+    else:
+        from .analysis import steady_profile
+
+        ds = _stamp(steady_profile(scene), args)
+        write_netcdf(ds, path)
+        summary = _steady_summary(ds, path)
     try:  # the file is complete: a Ctrl-C while the results are printed does not undo that
-        print(_steady_summary(ds, path))
+        print(summary)
     except KeyboardInterrupt:
         print(f"wrote {path}")
     return 0
+
+
+def _translating_summary(ds: Any, path: Path, wall: float) -> str:
+    """What ``heapflow steady --model transient`` found: the speed, the shape's relief, how, and its stability."""
+    shape = ds["steady_shape"].values
+    lines = [
+        f"wrote {path}: the translating state of the transient model ({int(ds['fixed_point_iterations'])} pseudo "
+        f"steps, {wall * 1e3:.1f} ms)",
+        f"  speed      c = {float(ds['translation_speed']):.6g} m/s"
+        + ("" if float(ds["translation_speed"]) else " (stationary: open edge, outflow = inflow)"),
+        f"  relief     {float(shape.max() - shape.min()):.6g} m; residual {float(ds['fixed_point_residual']):.2g} 1/s",
+        f"  stability  {ds.attrs['stability']}",
+    ]
+    return "\n".join(lines)
 
 
 def _steady_summary(ds: Any, path: Path) -> str:
@@ -327,6 +374,7 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
             snapshots=args.snapshots,
             overwrite=args.overwrite,
             history=history_line(" ".join(["heapflow", *args.argv])),
+            steady=args.steady,
         )
     except KeyboardInterrupt:
         print(

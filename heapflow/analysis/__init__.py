@@ -5,10 +5,12 @@
 
 from .fitting import FitWarning, detect_dip, fit_profile, fitted_curve, oscillating_form, paper_form
 from .steady import steady_dataset, steady_profile
+from .translating import TranslatingState, translating_state
 from .translation import Translation, comoving_shape, fit_translation, mass_balance_error, shape_deviation
 
 __all__ = [
     "FitWarning",
+    "TranslatingState",
     "Translation",
     "comoving_shape",
     "detect_dip",
@@ -21,4 +23,5 @@ __all__ = [
     "shape_deviation",
     "steady_dataset",
     "steady_profile",
+    "translating_state",
 ]

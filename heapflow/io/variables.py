@@ -95,6 +95,30 @@ VARIABLES: dict[str, Variable] = {
         "misfit of the rigid translation",
         "max |h - H - c t| over the steady window, relative to the relief of the steady shape",
     ),
+    # the translating state solved directly (heapflow.translating_state)
+    "fixed_point_iterations": Variable(
+        "1",
+        "pseudo steps of the translating-state solve",
+        "pseudo-transient continuation steps accepted (the last ones Newton steps) until the update fell below "
+        "1e-11 of the fields' scales",
+    ),
+    "fixed_point_residual": Variable(
+        "s-1",
+        "co-moving rate left at the translating state",
+        "max over cells and fields of |f - c u| over the field's scale (relief, max |e|, max |g|) at the solution; "
+        "0 at an exact fixed point",
+    ),
+    "eigenvalue_real": Variable(
+        "s-1",
+        "real part of the co-moving Jacobian's leading eigenvalues",
+        "growth rates of the modes about the translating state, largest first (translation's zero left out): all "
+        "negative for a state the transient settles on",
+    ),
+    "eigenvalue_imag": Variable(
+        "s-1",
+        "imaginary part of the co-moving Jacobian's leading eigenvalues",
+        "angular frequencies of the same modes (a pair +- for an oscillating mode)",
+    ),
     "mass_balance_error": Variable(
         "1",
         "relative error of the mass balance",

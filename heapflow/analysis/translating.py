@@ -1,0 +1,339 @@
+r"""The transient model's translating state of a scene, solved directly (no time stepping): :func:`translating_state`.
+
+After its transient a run's heap rises rigidly, ``h(x, t) = H(x) + c t`` with the energy and
+the critical slope stationary (walls: ``c = W / L``), or stands still with the outflow equal
+to the inflow (an open edge: ``c = 0``).  That state is a fixed point of the model's own
+discrete equations in the co-moving frame, found by
+:func:`heapflow.numerics.fixed_point.solve_translating` (pseudo-transient continuation, Newton
+in the end) from a start within its reach, tried in this order:
+
+1. the discrete march (:func:`_start`): the face fluxes of the translating state are known
+   before its shape (:func:`face_fluxes`), so the flow law inverted gives the slopes from the
+   critical slope, and the energy and critical slope march downstream in balance with them;
+2. the scene's steady profile (closed form, energy law or funnel model);
+3. continuation in the mobility, from ``D / 10^8`` up by factors of 10 (:func:`_continued`);
+4. continuation in time: the transient integrated by the run's own BDF2 loop to 1, 2, 4, ...
+   s, and Newton tried from each (:func:`_settled`; how an open cell's thin film near the
+   source, a complementarity problem, is reached).
+
+Between walls the heights are lifted clear of the flow law's floor layer first (``H`` and
+``H + const`` are one translating state only where no cell is near the bare floor).  The
+linear stability of the fixed point (the co-moving Jacobian's leading eigenvalues,
+translation's zero left out) says whether the transient settles on it; a state with an
+eigenvalue of positive real part is reported as unstable, with that eigenvalue.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import xarray as xr
+
+from ..io.netcdf import annotate, global_attributes
+from ..model import HeapModel, steady_model
+from ..model.finite_mobility import inverse_smooth_ramp
+from ..numerics.bdf2 import OK, integrate, new_counts, new_loop_state, workspace
+from ..numerics.fixed_point import FixedPoint, co_moving_jacobian, leading_eigenvalues, solve_translating
+from ..numerics.jacobian import HALF_BAND, band_limits
+from ..scene import OutputSize, SceneError, check_resources
+
+if TYPE_CHECKING:
+    from ..scene import Scene
+
+__all__ = ["TranslatingState", "solve_scene", "translating_state"]
+
+#: Leading eigenvalues reported.
+MODES = 4
+#: Continuation steps in the mobility (a factor 10 each) before giving up.
+CONTINUATION = 8
+#: Pseudo steps an attempt may take before the next globalisation is tried.
+ATTEMPT = 60
+
+
+@dataclass(frozen=True)
+class TranslatingState:
+    """The fixed point of a scene's transient model and how it was found (:func:`solve_scene`)."""
+
+    model: HeapModel
+    state: np.ndarray  #: ``(h, e, g)`` on the computed cells; ``h`` the lifted absolute height
+    speed: float  #: ``c`` (m/s): ``W / L`` with walls, 0 with an open edge
+    fixed_point: FixedPoint
+    how: tuple[str, ...]  #: the globalisation used, if any (continuation in the mobility, or in time)
+    eigenvalues: np.ndarray | None  #: the leading eigenvalues (1/s), None if not asked for
+
+    @property
+    def stable(self) -> bool | None:
+        """Whether every mode decays (None without the check)."""
+        if self.eigenvalues is None:
+            return None
+        return bool(self.eigenvalues.size == 0 or self.eigenvalues[0].real < 0.0)
+
+
+def _refuse(scene: Scene) -> None:
+    if scene.engine != "pde":
+        raise SceneError(
+            "engine", f'got "{scene.engine}"; the translating state is the transient PDE model\'s: allowed "pde"'
+        )
+    if scene.source.funnel == "fixed":
+        raise SceneError(
+            "source.funnel",
+            'got "fixed": the drop height falls as the heap rises, so there is no translating state; allowed '
+            '"tracking" (a run with a fixed funnel ends when the heap reaches it)',
+        )
+
+
+def face_fluxes(model: HeapModel, speed: float) -> np.ndarray:
+    """The flux through faces 0..N of the translating (``speed`` c) or stationary (``c = 0``) state,
+    known before the shape: ``q_0`` the source's, ``q_f = q_{f-1} + (S_{f-1} - c) dx`` (``S`` the
+    source's cell rate; walls: ``q_N = 0``, open: ``q_N = W`` the outflow)."""
+    n, dx = model.domain.n, model.domain.dx
+    gain = (np.asarray(model.source.cell_rate(n, dx), dtype=float) - speed) * dx
+    return np.concatenate(([model.source.face_flux], model.source.face_flux + np.cumsum(gain)))
+
+
+def _start(scene: Scene, model: HeapModel, speed: float, sweeps: int = 8) -> np.ndarray:
+    """The first iterate: the discrete translating state marched with the fluxes known, by a few
+    sweeps of ``s_f = g_f / delta + F^-1(q_f / D)`` (the flow law inverted on the inner faces, for
+    the fluxes of :func:`face_fluxes`) and the energy and critical slope marched downstream from
+    the source in balance with those slopes (:meth:`HeapModel.steady_faces`); the heights follow
+    from the slopes, from the open edge's (where ``D F(2 h / dx - g / delta) = W``), or lifted
+    above the floor layer between walls.  From the closed form's slopes.  The Newton polish on
+    the full discrete equations then starts within its convergence radius (the floor layer's
+    step, which the march takes as 1, is the only thing it leaves out)."""
+    n, dx = model.domain.n, model.domain.dx
+    flow = model.flow
+    distance = model.domain.centres
+    h = np.asarray(steady_model(scene).solve(distance)["height"], dtype=float)
+    q = face_fluxes(model, speed)
+    e_in = model.inflow.inflow(h, 0.0)
+    inverse = np.array([inverse_smooth_ramp(v / flow.mobility, flow.smoothing) for v in q[1:n]])
+    s, _ = model.face_slopes(h, np.zeros(n))
+    open_edge = scene.cell.boundary == "open"
+    for _ in range(sweeps):
+        e, g = model.steady_faces(s, e_in)
+        g_flow = model.closure.referred(e, g)
+        inner = g_flow[: n - 1] / flow.jump_length + inverse  # faces 1..N-1
+        if open_edge:  # from the edge inward: 2 h_{N-1} / dx - g_{N-1} / delta = F^-1(W / D)
+            last = (
+                0.5
+                * dx
+                * (g_flow[n - 1] / flow.jump_length + inverse_smooth_ramp(q[n] / flow.mobility, flow.smoothing))
+            )
+            h = np.concatenate((last + dx * np.cumsum(inner[::-1])[::-1], [last]))
+            h = np.maximum(h, 0.5 * flow.floor_layer)
+        else:
+            h = np.concatenate(([0.0], -dx * np.cumsum(inner)))
+        s, _ = model.face_slopes(h, g_flow)
+    e, g = model.steady_faces(s, e_in)
+    return np.stack((h, e, g)) if open_edge else _lifted(model, np.stack((h, e, g)))
+
+
+def _lifted(model: HeapModel, state: np.ndarray) -> np.ndarray:
+    """``state`` with its heights moved up, clear of the flow law's floor layer: between walls ``H`` and
+    ``H + const`` are one translating state only where no cell is near the bare floor."""
+    h = state[0]
+    relief = float(h.max() - h.min())
+    out = np.array(state, dtype=float)
+    out[0] = h - h.min() + max(relief, 100.0 * model.flow.floor_layer, 1e-3)
+    return out
+
+
+def _closed_form_start(scene: Scene, model: HeapModel) -> np.ndarray:
+    """The scene's steady profile (closed form, energy law or funnel) lifted, ``e`` and ``g`` in balance."""
+    h = np.asarray(steady_model(scene).solve(model.domain.centres)["height"], dtype=float)
+    s, _ = model.face_slopes(h, np.zeros(model.domain.n))
+    e, g = model.steady_faces(s, model.inflow.inflow(h, 0.0))
+    return _lifted(model, np.stack((h, e, g)))
+
+
+def _scales(scene: Scene, state: np.ndarray) -> np.ndarray:
+    """One scale per field for the norms: the relief the heap can have (``theta_c L``), and the energy's
+    and critical slope variable's size."""
+    length = scene.cell.width
+    height = max(float(np.ptp(state[0])), abs(steady_model(scene).theta_c) * length, 1e-3 * length)
+    return np.array([height, max(float(np.max(np.abs(state[1]))), 1e-6), max(float(np.max(np.abs(state[2]))), 1e-6)])
+
+
+def _solve(model: HeapModel, start: np.ndarray, speed: float, scales: np.ndarray, tau: float) -> FixedPoint:
+    kl, ku = band_limits(model)
+    return solve_translating(model.compiled_params(), start, speed, kl, ku, scales, tau=tau, max_iterations=ATTEMPT)
+
+
+def _continued(scene: Scene, first: np.ndarray, speed: float, scales: np.ndarray) -> tuple[FixedPoint, list[float]]:
+    """Continuation in the mobility: from ``D / 10^8`` (a slow flow, whose excess slope ``q / D`` lies far
+    above the flow law's ramp: Newton converges from the march) up by factors of 10 to ``D``, each
+    state the start of the next; the path taken, up to where it failed."""
+    mobility = float(scene.dynamics.mobility)
+    path: list[float] = []
+    found: FixedPoint | None = None
+    for k in range(CONTINUATION, -1, -1):
+        d = mobility / 10.0**k
+        easier = HeapModel.from_scene(scene.with_overrides({"dynamics.mobility": d}))
+        trial = _solve(easier, first if found is None else found.state, speed, scales, 1e6)
+        if trial.converged:
+            path.append(d)
+            found = trial
+        elif found is not None:
+            break
+    if found is None:
+        return _solve(HeapModel.from_scene(scene), first, speed, scales, 1e6), []
+    return found, path
+
+
+def _settled(scene: Scene, model: HeapModel, speed: float) -> tuple[FixedPoint, float]:
+    """Continuation in time: the transient integrated from the empty cell (the compiled BDF2 loop of a
+    run, at the scene's tolerances) to ``1, 2, 4, ...`` s, up to ``numerics.t_end``, and Newton tried
+    from each; the time it took (inf: never)."""
+    state = model.initial_state()
+    nf, n = state.shape
+    kl, ku = band_limits(model)
+    ws = workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
+    loop, counts = new_loop_state(0.0, 1e-6), new_counts()
+    numerics = scene.numerics
+    closed = bool(model.edge.conserves_mass)
+    params = model.compiled_params()
+    t = 1.0
+    found = FixedPoint(state, False, 0, math.inf, math.inf, "the transient was not integrated")
+    while t <= numerics.t_end:
+        status = integrate(
+            state,
+            t,
+            params,
+            numerics.rtol,
+            numerics.atol,
+            numerics.max_steps,
+            closed,
+            kl,
+            ku,
+            ws,
+            loop,
+            counts,
+            float(model.source_flux),
+            float(model.domain.dx),
+        )
+        if status != OK:
+            break
+        trial = _lifted(model, state) if closed else state
+        found = _solve(model, trial, speed, _scales(scene, trial), 1e6)
+        if found.converged:
+            return found, t
+        t *= 2.0
+    return found, math.inf
+
+
+def solve_scene(scene: Scene, *, start: np.ndarray | None = None, stability: bool = True) -> TranslatingState:
+    """The translating (or, with an open edge, stationary) state of ``scene``'s transient model.
+
+    ``start``: a state ``(3, n)`` to start from (e.g. a neighbouring sweep member's), else the
+    march of :func:`_start`.  Where Newton fails from it: continuation in the mobility
+    (:func:`_continued`), then in time (:func:`_settled`).  Raises
+    :class:`~heapflow.scene.SceneError` for a scene that has none (the automaton, a fixed
+    funnel) and :class:`RuntimeError` when nothing converges.
+    """
+    _refuse(scene)
+    model = HeapModel.from_scene(scene)
+    closed = bool(model.edge.conserves_mass)
+    speed = model.source_flux / model.domain.length if closed else 0.0
+    first = _start(scene, model, speed) if start is None else np.array(start, dtype=float)
+    if first.shape != (3, model.domain.n):
+        raise ValueError(f"start: shape {first.shape}, the model's state is {(3, model.domain.n)}")
+    scales = _scales(scene, first)
+    found = _solve(model, first, speed, scales, 1e6)
+    how: list[str] = []
+    if not found.converged and start is not None:
+        how.append("the given start failed")
+        first = _start(scene, model, speed)
+        found = _solve(model, first, speed, _scales(scene, first), 1e6)
+    if not found.converged and closed:
+        found = _solve(model, _closed_form_start(scene, model), speed, scales, 1e6)
+        if found.converged:
+            how.append("started from the closed form")
+    if not found.converged:
+        found, path = _continued(scene, first, speed, scales)
+        if path:
+            how.append(f"continued in dynamics.mobility through {', '.join(f'{d:g}' for d in path)} m2/s")
+        if found.converged and path and path[-1] != float(scene.dynamics.mobility):
+            found = _solve(model, found.state, speed, scales, 1e6)
+    if not found.converged:
+        found, settled = _settled(scene, model, speed)
+        if found.converged:
+            how.append(f"started from the transient integrated to t = {settled:g} s")
+    if not found.converged:
+        raise RuntimeError(f"translating state of {scene.name!r}: {found.message}")
+    eigenvalues = None
+    if stability:
+        kl, ku = band_limits(model)
+        jacobian = co_moving_jacobian(model.compiled_params(), found.state, kl, ku)
+        eigenvalues = leading_eigenvalues(jacobian, 3, translation=closed, count=MODES)
+    return TranslatingState(model, found.state, speed, found, tuple(how), eigenvalues)
+
+
+def _stability_text(result: TranslatingState) -> str:
+    values = result.eigenvalues
+    if values is None:
+        return "not checked"
+    lead = values[0]
+    if result.stable:
+        return (
+            f"stable: every mode decays; the slowest at Re lambda = {lead.real:.4g} 1/s "
+            f"(Im {abs(lead.imag):.4g} 1/s), relaxation time {-1.0 / lead.real:.4g} s"
+        )
+    kind = (
+        f"a Hopf pair, Im lambda = +-{abs(lead.imag):.4g} 1/s: perturbations grow while they oscillate, period "
+        f"{2.0 * math.pi / abs(lead.imag):.4g} s"
+        if abs(lead.imag) > 0.0
+        else "a real mode: perturbations grow monotonically"
+    )
+    return (
+        f"unstable: Re lambda = {lead.real:.4g} 1/s > 0 ({kind}); the transient does not settle on this state, "
+        "a run of the scene never becomes steady on it"
+    )
+
+
+def translating_state(scene: Scene, *, start: np.ndarray | None = None, stability: bool = True) -> xr.Dataset:
+    """The steady co-moving shape of ``scene``'s transient model, solved directly, as a Dataset.
+
+    The same ``steady_shape`` (``H(x) - mean(H)`` on the cell's grid) and ``translation_speed``
+    as a run that reaches its steady state, with the ``energy`` and ``critical_slope`` fields on
+    the cells, and how it was found: ``fixed_point_iterations``, ``fixed_point_residual`` (the
+    largest co-moving rate left, over its field's scale, 1/s) and, with ``stability``, the
+    leading eigenvalues of the co-moving Jacobian (``eigenvalue_real``, ``eigenvalue_imag`` over
+    ``mode``) and the attribute ``stability`` ("stable: ..." or "unstable: ..." with the
+    eigenvalue).  An open edge's state is stationary (speed 0).  The scene's
+    ``analytic_theta_c`` and ``analytic_xi_plus`` are stored for fits, as in a run.
+    """
+    check_resources(scene, "steady", OutputSize(scene.numerics.nx, 6, "numerics.nx", what="cells"))
+    result = solve_scene(scene, start=start, stability=stability)
+    model, state = result.model, result.state
+    grid = model.domain.grid
+    fields = model.cell_fields(state, 0.0, ("height", "energy", "critical_slope"))
+    height = fields["height"]
+    data: dict[str, Any] = {
+        "steady_shape": ("x", height - height.mean()),
+        "energy": ("x", fields["energy"]),
+        "critical_slope": ("x", fields["critical_slope"]),
+        "translation_speed": result.speed,
+        "fixed_point_iterations": np.int32(result.fixed_point.iterations),
+        "fixed_point_residual": result.fixed_point.residual,
+    }
+    analytic = steady_model(scene)
+    data["analytic_theta_c"] = analytic.theta_c
+    data["analytic_xi_plus"] = analytic.xi_plus
+    if result.eigenvalues is not None:
+        data["eigenvalue_real"] = ("mode", result.eigenvalues.real)
+        data["eigenvalue_imag"] = ("mode", result.eigenvalues.imag)
+    ds = xr.Dataset(data, coords={"x": ("x", grid.x), "distance": ("x", grid.distance)})
+    ds.attrs.update(global_attributes(scene, f"heapflow translating state: {scene.name}", "translating_state"))
+    how = (
+        "pseudo-transient continuation on the banded Jacobian (docs/model.md, 'The translating state solved directly')"
+    )
+    for step in result.how:
+        how += f"; {step}"
+    ds.attrs["translating_solution"] = f"{how}: {result.fixed_point.message}"
+    ds.attrs["stability"] = _stability_text(result)
+    ds.attrs["steady_state_reached"] = "yes" if result.stable is not False else "no"
+    ds.attrs["model_processes"] = ", ".join(model.process_names)
+    return annotate(ds)
