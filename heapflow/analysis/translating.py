@@ -94,25 +94,30 @@ def face_fluxes(model: HeapModel, speed: float) -> np.ndarray:
     return np.concatenate(([model.source.face_flux], model.source.face_flux + np.cumsum(gain)))
 
 
-def _start(scene: Scene, model: HeapModel, speed: float, sweeps: int = 8) -> np.ndarray:
-    """The first iterate: the discrete translating state marched with the fluxes known, by a few
-    sweeps of ``s_f = g_f / delta + F^-1(q_f / D)`` (the flow law inverted on the inner faces, for
-    the fluxes of :func:`face_fluxes`) and the energy and critical slope marched downstream from
-    the source in balance with those slopes (:meth:`HeapModel.steady_faces`); the heights follow
-    from the slopes, from the open edge's (where ``D F(2 h / dx - g / delta) = W``), or lifted
-    above the floor layer between walls.  From the closed form's slopes.  The Newton polish on
-    the full discrete equations then starts within its convergence radius (the floor layer's
-    step, which the march takes as 1, is the only thing it leaves out)."""
+def _start(scene: Scene, model: HeapModel, speed: float, sweeps: int = 60) -> np.ndarray:
+    """The first iterate: the discrete translating state marched with its fluxes known.
+
+    Sweeps of ``s_f = g_f / delta + F^-1(q_f / D)`` (the flow law inverted on the inner faces,
+    for the fluxes of :func:`face_fluxes`) and of the energy and critical slope marched
+    downstream from the source in balance with those slopes (:meth:`HeapModel.steady_faces`,
+    the processes' own discrete steady equations), from the far field's slope ``theta_c``
+    everywhere, until the slopes change by less than 1e-12 of themselves (or ``sweeps``); the
+    heights follow from the slopes (from the open edge's, where ``D F(2 h / dx - g / delta) =
+    W``; lifted clear of the floor layer between walls).  Where the flow law's floor-layer step
+    is 1 (the heap covers the floor) this is the discrete fixed point itself, to round-off
+    (lead-beads: 7e-16 of the relief after 25 sweeps), and Newton only confirms it; where a thin
+    film near the bare floor carries the flux (an open edge far from the source) it is not.
+    """
     n, dx = model.domain.n, model.domain.dx
     flow = model.flow
-    distance = model.domain.centres
-    h = np.asarray(steady_model(scene).solve(distance)["height"], dtype=float)
+    h = -steady_model(scene).theta_c * model.domain.centres  # the far field's slope everywhere
     q = face_fluxes(model, speed)
     e_in = model.inflow.inflow(h, 0.0)
     inverse = np.array([inverse_smooth_ramp(v / flow.mobility, flow.smoothing) for v in q[1:n]])
     s, _ = model.face_slopes(h, np.zeros(n))
     open_edge = scene.cell.boundary == "open"
     for _ in range(sweeps):
+        previous = s
         e, g = model.steady_faces(s, e_in)
         g_flow = model.closure.referred(e, g)
         inner = g_flow[: n - 1] / flow.jump_length + inverse  # faces 1..N-1
@@ -127,6 +132,8 @@ def _start(scene: Scene, model: HeapModel, speed: float, sweeps: int = 8) -> np.
         else:
             h = np.concatenate(([0.0], -dx * np.cumsum(inner)))
         s, _ = model.face_slopes(h, g_flow)
+        if np.max(np.abs(s - previous)) <= 1e-12 * max(float(np.max(np.abs(s))), 1e-300):
+            break
     e, g = model.steady_faces(s, e_in)
     return np.stack((h, e, g)) if open_edge else _lifted(model, np.stack((h, e, g)))
 
@@ -217,7 +224,8 @@ def _settled(scene: Scene, model: HeapModel, speed: float) -> tuple[FixedPoint, 
         if status != OK:
             break
         trial = _lifted(model, state) if closed else state
-        found = _solve(model, trial, speed, _scales(scene, trial), 1e6)
+        kl, ku = band_limits(model)
+        found = solve_translating(params, trial, speed, kl, ku, _scales(scene, trial), tau=1e6, max_iterations=15)
         if found.converged:
             return found, t
         t *= 2.0

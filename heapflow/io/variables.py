@@ -119,6 +119,18 @@ VARIABLES: dict[str, Variable] = {
         "imaginary part of the co-moving Jacobian's leading eigenvalues",
         "angular frequencies of the same modes (a pair +- for an oscillating mode)",
     ),
+    "leading_eigenvalue_real": Variable(
+        "s-1",
+        "real part of the co-moving Jacobian's leading eigenvalue",
+        "growth rate of the slowest-decaying mode about the translating state (translation's zero left out), "
+        "eigenvalue_real of mode 0: negative for a state the transient settles on; a steady sweep's members",
+    ),
+    "leading_eigenvalue_imag": Variable(
+        "s-1",
+        "imaginary part of the co-moving Jacobian's leading eigenvalue",
+        "angular frequency of the same mode (nonzero for an oscillating mode, e.g. a Hopf pair); a steady sweep's "
+        "members",
+    ),
     "mass_balance_error": Variable(
         "1",
         "relative error of the mass balance",

@@ -1,4 +1,5 @@
-"""The dask.distributed side of a sweep: a LocalCluster or an existing scheduler, members as futures."""
+"""The dask.distributed side of a sweep: a LocalCluster or an existing scheduler, members as futures
+(a run sweep: one task per member; a steady sweep: one task per chunk of members, :func:`plan.chains`)."""
 
 from __future__ import annotations
 
@@ -8,8 +9,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..io import write_netcdf
-from .member import MemberResult, run_member
-from .plan import Member, SweepError
+from .member import MemberResult, run_member, solve_chain
+from .plan import Member, SweepError, chains
 from .store import (
     create_store,
     member_dataset,
@@ -19,6 +20,10 @@ from .store import (
 
 if TYPE_CHECKING:
     from distributed import Client
+
+#: Chunks of a steady sweep per worker: a few, so that the workers share the chunks out as they finish
+#: (and the progress bar moves), each long enough that most members start from a neighbour's state.
+CHUNKS_PER_WORKER = 4
 
 
 def connect(workers: int | None, scheduler: str | None, n_members: int) -> tuple[Client, Any]:
@@ -62,6 +67,7 @@ def run_members(
     snapshots: bool,
     already: int,
     total: int,
+    steady: bool = False,
 ) -> None:
     from distributed import as_completed
     from tqdm.auto import tqdm
@@ -84,25 +90,33 @@ def run_members(
         mininterval=0.5,
     )
     try:
-        futures = {}
-        for member in todo:
-            run_path = str(run_file(store, member)) if snapshots and store is not None else None
-            future = client.submit(run_member, member.scene.to_toml(), member.scene.name, run_path, pure=False)
-            futures[future] = member
+        futures: dict[Any, list[Member]] = {}
+        if steady:
+            workers_there = max(1, sum(client.nthreads().values()))
+            for chunk in chains(todo, CHUNKS_PER_WORKER * workers_there):
+                texts = [(member.scene.to_toml(), member.scene.name) for member in chunk]
+                futures[client.submit(solve_chain, texts, pure=False)] = chunk
+        else:
+            for member in todo:
+                run_path = str(run_file(store, member)) if snapshots and store is not None else None
+                future = client.submit(run_member, member.scene.to_toml(), member.scene.name, run_path, pure=False)
+                futures[future] = [member]
         for future in as_completed(futures):
-            member = futures[future]
+            chunk = futures[future]
             try:
-                result = future.result()
+                found = future.result()
+                returned = found if steady else [found]
             except Exception as exc:  # the worker died, or the task could not run
-                result = MemberResult("failed", f"{type(exc).__name__}: {exc}")
-            if result.status == "interrupted":
-                continue  # still pending: a rerun runs it
-            results[member.flat] = result
-            if store is not None:
-                write_netcdf(member_dataset(member, result), member_file(store, member))
-            bar.update(1)
-            if result.status == "failed" and not bar.disable:
-                bar.write(f"heapflow sweep: member {member.label()} failed: {result.message}")
+                returned = [MemberResult("failed", f"{type(exc).__name__}: {exc}")] * len(chunk)
+            for member, result in zip(chunk, returned, strict=False):  # a chunk cut short: the rest pending
+                if result.status == "interrupted":
+                    continue  # still pending: a rerun runs it
+                results[member.flat] = result
+                if store is not None:
+                    write_netcdf(member_dataset(member, result, steady), member_file(store, member))
+                bar.update(1)
+                if result.status == "failed" and not bar.disable:
+                    bar.write(f"heapflow sweep: member {member.label()} failed: {result.message}")
     finally:
         bar.close()
         client.close()

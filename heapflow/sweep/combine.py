@@ -16,7 +16,7 @@ from ..scene import (
     Scene,
 )
 from .member import MemberResult
-from .plan import RESULTS, STATUS, Member, dimension_name, vary_spec
+from .plan import STATUS, SWEEP_MODELS, Member, dimension_name, result_names, vary_spec
 
 
 def combine(
@@ -26,8 +26,11 @@ def combine(
     results: Mapping[int, MemberResult],
     *,
     history: str | None = None,
+    steady: bool = False,
 ) -> xr.Dataset:
-    """The sweep's Dataset from its members' results (members without one are pending)."""
+    """The sweep's Dataset from its members' results (members without one are pending); ``steady``: the
+    members are translating states solved directly, with the results of ``STEADY_RESULTS`` too."""
+    names = result_names(steady)
     keys = list(values)
     dims = tuple(dimension_name(k) for k in keys)
     shape = tuple(len(values[k]) for k in keys)
@@ -35,7 +38,7 @@ def combine(
     message = np.full(shape, "", dtype=object)
     stop_reason = np.full(shape, "", dtype=object)
     wall = np.full(shape, math.nan)
-    scalars = {name: np.full(shape, math.nan) for name in RESULTS}
+    scalars = {name: np.full(shape, math.nan) for name in names}
     grids = {_grid_key(m.scene) for m in members}
     x = distance = None
     for found in results.values():
@@ -53,7 +56,7 @@ def combine(
         message[i] = result.message
         stop_reason[i] = result.stop_reason
         wall[i] = result.wall
-        for name in RESULTS:
+        for name in names:
             scalars[name][i] = result.value(name)
         if shared and result.steady_shape is not None:
             shapes[i] = result.steady_shape
@@ -67,7 +70,7 @@ def combine(
         "message": (dims, message),
         "stop_reason": (dims, stop_reason),
         "member_wall_time": (dims, wall),
-        **{name: (dims, scalars[name]) for name in RESULTS},
+        **{name: (dims, scalars[name]) for name in names},
     }
     if shared:
         coords["x"] = ("x", x)
@@ -87,8 +90,10 @@ def combine(
     done = int((status == STATUS["done"]).sum())
     failed = int((status == STATUS["failed"]).sum())
     attrs = global_attributes(scene, f"heapflow sweep: {scene.name} over {', '.join(keys)}", "sweep")
-    attrs["history"] = history or history_line(f"heapflow.sweep(load_scene({scene.name!r}), vary={dict(values)!r})")
+    call = f"heapflow.sweep(load_scene({scene.name!r}), vary={dict(values)!r}{', steady=True' if steady else ''})"
+    attrs["history"] = history or history_line(call)
     attrs.update(
+        sweep_model=SWEEP_MODELS[steady],
         sweep_keys=", ".join(keys),
         sweep_vary=json.dumps([[k, v] for k, v in values.items()]),
         members_total=str(len(members)),

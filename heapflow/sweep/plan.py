@@ -8,9 +8,11 @@ from typing import Any
 
 import numpy as np
 
+from ..analysis.translating import _refuse as refuse_translating
 from ..engines import engine_class
 from ..scene import (
     KeySpec,
+    OutputSize,
     Scene,
     SceneError,
     check_resources,
@@ -19,6 +21,7 @@ from ..scene import (
     parse_value,
 )
 
+#: The scalar results of a member (a run's; a steady member has the translation speed only, the rest NaN).
 RESULTS = (
     "translation_speed",
     "steady_time",
@@ -27,6 +30,18 @@ RESULTS = (
     "deviation_from_analytic",
     "deviation_from_finite_mobility",
 )
+
+#: The further scalar results of a steady sweep's member (its translating state solved directly): how the
+#: fixed point was found and the co-moving Jacobian's leading eigenvalue (NaN where the member has none).
+STEADY_RESULTS = (
+    "fixed_point_iterations",
+    "fixed_point_residual",
+    "leading_eigenvalue_real",
+    "leading_eigenvalue_imag",
+)
+
+#: What a sweep computes for each member (the sweep file's ``sweep_model`` attribute).
+SWEEP_MODELS = {False: "run", True: "translating state"}
 
 #: The ``status`` flag of a member: its values and their meanings.
 STATUS = {"pending": 0, "done": 1, "failed": 2}
@@ -37,6 +52,11 @@ _NOT_VARIED = ("title", "description", "output.variables")
 
 class SweepError(ValueError):
     """A sweep that cannot start: bad workers or scheduler, or an unreachable cluster."""
+
+
+def result_names(steady: bool) -> tuple[str, ...]:
+    """The scalar results a member of a run sweep (``steady`` False) or a steady sweep keeps."""
+    return RESULTS + STEADY_RESULTS if steady else RESULTS
 
 
 def dimension_name(key: str) -> str:
@@ -120,9 +140,13 @@ class Member:
         return ", ".join(f"{dimension_name(k)}={v!r}" for k, v in self.overrides.items())
 
 
-def plan(scene: Scene, vary: Mapping[str, Sequence[Any]]) -> tuple[dict[str, list[Any]], list[Member]]:
+def plan(
+    scene: Scene, vary: Mapping[str, Sequence[Any]], *, steady: bool = False
+) -> tuple[dict[str, list[Any]], list[Member]]:
     """The checked values and every member of the sweep, each member's scene validated and its
-    resources checked (as :func:`heapflow.run` will), so that a bad member is refused before any run."""
+    resources checked (as :func:`heapflow.run` will, or with ``steady`` as
+    :func:`heapflow.translating_state` will: the PDE engine, a tracking funnel), so that a bad
+    member is refused before any run."""
     values = check_vary(vary)
     keys = list(values)
     shape = tuple(len(values[k]) for k in keys)
@@ -130,6 +154,35 @@ def plan(scene: Scene, vary: Mapping[str, Sequence[Any]]) -> tuple[dict[str, lis
     for flat, index in enumerate(np.ndindex(*shape)):
         overrides = {k: values[k][i] for k, i in zip(keys, index, strict=True)}
         member = scene.with_overrides(overrides)
-        check_resources(member, "run", engine_class(member).output_size(member))
+        if steady:
+            refuse_translating(member)
+            check_resources(member, "steady", OutputSize(member.numerics.nx, 6, "numerics.nx", what="cells"))
+        else:
+            check_resources(member, "run", engine_class(member).output_size(member))
         members.append(Member(tuple(int(i) for i in index), flat, overrides, member))
     return values, members
+
+
+#: Members of a chunk at least (where the chain along the last key has them): a few ms each, no worth cutting.
+CHUNK_MIN = 3
+
+
+def chains(todo: Sequence[Member], pieces: int) -> list[list[Member]]:
+    """The members of a steady sweep in chunks, each solved in order by one task, every member started
+    from the one before it: the chains along the last varied key (contiguous in the plan's flat order),
+    each cut into contiguous parts of ``CHUNK_MIN`` members or more so that there are about ``pieces``
+    chunks in all (more when there are more chains, fewer when there are few members)."""
+    lines: list[list[Member]] = []
+    for member in todo:
+        if lines and lines[-1][-1].index[:-1] == member.index[:-1]:
+            lines[-1].append(member)
+        else:
+            lines.append([member])
+    if not lines:
+        return []
+    parts = max(1, -(-pieces // len(lines)))
+    out: list[list[Member]] = []
+    for line in lines:
+        for part in np.array_split(np.arange(len(line)), min(parts, -(-len(line) // CHUNK_MIN))):
+            out.append([line[int(i)] for i in part])
+    return out

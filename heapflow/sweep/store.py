@@ -15,7 +15,7 @@ from ..scene import (
     Scene,
 )
 from .member import MemberResult
-from .plan import RESULTS, Member
+from .plan import SWEEP_MODELS, Member, result_names
 
 #: The store's record of which sweep it belongs to.
 MANIFEST = "sweep.json"
@@ -39,13 +39,23 @@ def run_file(store: Path, member: Member) -> Path:
     return store / f"run-{member.flat:06d}.nc"
 
 
-def store_identity(scene: Scene, values: Mapping[str, list[Any]]) -> dict[str, Any]:
-    return {"scene": scene.to_toml(), "vary": [[k, v] for k, v in values.items()]}
+def store_identity(scene: Scene, values: Mapping[str, list[Any]], steady: bool = False) -> dict[str, Any]:
+    """What a store (and a finished sweep file) belongs to: the scene, the varied values and, for a steady
+    sweep, its model (a run sweep's identity is as before steady sweeps existed, so old stores continue)."""
+    identity: dict[str, Any] = {"scene": scene.to_toml(), "vary": [[k, v] for k, v in values.items()]}
+    if steady:
+        identity["model"] = SWEEP_MODELS[True]
+    return identity
 
 
-def member_dataset(member: Member, result: MemberResult) -> xr.Dataset:
+def identity_model(identity: Mapping[str, Any]) -> str:
+    """The sweep model of a store identity: "run" or "translating state"."""
+    return str(identity.get("model", SWEEP_MODELS[False]))
+
+
+def member_dataset(member: Member, result: MemberResult, steady: bool = False) -> xr.Dataset:
     """The file of a finished (or failed) member in the store."""
-    data: dict[str, Any] = {name: ((), result.value(name)) for name in RESULTS}
+    data: dict[str, Any] = {name: ((), result.value(name)) for name in result_names(steady)}
     coords: dict[str, Any] = {}
     if result.x is not None:
         coords = {"x": ("x", result.x), "distance": ("x", result.distance)}
@@ -60,12 +70,13 @@ def member_dataset(member: Member, result: MemberResult) -> xr.Dataset:
         message=result.message,
         stop_reason=result.stop_reason,
         wall_time_seconds=repr(float(result.wall)),
+        sweep_model=SWEEP_MODELS[steady],
     )
     return ds
 
 
-def read_member(store: Path, member: Member) -> MemberResult | None:
-    """A finished member's result from the store, or None (not there, or made for another scene)."""
+def read_member(store: Path, member: Member, steady: bool = False) -> MemberResult | None:
+    """A finished member's result from the store, or None (not there, or made for another scene or model)."""
     file = member_file(store, member)
     if not file.is_file():
         return None
@@ -75,6 +86,8 @@ def read_member(store: Path, member: Member) -> MemberResult | None:
         return None
     if ds.attrs.get("scene") != member.scene.to_toml():
         return None
+    if ds.attrs.get("sweep_model", SWEEP_MODELS[False]) != SWEEP_MODELS[steady]:
+        return None
     status = str(ds.attrs["status"])
     if status not in ("done", "failed"):
         return None
@@ -83,7 +96,7 @@ def read_member(store: Path, member: Member) -> MemberResult | None:
         str(ds.attrs.get("message", "")),
         float(ds.attrs.get("wall_time_seconds", "nan")),
         str(ds.attrs.get("stop_reason", "")),
-        {name: float(ds[name]) for name in RESULTS},
+        {name: float(ds[name]) for name in result_names(steady) if name in ds},
         ds["x"].values if "x" in ds else None,
         ds["distance"].values if "distance" in ds else None,
         ds["steady_shape"].values if "steady_shape" in ds else None,
@@ -107,7 +120,7 @@ def prepare_store(path: Path, identity: dict[str, Any], overwrite: bool) -> tupl
             raise OutputFileError.naming(
                 lambda option: (
                     f"output {str(path)!r}: {str(store)!r} holds the members of another sweep "
-                    f"(scene or varied values differ); give that sweep to continue it, "
+                    f"(scene, varied values or model, run or --steady, differ); give that sweep to continue it, "
                     f"pass {option('overwrite')} to start again, or give {option('output')}"
                 )
             )
@@ -118,6 +131,7 @@ def prepare_store(path: Path, identity: dict[str, Any], overwrite: bool) -> tupl
         except Exception as exc:
             raise OutputFileError(f"output {str(path)!r}: exists and is not a readable sweep file ({exc})") from None
         same = done.attrs.get("product") == "sweep" and done.attrs.get("scene") == identity["scene"]
+        same = same and done.attrs.get("sweep_model", SWEEP_MODELS[False]) == identity_model(identity)
         if not same or json.loads(str(done.attrs.get("sweep_vary", "null"))) != identity["vary"]:
             raise OutputFileError.naming(
                 lambda option: (

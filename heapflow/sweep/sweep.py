@@ -8,11 +8,15 @@ and combines their results into one Dataset with a dimension per varied key
 
 Each member keeps its steady results only (the scalar results of
 :func:`heapflow.run` and its ``steady_shape``), unless ``snapshots`` asks for
-every member's full run file.  A member that fails is recorded with its message
-and the sweep goes on.  With a path, every finished member is written at once
-(atomically) to ``PATH.members/``, so an interrupted or partly failed sweep
-rerun with the same output skips the members already done; the combined file
-is written when the sweep ends.  docs/output.md describes the file.
+every member's full run file.  With ``steady`` the members are not run: each
+one's translating state is solved directly (:func:`heapflow.translating_state`),
+in chunks of neighbours along the last varied key, one dask task a chunk, each
+member started from the state of the one before it.  A member that fails is
+recorded with its message and the sweep goes on.  With a path, every finished
+member is written at once (atomically) to ``PATH.members/`` (a steady sweep's when
+its chunk returns), so an interrupted or partly failed sweep rerun with the same
+output skips the members already done; the combined file is written when the
+sweep ends.  docs/output.md describes the file.
 """
 
 from __future__ import annotations
@@ -56,6 +60,7 @@ def sweep(
     snapshots: bool = False,
     overwrite: bool = False,
     history: str | None = None,
+    steady: bool = False,
 ) -> xr.Dataset:
     """Run every combination of the ``vary`` values on ``scene`` and return the combined Dataset.
 
@@ -73,6 +78,15 @@ def sweep(
     values skips them (an existing output of another sweep is refused unless
     ``overwrite``).  ``snapshots=True`` keeps each member's full run file in
     ``path.members/run-NNNNNN.nc`` (a path is then required).
+
+    ``steady=True`` solves every member's translating state directly instead of running it
+    (milliseconds a member; the PDE engine with a tracking funnel only, checked before the
+    cluster starts): the results of :func:`heapflow.translating_state` (``translation_speed``,
+    ``steady_shape``, the fixed point's iterations and residual, the leading eigenvalue), the
+    run's other results NaN.  The members go to the workers in chunks along the last varied key,
+    each member started from its neighbour's state (a fresh start where that fails).  An unstable
+    state is done, its ``message`` saying "unstable: ...".  A steady sweep and a run sweep of the
+    same scene and values are different sweeps (their stores are not mixed).
     """
     if isinstance(scene, str):
         scene = load_scene(scene)
@@ -80,10 +94,12 @@ def sweep(
         raise SweepError("give either workers (a new local cluster) or scheduler (an existing one), not both")
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise SweepError(f"workers: got {workers!r}; allowed: an integer >= 1")
+    if snapshots and steady:
+        raise SweepError("snapshots: a steady sweep solves its members' translating states, it has no run files")
     if snapshots and path is None:
         raise SweepError("snapshots: the members' run files go next to the output; give a path")
-    values, members = plan(scene, vary)
-    identity = store_identity(scene, values)
+    values, members = plan(scene, vary, steady=steady)
+    identity = store_identity(scene, values, steady)
     target = Path(path) if path is not None else None
     results: dict[int, MemberResult] = {}
     store: Path | None = None
@@ -92,7 +108,7 @@ def sweep(
         if finished is not None:
             return finished
         for member in members:
-            found = read_member(store, member)
+            found = read_member(store, member, steady)
             if found is not None and found.status == "done":
                 results[member.flat] = found
     todo = [m for m in members if m.flat not in results]
@@ -108,8 +124,9 @@ def sweep(
             snapshots=snapshots,
             already=len(results),
             total=len(members),
+            steady=steady,
         )
-    ds = combine(scene, values, members, results, history=history)
+    ds = combine(scene, values, members, results, history=history, steady=steady)
     if target is not None and store is not None:
         write_netcdf(ds, target)
         if all(r.status == "done" for r in results.values()) and len(results) == len(members) and not snapshots:
