@@ -184,6 +184,8 @@ def test_the_cli_writes_it_and_fit_reads_it(cli, tmp_path) -> None:
         assert "heapflow steady lead-beads --model transient" in ds.attrs["history"]
     fit = cli("fit", "t.nc", cwd=tmp_path)
     assert fit.returncode == 0 and fit.stdout.startswith("fit of steady_shape in t.nc"), fit.stderr
+    figure = cli("plot", "t.nc", "-o", "t.png", cwd=tmp_path)
+    assert figure.returncode == 0 and (tmp_path / "t.png").stat().st_size > 0, figure.stderr
     bad = cli("steady", "lead-beads", "--model", "quasi", cwd=tmp_path)
     assert bad.returncode == 2 and "--model" in bad.stderr
 

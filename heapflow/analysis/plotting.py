@@ -232,6 +232,8 @@ def _single(ds: xr.Dataset, snapshots: int) -> Figure:
     ax.set_title("" if steady_file else "steady shape against the analytic profile")
     if steady_file:
         what = f"analytic steady profile ({ds.attrs.get('steady_solution', 'closed form').split(':')[0]})"
+    elif ds.attrs.get("product") == "translating_state":
+        what = f"translating state of the continuum model, solved directly ({ds.attrs['stability'].split(':')[0]})"
     else:
         what = f"run of the {_engine(scene)}"
     fig.suptitle(_wrap(_title(scene, what), fig))
