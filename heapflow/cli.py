@@ -187,6 +187,7 @@ def _cmd_steady(args: argparse.Namespace) -> int:
 
     scene = _load(args)
     transient = args.model == "transient"
+    wall = 0.0
     path = Path(args.output) if args.output else _default_output(scene, "-translating" if transient else "-steady")
     output_folder(path)  # a folder that exists, and no device or folder in the file's place
     if path.exists() and not args.overwrite:
@@ -202,15 +203,13 @@ def _cmd_steady(args: argparse.Namespace) -> int:
             return 1
         wall = time.perf_counter() - started
         write_netcdf(ds, path)
-        summary = _translating_summary(ds, path, wall)
     else:
         from .analysis import steady_profile
 
         ds = _stamp(steady_profile(scene), args)
         write_netcdf(ds, path)
-        summary = _steady_summary(ds, path)
     try:  # the file is complete: a Ctrl-C while the results are printed does not undo that
-        print(summary)
+        print(_translating_summary(ds, path, wall) if transient else _steady_summary(ds, path))
     except KeyboardInterrupt:
         print(f"wrote {path}")
     return 0

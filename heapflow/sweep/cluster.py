@@ -8,14 +8,12 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ..io import write_netcdf
 from .member import MemberResult, run_member, solve_chain
 from .plan import Member, SweepError, chains
 from .store import (
     create_store,
-    member_dataset,
-    member_file,
     run_file,
+    write_member,
 )
 
 if TYPE_CHECKING:
@@ -113,7 +111,7 @@ def run_members(
                     continue  # still pending: a rerun runs it
                 results[member.flat] = result
                 if store is not None:
-                    write_netcdf(member_dataset(member, result, steady), member_file(store, member))
+                    write_member(store, member, result, steady)
                 bar.update(1)
                 if result.status == "failed" and not bar.disable:
                     bar.write(f"heapflow sweep: member {member.label()} failed: {result.message}")

@@ -108,12 +108,13 @@ def solve_chain(members: list[tuple[str, str]]) -> list[MemberResult]:
                     found = solve_scene(scene, start=start)
                 except Exception as exc:
                     message = f"{type(exc).__name__}: {exc}" + _warned(caught, "; ")
-                    out.append(MemberResult("failed", message, time.perf_counter() - started))
+                    result = MemberResult("failed", message, time.perf_counter() - started)
                     before = None
-                    continue
-            before = (grid, found.state)
-            wall = time.perf_counter() - started
-            out.append(_steady_result(found, start is not None, _warned(caught, ""), wall))
+                else:
+                    before = (grid, found.state)
+                    wall = time.perf_counter() - started
+                    result = _steady_result(found, start is not None, _warned(caught, ""), wall)
+            out.append(result)
     except KeyboardInterrupt:  # Ctrl-C (or SIGTERM) reached the worker: what is solved is kept
         pass
     return out

@@ -10,7 +10,7 @@ from typing import Any
 
 import xarray as xr
 
-from ..io import OutputFileError, declared_attributes, global_attributes, output_folder
+from ..io import OutputFileError, declared_attributes, global_attributes, output_folder, write_netcdf
 from ..scene import (
     Scene,
 )
@@ -73,6 +73,17 @@ def member_dataset(member: Member, result: MemberResult, steady: bool = False) -
         sweep_model=SWEEP_MODELS[steady],
     )
     return ds
+
+
+def write_member(store: Path, member: Member, result: MemberResult, steady: bool = False) -> None:
+    """Write a member's file to the store (atomically), under a lock of this process only: with a dask
+    Client active, xarray would take a ``distributed.Lock`` on the scheduler for every netCDF write, a
+    round trip through the busy scheduler each time (measured: 60-170 ms a member file on 2 busy cores,
+    6 ms without), and no other process writes the file."""
+    import dask
+
+    with dask.config.set(scheduler="synchronous"):
+        write_netcdf(member_dataset(member, result, steady), member_file(store, member))
 
 
 def read_member(store: Path, member: Member, steady: bool = False) -> MemberResult | None:
