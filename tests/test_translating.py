@@ -201,3 +201,21 @@ def test_a_neighbours_state_is_a_start() -> None:
     assert np.max(np.abs(a - b)) <= 1e-10 * np.ptp(a)
     with pytest.raises(ValueError, match="start: shape"):
         solve_scene(near, start=first.state[:, :-1])
+
+
+def test_a_state_no_heap_has_is_not_reported() -> None:
+    """Gamma = 1 at Z0 = 6.4 cm: every start lands on frozen states of slopes above ten times a heap's
+    steepest; they are discarded, and the scene is reported as having no state found, not as converged."""
+    scene = scene_of("lead-beads", **{"material.gamma": 1.0, "source.drop_height": 0.064})
+    with pytest.raises(RuntimeError, match=r"no start converged .*no heap has"):
+        solve_scene(scene)
+
+
+def test_a_growth_rate_within_the_rounding_is_neutral() -> None:
+    from heapflow.analysis.translating import TranslatingState, _stability_text
+
+    found = solve_scene(scene_of("lead-beads"))
+    assert found.stable and not found.neutral and found.margin > 0.0
+    zero = TranslatingState(found.model, found.state, found.speed, found.fixed_point, (), np.array([4e-13 + 0j]), 1e-6)
+    assert zero.neutral and zero.stable is False
+    assert _stability_text(zero).startswith("neutral: Re lambda = 4e-13 1/s is 0 within")

@@ -49,6 +49,12 @@ __all__ = ["TranslatingState", "solve_scene", "translating_state"]
 MODES = 4
 #: Continuation steps in the mobility (a factor 10 each) before giving up.
 CONTINUATION = 8
+#: Growth rates within this fraction of the Jacobian's largest entry of 0 count as 0 (its rounding and the
+#: differences' error put the eigenvalues no closer than that).
+NEUTRAL = 1e-9
+#: The continuation in time goes no further than this (s): an open edge's film is stationary after
+#: about 100 s; a transient that has not come close by then (an unstable state) will not.
+SETTLE_UNTIL = 256.0
 #: Pseudo steps an attempt may take before the next globalisation is tried.
 ATTEMPT = 60
 
@@ -63,13 +69,22 @@ class TranslatingState:
     fixed_point: FixedPoint
     how: tuple[str, ...]  #: the globalisation used, if any (continuation in the mobility, or in time)
     eigenvalues: np.ndarray | None  #: the leading eigenvalues (1/s), None if not asked for
+    #: growth rates within this of 0 (1/s) are not told from 0: the Jacobian's size times 1e-9
+    margin: float = 0.0
 
     @property
     def stable(self) -> bool | None:
-        """Whether every mode decays (None without the check)."""
+        """Whether every mode decays (None without the check): the leading growth rate below ``-margin``."""
         if self.eigenvalues is None:
             return None
-        return bool(self.eigenvalues.size == 0 or self.eigenvalues[0].real < 0.0)
+        return bool(self.eigenvalues.size == 0 or self.eigenvalues[0].real < -self.margin)
+
+    @property
+    def neutral(self) -> bool:
+        """The leading growth rate is 0 within ``margin``: the linearisation does not decide."""
+        return (
+            self.eigenvalues is not None and self.eigenvalues.size > 0 and abs(self.eigenvalues[0].real) <= self.margin
+        )
 
 
 def _refuse(scene: Scene) -> None:
@@ -164,9 +179,28 @@ def _scales(scene: Scene, state: np.ndarray) -> np.ndarray:
     return np.array([height, max(float(np.max(np.abs(state[1]))), 1e-6), max(float(np.max(np.abs(state[2]))), 1e-6)])
 
 
-def _solve(model: HeapModel, start: np.ndarray, speed: float, scales: np.ndarray, tau: float) -> FixedPoint:
+def _plausible(scene: Scene, model: HeapModel, found: FixedPoint) -> FixedPoint:
+    """``found`` unless it is a fixed point no heap has: not finite, or a slope steeper than ten times
+    the steepest a heap of the model can have (``2 + |theta_c|``, the critical slope's range, plus the
+    excess ``q / D <= W / D`` that carries the flux): a start that diverged can land on a frozen state
+    of enormous heights whose rates are those of the translating state."""
+    if not found.converged:
+        return found
+    h = found.state[0]
+    steepest = float(np.max(np.abs(np.diff(h)))) / model.domain.dx if h.size > 1 else 0.0
+    bound = 10.0 * (2.0 + abs(steady_model(scene).theta_c) + model.source_flux / model.flow.mobility)
+    if np.all(np.isfinite(found.state)) and steepest <= bound:
+        return found
+    why = f"converged to a state no heap has (slope {steepest:.3g}, above {bound:.3g}): discarded"
+    return found._replace(converged=False, message=why)
+
+
+def _solve(
+    scene: Scene, model: HeapModel, start: np.ndarray, speed: float, scales: np.ndarray, tau: float
+) -> FixedPoint:
     kl, ku = band_limits(model)
-    return solve_translating(model.compiled_params(), start, speed, kl, ku, scales, tau=tau, max_iterations=ATTEMPT)
+    found = solve_translating(model.compiled_params(), start, speed, kl, ku, scales, tau=tau, max_iterations=ATTEMPT)
+    return _plausible(scene, model, found)
 
 
 def _continued(scene: Scene, first: np.ndarray, speed: float, scales: np.ndarray) -> tuple[FixedPoint, list[float]]:
@@ -178,22 +212,24 @@ def _continued(scene: Scene, first: np.ndarray, speed: float, scales: np.ndarray
     found: FixedPoint | None = None
     for k in range(CONTINUATION, -1, -1):
         d = mobility / 10.0**k
-        easier = HeapModel.from_scene(scene.with_overrides({"dynamics.mobility": d}))
-        trial = _solve(easier, first if found is None else found.state, speed, scales, 1e6)
+        softer = scene.with_overrides({"dynamics.mobility": d})
+        trial = _solve(
+            softer, HeapModel.from_scene(softer), first if found is None else found.state, speed, scales, 1e6
+        )
         if trial.converged:
             path.append(d)
             found = trial
         elif found is not None:
             break
     if found is None:
-        return _solve(HeapModel.from_scene(scene), first, speed, scales, 1e6), []
+        return _solve(scene, HeapModel.from_scene(scene), first, speed, scales, 1e6), []
     return found, path
 
 
 def _settled(scene: Scene, model: HeapModel, speed: float) -> tuple[FixedPoint, float]:
     """Continuation in time: the transient integrated from the empty cell (the compiled BDF2 loop of a
-    run, at the scene's tolerances) to ``1, 2, 4, ...`` s, up to ``numerics.t_end``, and Newton tried
-    from each; the time it took (inf: never)."""
+    run, at the scene's tolerances) to ``1, 2, 4, ...`` s, up to ``numerics.t_end`` or
+    :data:`SETTLE_UNTIL`, and Newton tried from each; the time it took (inf: never)."""
     state = model.initial_state()
     nf, n = state.shape
     kl, ku = band_limits(model)
@@ -204,7 +240,7 @@ def _settled(scene: Scene, model: HeapModel, speed: float) -> tuple[FixedPoint, 
     params = model.compiled_params()
     t = 1.0
     found = FixedPoint(state, False, 0, math.inf, math.inf, "the transient was not integrated")
-    while t <= numerics.t_end:
+    while t <= min(numerics.t_end, SETTLE_UNTIL):
         status = integrate(
             state,
             t,
@@ -225,7 +261,11 @@ def _settled(scene: Scene, model: HeapModel, speed: float) -> tuple[FixedPoint, 
             break
         trial = _lifted(model, state) if closed else state
         kl, ku = band_limits(model)
-        found = solve_translating(params, trial, speed, kl, ku, _scales(scene, trial), tau=1e6, max_iterations=15)
+        found = _plausible(
+            scene,
+            model,
+            solve_translating(params, trial, speed, kl, ku, _scales(scene, trial), tau=1e6, max_iterations=15),
+        )
         if found.converged:
             return found, t
         t *= 2.0
@@ -249,34 +289,47 @@ def solve_scene(scene: Scene, *, start: np.ndarray | None = None, stability: boo
     if first.shape != (3, model.domain.n):
         raise ValueError(f"start: shape {first.shape}, the model's state is {(3, model.domain.n)}")
     scales = _scales(scene, first)
-    found = _solve(model, first, speed, scales, 1e6)
     how: list[str] = []
+    tried: dict[str, str] = {}  # what each start ended with, for the error
+
+    def attempt(name: str, result: FixedPoint) -> FixedPoint:
+        tried.setdefault(name, result.message)
+        return result
+
+    found = attempt(
+        "the given start" if start is not None else "the march", _solve(scene, model, first, speed, scales, 1e6)
+    )
     if not found.converged and start is not None:
         how.append("the given start failed")
         first = _start(scene, model, speed)
-        found = _solve(model, first, speed, _scales(scene, first), 1e6)
+        found = attempt("the march", _solve(scene, model, first, speed, _scales(scene, first), 1e6))
     if not found.converged and closed:
-        found = _solve(model, _closed_form_start(scene, model), speed, scales, 1e6)
+        found = attempt("the closed form", _solve(scene, model, _closed_form_start(scene, model), speed, scales, 1e6))
         if found.converged:
             how.append("started from the closed form")
     if not found.converged:
         found, path = _continued(scene, first, speed, scales)
+        attempt("continuation in the mobility", found)
         if path:
             how.append(f"continued in dynamics.mobility through {', '.join(f'{d:g}' for d in path)} m2/s")
         if found.converged and path and path[-1] != float(scene.dynamics.mobility):
-            found = _solve(model, found.state, speed, scales, 1e6)
+            found = attempt("the mobility's end", _solve(scene, model, found.state, speed, scales, 1e6))
     if not found.converged:
         found, settled = _settled(scene, model, speed)
+        attempt("continuation in time", found)
         if found.converged:
             how.append(f"started from the transient integrated to t = {settled:g} s")
     if not found.converged:
-        raise RuntimeError(f"translating state of {scene.name!r}: {found.message}")
+        ended = "; ".join(f"{name}: {message}" for name, message in tried.items())
+        raise RuntimeError(f"translating state of {scene.name!r}: no start converged ({ended})")
     eigenvalues = None
+    margin = 0.0
     if stability:
         kl, ku = band_limits(model)
         jacobian = co_moving_jacobian(model.compiled_params(), found.state, kl, ku)
         eigenvalues = leading_eigenvalues(jacobian, 3, translation=closed, count=MODES)
-    return TranslatingState(model, found.state, speed, found, tuple(how), eigenvalues)
+        margin = NEUTRAL * float(np.max(np.abs(jacobian)))
+    return TranslatingState(model, found.state, speed, found, tuple(how), eigenvalues, margin)
 
 
 def _stability_text(result: TranslatingState) -> str:
@@ -284,6 +337,11 @@ def _stability_text(result: TranslatingState) -> str:
     if values is None:
         return "not checked"
     lead = values[0]
+    if result.neutral:
+        return (
+            f"neutral: Re lambda = {lead.real:.3g} 1/s is 0 within the Jacobian's rounding ({result.margin:.1g} 1/s): "
+            "a mode that neither grows nor decays, which the linearisation does not decide"
+        )
     if result.stable:
         return (
             f"stable: every mode decays; the slowest at Re lambda = {lead.real:.4g} 1/s "
@@ -342,6 +400,6 @@ def translating_state(scene: Scene, *, start: np.ndarray | None = None, stabilit
         how += f"; {step}"
     ds.attrs["translating_solution"] = f"{how}: {result.fixed_point.message}"
     ds.attrs["stability"] = _stability_text(result)
-    ds.attrs["steady_state_reached"] = "yes" if result.stable is not False else "no"
+    ds.attrs["steady_state_reached"] = {True: "yes", False: "no", None: "not checked"}[result.stable]
     ds.attrs["model_processes"] = ", ".join(model.process_names)
     return annotate(ds)

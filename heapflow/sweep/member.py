@@ -13,7 +13,7 @@ from ..analysis.translating import _stability_text as stability_text
 from ..analysis.translating import solve_scene
 from ..driver import INTERRUPTED, run
 from ..scene import Scene, scene_from_toml
-from .plan import RESULTS, STEADY_RESULTS
+from .plan import RESULTS
 
 if TYPE_CHECKING:
     import numpy as np
@@ -121,7 +121,8 @@ def solve_chain(members: list[tuple[str, str]]) -> list[MemberResult]:
 
 
 def _grid(scene: Scene) -> tuple[object, ...]:
-    """What fixes the shape and meaning of a member's state: a neighbour's is a start only with the same."""
+    """What fixes the shape and meaning of a member's state (``HeapModel``'s domain, its edges): a neighbour's
+    state is a start only with the same."""
     return (scene.cell.width, scene.cell.boundary, scene.numerics.nx, scene.source.position)
 
 
@@ -134,11 +135,11 @@ def _steady_result(found: TranslatingState, continued: bool, warned: str, wall: 
     lead = found.eigenvalues[0] if found.eigenvalues is not None and found.eigenvalues.size else None
     values = {
         "translation_speed": float(found.speed),
-        STEADY_RESULTS[0]: float(found.fixed_point.iterations),
-        STEADY_RESULTS[1]: float(found.fixed_point.residual),
+        "fixed_point_iterations": float(found.fixed_point.iterations),
+        "fixed_point_residual": float(found.fixed_point.residual),
     }
     if lead is not None:
-        values[STEADY_RESULTS[2]], values[STEADY_RESULTS[3]] = float(lead.real), float(lead.imag)
+        values.update(leading_eigenvalue_real=float(lead.real), leading_eigenvalue_imag=float(lead.imag))
     stability = stability_text(found)
     steps = ("started from the previous member's state", *found.how) if continued else found.how
     how = f"; {', then '.join(steps)}" if steps else ""
