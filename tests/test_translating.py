@@ -42,7 +42,13 @@ def scene_of(name: str, **more: object):
     return load_scene(base, overrides={**NX, **over, **more})
 
 
-@pytest.mark.parametrize("name", list(SCENES))
+#: Scenes whose process compositions only these tests compile for direct calls (numba: seconds each with a
+#: cold cache); their checks run in `tox -e slow`, the others in the default run.
+COMPILING = {"glass-beads", "funnel 5 mm", "energy law, beta 0.1", "open edge, side pour"}
+PARAMS = [pytest.param(name, marks=pytest.mark.slow) if name in COMPILING else name for name in SCENES]
+
+
+@pytest.mark.parametrize("name", PARAMS)
 def test_the_direct_state_is_the_time_stepped_runs_limit(name: str) -> None:
     direct = translating_state(scene_of(name))
     ran = run(scene_of(name, **TIGHT))
@@ -53,7 +59,7 @@ def test_the_direct_state_is_the_time_stepped_runs_limit(name: str) -> None:
     assert direct.attrs["stability"].startswith("stable"), direct.attrs["stability"]
 
 
-@pytest.mark.parametrize("name", list(SCENES))
+@pytest.mark.parametrize("name", PARAMS)
 def test_the_speed_is_w_over_width_and_the_state_translates(name: str) -> None:
     """The speed is W / width exactly (0 with an open edge), and the state is a fixed point of the model's
     numpy right-hand side (the twin of the compiled one the solver used): every cell rises at c, to 1e-9 of c
