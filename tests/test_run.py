@@ -294,7 +294,8 @@ STEPPERS = [
     "scipy-sparse",
     "scipy",
     "euler",
-    "runge-kutta",
+    # py-pde compiles its adaptive Runge-Kutta stepper anew in every process (10 s, not cached): `tox -e slow`
+    pytest.param("runge-kutta", marks=pytest.mark.slow),
     "implicit",
     "crank-nicolson",
     "adams-bashforth",
