@@ -196,17 +196,31 @@ def test_the_cli_writes_it_and_fit_reads_it(cli, tmp_path) -> None:
     assert bad.returncode == 2 and "--model" in bad.stderr
 
 
-def test_a_neighbours_state_is_a_start() -> None:
-    """A sweep starts each member from its neighbour's state: the same state comes out, in fewer steps."""
+def test_a_neighbours_state_is_a_start_where_the_march_is_not() -> None:
+    """A sweep hands each member its neighbour's state.  Where the march is the fixed point (a heap that
+    covers the floor) the march is used and the start is not needed; a start of the wrong shape is refused."""
     first = solve_scene(scene_of("lead-beads"), stability=False)
     near = scene_of("lead-beads", **{"source.drop_height": 0.051})
     fresh = solve_scene(near, stability=False)
     continued = solve_scene(near, start=first.state, stability=False)
-    a = fresh.state[0] - fresh.state[0].mean()
-    b = continued.state[0] - continued.state[0].mean()
-    assert np.max(np.abs(a - b)) <= 1e-10 * np.ptp(a)
+    assert continued.how == () and continued.fixed_point.iterations == fresh.fixed_point.iterations
+    np.testing.assert_array_equal(continued.state, fresh.state)
     with pytest.raises(ValueError, match="start: shape"):
         solve_scene(near, start=first.state[:, :-1])
+
+
+@pytest.mark.slow
+def test_a_neighbours_state_reaches_an_open_film_without_the_continuations() -> None:
+    """An open side pour: its flux crosses a film near the bare floor, which the march does not reach; from
+    a close neighbour's state (Z0 0.1 mm apart) pseudo steps converge to the state the continuations find.
+    (1 mm apart they do not: the film's switches are issue 13's cliffs; the continuations then run.)"""
+    first = solve_scene(scene_of("open edge, side pour"), stability=False)
+    near = scene_of("open edge, side pour", **{"source.drop_height": 0.0501})
+    fresh = solve_scene(near, stability=False)
+    continued = solve_scene(near, start=first.state, stability=False)
+    assert any("transient" in step for step in fresh.how)
+    assert continued.how == ("started from the given state",)
+    assert np.max(np.abs(continued.state[0] - fresh.state[0])) <= 1e-10 * np.ptp(fresh.state[0])
 
 
 def test_a_state_no_heap_has_is_not_reported() -> None:

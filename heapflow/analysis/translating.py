@@ -10,9 +10,10 @@ in the end) from a start within its reach, tried in this order:
 1. the discrete march (:func:`_start`): the face fluxes of the translating state are known
    before its shape (:func:`face_fluxes`), so the flow law inverted gives the slopes from the
    critical slope, and the energy and critical slope march downstream in balance with them;
-2. the scene's steady profile (closed form, energy law or funnel model);
-3. continuation in the mobility, from ``D / 10^8`` up by factors of 10 (:func:`_continued`);
-4. continuation in time: the transient integrated by the run's own BDF2 loop to 1, 2, 4, ...
+2. a given start (a sweep's neighbouring member's state);
+3. the scene's steady profile (closed form, energy law or funnel model);
+4. continuation in the mobility, from ``D / 10^8`` up by factors of 10 (:func:`_continued`);
+5. continuation in time: the transient integrated by the run's own BDF2 loop to 1, 2, 4, ...
    s, and Newton tried from each (:func:`_settled`; how an open cell's thin film near the
    source, a complementarity problem, is reached).
 
@@ -275,9 +276,10 @@ def _settled(scene: Scene, model: HeapModel, speed: float) -> tuple[FixedPoint, 
 def solve_scene(scene: Scene, *, start: np.ndarray | None = None, stability: bool = True) -> TranslatingState:
     """The translating (or, with an open edge, stationary) state of ``scene``'s transient model.
 
-    ``start``: a state ``(3, n)`` to start from (e.g. a neighbouring sweep member's), else the
-    march of :func:`_start`.  Where Newton fails from it: continuation in the mobility
-    (:func:`_continued`), then in time (:func:`_settled`).  Raises
+    Newton from the march (:func:`_start`); where it fails, from ``start`` (a state ``(3, n)``,
+    e.g. a neighbouring sweep member's: it reaches the states the march does not, such as an open
+    edge's film, without the continuations), then from the closed form, then by continuation in
+    the mobility (:func:`_continued`) and in time (:func:`_settled`).  Raises
     :class:`~heapflow.scene.SceneError` for a scene that has none (the automaton, a fixed
     funnel) and :class:`RuntimeError` when nothing converges.
     """
@@ -285,9 +287,10 @@ def solve_scene(scene: Scene, *, start: np.ndarray | None = None, stability: boo
     model = HeapModel.from_scene(scene)
     closed = bool(model.edge.conserves_mass)
     speed = model.source_flux / model.domain.length if closed else 0.0
-    first = _start(scene, model, speed) if start is None else np.array(start, dtype=float)
-    if first.shape != (3, model.domain.n):
-        raise ValueError(f"start: shape {first.shape}, the model's state is {(3, model.domain.n)}")
+    given = None if start is None else np.array(start, dtype=float)
+    if given is not None and given.shape != (3, model.domain.n):
+        raise ValueError(f"start: shape {given.shape}, the model's state is {(3, model.domain.n)}")
+    first = _start(scene, model, speed)
     scales = _scales(scene, first)
     how: list[str] = []
     tried: dict[str, str] = {}  # what each start ended with, for the error
@@ -296,13 +299,13 @@ def solve_scene(scene: Scene, *, start: np.ndarray | None = None, stability: boo
         tried.setdefault(name, result.message)
         return result
 
-    found = attempt(
-        "the given start" if start is not None else "the march", _solve(scene, model, first, speed, scales, 1e6)
-    )
-    if not found.converged and start is not None:
-        how.append("the given start failed")
-        first = _start(scene, model, speed)
-        found = attempt("the march", _solve(scene, model, first, speed, _scales(scene, first), 1e6))
+    found = attempt("the march", _solve(scene, model, first, speed, scales, 1e6))
+    if not found.converged and given is not None:  # a neighbour's state: where the march does not reach
+        # from pseudo steps of 1 s: a state that is close but not within Newton's reach (an open film) is
+        # first relaxed toward it
+        found = attempt("the given start", _solve(scene, model, given, speed, _scales(scene, given), 1.0))
+        if found.converged:
+            how.append("started from the given state")
     if not found.converged and closed:
         found = attempt("the closed form", _solve(scene, model, _closed_form_start(scene, model), speed, scales, 1e6))
         if found.converged:
