@@ -81,13 +81,13 @@ def test_a_scene_without_a_translating_state_is_refused_before_any_cluster(tmp_p
 
 
 def test_members_equal_single_translating_states(z0_sweep: Path) -> None:
-    """Continuation only changes where Newton starts: each member is its scene's translating state
+    """A neighbour's state is only a fallback start: each member is its scene's translating state
     (measured: to 5e-16 of the relief), rising at W / width."""
     with xr.open_dataset(z0_sweep) as ds:
         assert (ds["status"] == STATUS["done"]).all() and (ds["message"] == "").all()
         assert ds.attrs["sweep_model"] == "translating state" and ds.attrs["members_done"] == "6"
-        continued = [str(s) for s in ds["stop_reason"].values if "previous member's state" in str(s)]
-        assert len(continued) == 4  # two chunks of three: all but their first members started from a neighbour
+        # the march is these members' fixed point itself: no neighbour's state was needed
+        assert not any("previous member's state" in str(s) for s in ds["stop_reason"].values)
         for z0 in Z0:
             scene = load_scene("lead-beads", {**SCENE, "source.drop_height": z0})
             single = translating_state(scene)

@@ -232,10 +232,10 @@ def test_a_state_no_heap_has_is_not_reported() -> None:
 
 
 def test_a_growth_rate_within_the_rounding_is_neutral() -> None:
-    from heapflow.analysis.translating import TranslatingState, _stability_text
+    from heapflow.analysis.translating import TranslatingState, stability_text
 
     found = solve_scene(scene_of("lead-beads"))
     assert found.stable and not found.neutral and found.margin > 0.0
     zero = TranslatingState(found.model, found.state, found.speed, found.fixed_point, (), np.array([4e-13 + 0j]), 1e-6)
     assert zero.neutral and zero.stable is False
-    assert _stability_text(zero).startswith("neutral: Re lambda = 4e-13 1/s is 0 within")
+    assert stability_text(zero).startswith("neutral: Re lambda = 4e-13 1/s is 0 within")

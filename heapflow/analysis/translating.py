@@ -44,7 +44,7 @@ from ..scene import OutputSize, SceneError, check_resources
 if TYPE_CHECKING:
     from ..scene import Scene
 
-__all__ = ["TranslatingState", "solve_scene", "translating_state"]
+__all__ = ["TranslatingState", "face_fluxes", "refuse", "solve_scene", "stability_text", "translating_state"]
 
 #: Leading eigenvalues reported.
 MODES = 4
@@ -88,7 +88,8 @@ class TranslatingState:
         )
 
 
-def _refuse(scene: Scene) -> None:
+def refuse(scene: Scene) -> None:
+    """Raise :class:`SceneError` for a scene that has no translating state (the automaton, a fixed funnel)."""
     if scene.engine != "pde":
         raise SceneError(
             "engine", f'got "{scene.engine}"; the translating state is the transient PDE model\'s: allowed "pde"'
@@ -283,7 +284,7 @@ def solve_scene(scene: Scene, *, start: np.ndarray | None = None, stability: boo
     :class:`~heapflow.scene.SceneError` for a scene that has none (the automaton, a fixed
     funnel) and :class:`RuntimeError` when nothing converges.
     """
-    _refuse(scene)
+    refuse(scene)
     model = HeapModel.from_scene(scene)
     closed = bool(model.edge.conserves_mass)
     speed = model.source_flux / model.domain.length if closed else 0.0
@@ -335,7 +336,8 @@ def solve_scene(scene: Scene, *, start: np.ndarray | None = None, stability: boo
     return TranslatingState(model, found.state, speed, found, tuple(how), eigenvalues, margin)
 
 
-def _stability_text(result: TranslatingState) -> str:
+def stability_text(result: TranslatingState) -> str:
+    """The ``stability`` attribute: "stable: ...", "unstable: ..." or "neutral: ...", with the leading mode."""
     values = result.eigenvalues
     if values is None:
         return "not checked"
@@ -402,7 +404,7 @@ def translating_state(scene: Scene, *, start: np.ndarray | None = None, stabilit
     for step in result.how:
         how += f"; {step}"
     ds.attrs["translating_solution"] = f"{how}: {result.fixed_point.message}"
-    ds.attrs["stability"] = _stability_text(result)
+    ds.attrs["stability"] = stability_text(result)
     ds.attrs["steady_state_reached"] = {True: "yes", False: "no", None: "not checked"}[result.stable]
     ds.attrs["model_processes"] = ", ".join(model.process_names)
     return annotate(ds)

@@ -9,8 +9,7 @@ import warnings
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
-from ..analysis.translating import _stability_text as stability_text
-from ..analysis.translating import solve_scene
+from ..analysis.translating import solve_scene, stability_text
 from ..driver import INTERRUPTED, run
 from ..scene import Scene, scene_from_toml
 from .plan import RESULTS
@@ -113,7 +112,7 @@ def solve_chain(members: list[tuple[str, str]]) -> list[MemberResult]:
                 else:
                     before = (grid, found.state)
                     wall = time.perf_counter() - started
-                    result = _steady_result(found, start is not None, _warned(caught, ""), wall)
+                    result = _steady_result(found, _warned(caught, ""), wall)
             out.append(result)
     except KeyboardInterrupt:  # Ctrl-C (or SIGTERM) reached the worker: what is solved is kept
         pass
@@ -126,7 +125,7 @@ def _grid(scene: Scene) -> tuple[object, ...]:
     return (scene.cell.width, scene.cell.boundary, scene.numerics.nx, scene.source.position)
 
 
-def _steady_result(found: TranslatingState, continued: bool, warned: str, wall: float) -> MemberResult:
+def _steady_result(found: TranslatingState, warned: str, wall: float) -> MemberResult:
     """A solved member's results: those of :func:`heapflow.translating_state` (the shape ``H - mean(H)``
     on the cell's grid, the speed, the fixed point's iterations and residual) and the leading eigenvalue."""
     model = found.model
@@ -141,7 +140,8 @@ def _steady_result(found: TranslatingState, continued: bool, warned: str, wall: 
     if lead is not None:
         values.update(leading_eigenvalue_real=float(lead.real), leading_eigenvalue_imag=float(lead.imag))
     stability = stability_text(found)
-    steps = ("started from the previous member's state", *found.how) if continued else found.how
+    given = "started from the given state"  # the solver's words for the previous member's state
+    steps = tuple("started from the previous member's state" if step == given else step for step in found.how)
     how = f"; {', then '.join(steps)}" if steps else ""
     message = stability if found.stable is False else ""
     if warned:

@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ..analysis.translating import _refuse as refuse_translating
+from ..analysis.translating import refuse as refuse_translating
 from ..engines import engine_class
 from ..scene import (
     KeySpec,
