@@ -119,6 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("file", metavar="FILE.nc")
     p.add_argument("-o", "--output", metavar="FIG.png", help="figure to write (default: FILE.png)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing figure")
     p = sub.add_parser(
         "fit", help="fit the paper's profile form to a file's steady shape (or last profile; every member of a sweep)"
     )
@@ -611,11 +612,17 @@ def _fit_warnings_in_one_line() -> Iterator[None]:
 
 def _cmd_plot(args: argparse.Namespace) -> int:
     from .analysis.plotting import plot_file
-    from .io import OutputFileError
+    from .io import OutputFileError, output_folder
 
     out = Path(args.output) if args.output else Path(args.file).with_suffix(".png")
     if out.suffix.lower() != ".png":
         raise OutputFileError(f"-o {str(out)!r}: the figure is written as PNG; give a .png file")
+    output_folder(out)  # a folder that exists; no folder, device or pipe in the figure's place
+    source = Path(args.file)
+    if out.exists() and source.exists() and os.path.samefile(out, source):
+        raise OutputFileError(f"-o {str(out)!r}: is the file being plotted; give another file")
+    if out.exists() and not args.overwrite:
+        raise OutputFileError(f"output {str(out)!r}: exists; pass --overwrite to replace it")
     try:
         print(f"wrote {plot_file(args.file, out)}")
     except ValueError as exc:

@@ -31,7 +31,7 @@ from matplotlib.colors import BoundaryNorm, ListedColormap, Normalize
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
-from ..io import open_output, scene_of
+from ..io import open_output, scene_of, write_atomically
 from .fitting import fit_profile, fitted_curve
 from .members import is_sweep, member_scene, members, varied
 from .steady import steady_profile
@@ -347,11 +347,14 @@ def figure_of(ds: xr.Dataset, snapshots: int = 10) -> Figure:
 
 
 def plot_file(path: str | Path, out: str | Path, snapshots: int = 10) -> Path:
-    """Write the PNG of a heapflow file (:func:`figure_of`) at :data:`DPI`."""
+    """Write the PNG of a heapflow file (:func:`figure_of`) at :data:`DPI`, atomically (``heapflow plot``
+    checks first that ``out`` is not there, or ``--overwrite``, and is not the file plotted)."""
     with open_output(path) as ds:
         ds = ds.load()
     fig = figure_of(ds, snapshots)
-    out = Path(out)
-    with rc_context(FONT):
-        fig.savefig(out, dpi=DPI)
-    return out
+
+    def save(tmp: Path) -> None:
+        with rc_context(FONT):
+            fig.savefig(tmp, dpi=DPI, format="png")
+
+    return write_atomically(out, save)  # complete or not at all; a link at ``out`` is replaced, not followed

@@ -16,6 +16,7 @@ from .netcdf import (
     output_folder,
     partial_path,
     scene_of,
+    write_atomically,
     write_netcdf,
 )
 from .sink import TIME_SERIES, SnapshotFile, SnapshotMemory, finish_run
@@ -40,5 +41,6 @@ __all__ = [
     "output_folder",
     "partial_path",
     "scene_of",
+    "write_atomically",
     "write_netcdf",
 ]

@@ -167,24 +167,32 @@ def output_folder(path: Path) -> Path:
     return folder
 
 
-def write_netcdf(ds: xr.Dataset, path: str | os.PathLike[str]) -> Path:
-    """Write ``ds`` to a netCDF4 file; the file appears complete or not at all.
+def write_atomically(path: str | os.PathLike[str], write: Callable[[Path], object]) -> Path:
+    """Make the file ``path`` by ``write(temporary)``: it appears complete or not at all.
 
-    The data go to a temporary file in the same folder that is renamed into
-    place, so an interrupted write never leaves a truncated file at ``path``.
+    ``write`` fills a temporary file in the same folder, which is then renamed into place:
+    an interrupted or failed write (a kill, a full disk) never leaves a truncated file at
+    ``path``, and a symbolic link at ``path`` is replaced, never written through.
     """
     target = Path(path)
     folder = output_folder(target)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".part", dir=folder)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name[:40]}.", suffix=".part", dir=folder)
     os.close(fd)
     try:
-        ds.to_netcdf(tmp, format="NETCDF4", engine="netcdf4", encoding=_encoding(ds))
+        write(Path(tmp))
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp made it 0600; give it a normal file's mode
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
     return target
+
+
+def write_netcdf(ds: xr.Dataset, path: str | os.PathLike[str]) -> Path:
+    """Write ``ds`` to a netCDF4 file; the file appears complete or not at all (:func:`write_atomically`)."""
+    return write_atomically(
+        path, lambda tmp: ds.to_netcdf(tmp, format="NETCDF4", engine="netcdf4", encoding=_encoding(ds))
+    )
 
 
 def open_output(path: str | os.PathLike[str]) -> xr.Dataset:

@@ -118,9 +118,9 @@ def prepare_store(path: Path, identity: dict[str, Any], overwrite: bool) -> tupl
     """Make the member store ready; return it, and the finished output when there is nothing to do."""
     store = store_path(path)
     output_folder(path)
-    if overwrite:
-        path.unlink(missing_ok=True)
+    if overwrite:  # the old output stays until the new one replaces it (write_netcdf renames into place)
         remove_store(store)
+        return store, None
     manifest = store / MANIFEST
     if store.is_dir() and manifest.is_file():
         try:
