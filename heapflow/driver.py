@@ -27,7 +27,7 @@ import xarray as xr
 
 from .analysis import fit_translation, mass_balance_error, shape_deviation, steady_profile
 from .engines import EngineError, ResumeError, make_engine
-from .io import TIME_SERIES, OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
+from .io import OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
 from .io.signals import deferred_interrupts, sigterm_as_interrupt
 from .model import finite_mobility_height, steady_model
 
@@ -114,17 +114,17 @@ def run(
     recorded = _History(engine.grid, engine.dx, keep=engine.window)
     sink: SnapshotFile | SnapshotMemory
     if path is not None and resume:
-        sink = SnapshotFile.reopen(path, scene.to_toml())
-        times = np.asarray(sink.nc["t"][: sink.count], dtype=float)  # the complete records only
-        states = np.asarray(sink.nc["model_state"][: sink.count], dtype=float)
-        series = {n: np.asarray(sink.nc[n][: sink.count], dtype=float) for n in TIME_SERIES if n in sink.nc.variables}
-        try:
-            for snap in engine.restore(times, states, series):
-                recorded.add(snap)
-        except ResumeError as exc:
-            sink.abandon(str(sink.nc.getncattr("stop_reason")))
-            why = str(exc)
-            raise OutputFileError.naming(lambda option: f"{option('resume')}: {why}") from None
+        # the committed records that read back intact (a partial file with none is started over)
+        sink = SnapshotFile.resume(path, attrs, engine.grid, engine.names, engine.state_shape)
+        if sink.count:
+            times, states, series = sink.records()
+            try:
+                for snap in engine.restore(times, states, series):
+                    recorded.add(snap)
+            except ResumeError as exc:
+                sink.abandon(str(sink.nc.getncattr("stop_reason")))
+                why = str(exc)
+                raise OutputFileError.naming(lambda option: f"{option('resume')}: {why}") from None
     elif path is not None:
         sink = SnapshotFile(path, attrs, engine.grid, engine.names, state_shape=engine.state_shape, overwrite=overwrite)
     else:

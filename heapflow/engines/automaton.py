@@ -63,7 +63,11 @@ if TYPE_CHECKING:
 
     from ..scene import Scene
 
-__all__ = ["Automaton", "AutomatonEngine", "downhill_slope"]
+__all__ = ["POUR_CHUNK", "Automaton", "AutomatonEngine", "downhill_slope"]
+
+#: Grains of one compiled call: 3 to 5 * 10^8 jumps a second and at most a few hundred jumps a grain
+#: (800 columns) make a call last well under a second, so a signal is honoured within one.
+POUR_CHUNK = 200_000
 
 NOISE = {"none": 0, "threshold": 1, "jump": 2}
 
@@ -170,7 +174,13 @@ class Automaton:
         return cls(columns, params, step, np.zeros(columns, dtype=np.int64), rng, np.zeros(3, dtype=np.int64))
 
     def pour(self, grains: int) -> None:
-        pour(self.heights, grains, self.rng, self.params, self.counts)
+        """Pour ``grains`` grains, in compiled calls of at most :data:`POUR_CHUNK` (the random state and the
+        counts carry over, so the heap is the same): between them a Ctrl-C or SIGTERM is raised."""
+        left = int(grains)
+        while left > 0:
+            chunk = min(left, POUR_CHUNK)
+            pour(self.heights, chunk, self.rng, self.params, self.counts)
+            left -= chunk
 
     @property
     def poured(self) -> int:

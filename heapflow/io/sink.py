@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+import tempfile
+import warnings
+import zlib
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -24,7 +27,7 @@ from .signals import deferred_interrupts
 if TYPE_CHECKING:
     from ..model.grid import CellGrid
 
-__all__ = ["TIME_SERIES", "SnapshotFile", "SnapshotMemory", "finish_run"]
+__all__ = ["TIME_SERIES", "PartialFileWarning", "SnapshotFile", "SnapshotMemory", "finish_run"]
 
 # --------------------------------------------------------------------------
 # time series: snapshots streamed during a run
@@ -32,6 +35,22 @@ __all__ = ["TIME_SERIES", "SnapshotFile", "SnapshotMemory", "finish_run"]
 
 #: Output variables that are time series of one value (the rest are fields on x).
 TIME_SERIES = ("drop_height", "outflow", "cumulative_outflow")
+
+
+#: The partial file's bookkeeping, never in the final file: the state to resume from, each record's
+#: checksum (crc32 of its time and values, written with them) and the count of committed records
+#: (a scalar, written and synced after the record's time: the commit).
+MODEL_STATE = "model_state"
+CHECKSUM = "record_checksum"
+COMMITTED = "committed_records"
+BOOKKEEPING = (MODEL_STATE, CHECKSUM, COMMITTED)
+
+#: What netCDF4 raises when a write fails (a full disk, a file size limit, an I/O error).
+WRITE_ERRORS = (OSError, RuntimeError)
+
+
+class PartialFileWarning(UserWarning):
+    """A partial file whose last committed snapshots do not read back intact: resumed before them."""
 
 
 def _resume_error(message: str) -> OutputFileError:
@@ -66,20 +85,28 @@ class SnapshotFile:
         self.path = Path(path)
         self.part = partial_path(self.path)
         output_folder(self.path)
+        _remove_stray_temporaries(self.path)
         if not overwrite:
             if self.path.exists():
+                if _is_leftover(self.path, attrs.get("scene")):
+                    self.part.unlink(missing_ok=True)  # the finished run's own partial file
                 raise output_exists(self.path)
-            if self.part.exists():
+            if self.part.exists() and not _holds_no_snapshot(self.part):
                 raise OutputFileError.naming(
                     lambda option: (
                         f"output {str(self.path)!r}: an interrupted run left {str(self.part)!r}; "
                         f"pass {option('resume')} to continue it or {option('overwrite')} to start again"
                     )
                 )
+        # made under a temporary name and renamed into place once its header is complete: FILE.part
+        # is never a file a reader (or --resume) finds half-defined; a kill leaves a stray temporary
+        # that the next run removes
         try:
-            self.nc = netCDF4.Dataset(self.part, "w", format="NETCDF3_64BIT_OFFSET")
-        except OSError as exc:
-            raise OutputFileError(f"output {str(self.path)!r}: cannot be written ({exc})") from None
+            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name[:40]}.", suffix=".part", dir=self.path.parent)
+            os.close(fd)
+            self.nc = netCDF4.Dataset(tmp, "w", format="NETCDF3_64BIT_OFFSET")
+        except WRITE_ERRORS as exc:
+            raise OutputFileError(f"output {str(self.path)!r}: cannot be written ({_first_line(exc)})") from None
         nc = self.nc
         nc.createDimension("t", None)
         nc.createDimension("x", grid.nx)
@@ -97,47 +124,128 @@ class SnapshotFile:
         if state_shape is not None:
             nc.createDimension("state_field", state_shape[0])
             nc.createDimension("state_cell", state_shape[1])
-            self._var("model_state", ("t", "state_field", "state_cell"))
+            self._var(MODEL_STATE, ("t", "state_field", "state_cell"))
+        covers = ["t", *names, *([MODEL_STATE] if state_shape is not None else [])]
+        checksum = nc.createVariable(CHECKSUM, "f8", ("t",), fill_value=False)
+        checksum.setncatts({"long_name": "crc32 of the record's values", "covers": " ".join(covers)})
+        committed = nc.createVariable(COMMITTED, "i4", (), fill_value=False)
+        committed.long_name = "number of leading records completely written"
+        committed.assignValue(0)
         nc.setncatts({**attrs, "stop_reason": "running"})
-        nc.sync()
+        try:
+            nc.sync()
+            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp made it 0600
+            os.replace(tmp, self.part)
+        except WRITE_ERRORS as exc:
+            nc.close()
+            Path(tmp).unlink(missing_ok=True)
+            raise OutputFileError(f"output {str(self.path)!r}: cannot be written ({_first_line(exc)})") from None
         self.names = names
         self.with_state = state_shape is not None
+        self.checked = True
+        self.broken = False
         self.count = 0
 
     @classmethod
-    def reopen(cls, path: str | os.PathLike[str], scene_toml: str) -> SnapshotFile:
-        """Reopen the partial file of an interrupted run for appending (``--resume``)."""
+    def reopen(
+        cls, path: str | os.PathLike[str], scene_toml: str, state_shape: tuple[int, int] | None = None
+    ) -> SnapshotFile:
+        """Reopen the partial file of an interrupted run for appending (``--resume``).
+
+        Only the committed records whose checksum matches what is read back count; when the last
+        committed ones do not (a truncated or damaged file), the run resumes from the last good one
+        with a :class:`PartialFileWarning`; a file with none is refused.
+        """
         import netCDF4
 
         self = cls.__new__(cls)
         self.path = Path(path)
         self.part = partial_path(self.path)
+        _remove_stray_temporaries(self.path)
+        if self.path.is_file() and self.part.is_file() and _is_leftover(self.path, scene_toml):
+            self.part.unlink(missing_ok=True)
+            raise _resume_error(
+                f"{str(self.path)!r} is a finished run; there is nothing to resume "
+                f"(removed the leftover {str(self.part)!r})"
+            )
         if not self.part.is_file():
             if self.path.is_file():
                 raise _resume_error(f"{str(self.path)!r} is a finished run; there is nothing to resume")
             raise _resume_error(f"no interrupted run at {str(self.part)!r}")
         try:
             self.nc = netCDF4.Dataset(self.part, "a")
-        except OSError as exc:
-            raise _resume_error(f"{str(self.part)!r} is not a readable netCDF file ({exc})") from None
+        except WRITE_ERRORS as exc:
+            raise _resume_error(f"{str(self.part)!r} is not a readable netCDF file ({_first_line(exc)})") from None
         nc = self.nc
-        if "scene" not in nc.ncattrs() or "model_state" not in nc.variables:
+        nc.set_auto_mask(False)
+        if "scene" not in nc.ncattrs() or MODEL_STATE not in nc.variables or "t" not in nc.variables:
             nc.close()
             raise _resume_error(f"{str(self.part)!r} is not a partial heapflow run")
         if nc.getncattr("scene") != scene_toml:
             nc.close()
             raise _resume_error(f"{str(self.part)!r} was written for another scene; give that scene")
-        self.count = complete_records(nc["t"][:])  # later records were cut short; they get overwritten
-        if self.count == 0:
-            nc.close()
-            raise _resume_error(f"{str(self.part)!r} holds no snapshot")
         self.names = tuple(
             name
             for name, var in nc.variables.items()
-            if var.dimensions and var.dimensions[0] == "t" and name not in ("t", "model_state")
+            if var.dimensions and var.dimensions[0] == "t" and name not in ("t", *BOOKKEEPING)
         )
         self.with_state = True
+        self.checked = CHECKSUM in nc.variables and COMMITTED in nc.variables
+        self.broken = False
+        try:
+            good, claimed = _good_records(nc)
+            if state_shape is not None and tuple(nc[MODEL_STATE].shape[1:]) != tuple(state_shape):
+                raise ValueError(f"its model state has shape {nc[MODEL_STATE].shape[1:]}, not {state_shape}")
+            while good and not np.all(np.isfinite(np.asarray(nc[MODEL_STATE][good - 1], dtype=float))):
+                good -= 1  # an older heapflow's record cut short (no checksum): not a state to resume from
+        except (*WRITE_ERRORS, ValueError, IndexError, KeyError, AttributeError) as exc:
+            nc.close()
+            raise _resume_error(f"{str(self.part)!r} is corrupt ({_first_line(exc)})") from None
+        if good == 0 and claimed > 0:
+            nc.close()
+            raise _resume_error(
+                f"{str(self.part)!r} is corrupt or truncated: none of its {claimed} snapshots reads back intact"
+            )
+        if good < claimed:
+            warnings.warn(
+                f"{str(self.part)!r}: only the first {good} of its {claimed} snapshots read back intact "
+                "(a truncated or damaged file); resuming from the last of them",
+                PartialFileWarning,
+                stacklevel=3,
+            )
+        self.count = good  # later records were cut short or are damaged; they get overwritten
         return self
+
+    @classmethod
+    def resume(
+        cls,
+        path: str | os.PathLike[str],
+        attrs: dict[str, str],
+        grid: CellGrid,
+        names: tuple[str, ...],
+        state_shape: tuple[int, int] | None,
+    ) -> SnapshotFile:
+        """The sink of ``--resume``: the interrupted run's partial file reopened, or a new one when that
+        holds no snapshot (nothing is lost by starting over)."""
+        part = partial_path(Path(path))
+        if part.is_file() and not Path(path).exists() and _holds_no_snapshot(part, attrs.get("scene")):
+            return cls(path, attrs, grid, names, state_shape, overwrite=True)
+        return cls.reopen(path, attrs["scene"], state_shape)
+
+    def records(self) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+        """The times, model states and time series of the records resumed from (validated by reopen)."""
+        nc, n = self.nc, self.count
+        try:
+            times = np.asarray(nc["t"][:n], dtype=float)
+            states = np.asarray(nc[MODEL_STATE][:n], dtype=float)
+            series = {name: np.asarray(nc[name][:n], dtype=float) for name in TIME_SERIES if name in nc.variables}
+        except WRITE_ERRORS as exc:
+            self.close()
+            raise _resume_error(f"{str(self.part)!r} cannot be read ({_first_line(exc)})") from None
+        if not (np.all(np.isfinite(times)) and np.all(np.isfinite(states))):
+            self.close()
+            raise _resume_error(f"{str(self.part)!r} is corrupt: its snapshots hold non-finite values")
+        return times, states, series
 
     def _var(self, name: str, dims: tuple[str, ...]) -> Any:
         var = self.nc.createVariable(name, "f8", dims, fill_value=False)
@@ -145,43 +253,81 @@ class SnapshotFile:
         return var
 
     def append(self, t: float, fields: dict[str, np.ndarray], state: np.ndarray | None = None) -> None:
+        """Write one record: its fields, state and checksum, then its time, then the commit (each synced)."""
         k = self.count
         with deferred_interrupts():
-            for name in self.names:
-                self.nc[name][k, ...] = fields[name]
-            if self.with_state and state is not None:
-                self.nc["model_state"][k, ...] = state
-            self.nc.sync()  # the fields are on disk before their time is written...
-            self.nc["t"][k] = t
-            self.nc.sync()  # ...so a record whose time is there is complete, whenever the process dies
+            try:
+                values = []
+                for name in self.names:
+                    self.nc[name][k, ...] = fields[name]
+                    values.append(fields[name])
+                if self.with_state and state is not None:
+                    self.nc[MODEL_STATE][k, ...] = state
+                    values.append(state)
+                if self.checked:
+                    self.nc[CHECKSUM][k] = _checksum(t, values)
+                self.nc.sync()  # the fields are on disk before their time is written...
+                self.nc["t"][k] = t
+                self.nc.sync()  # ...and the time before the commit, whenever the process dies
+                if self.checked:
+                    self.nc[COMMITTED].assignValue(k + 1)
+                    self.nc.sync()
+            except WRITE_ERRORS as exc:
+                self.broken = True
+                raise OutputFileError(f"output {str(self.part)!r}: cannot be written ({_first_line(exc)})") from None
             self.count += 1
 
     def finish(self, derived: dict[str, tuple[tuple[str, ...], Any]], attrs: dict[str, str]) -> Path:
-        """Add derived variables ``name -> (dims, values)`` and attributes; write the final file."""
-        for name, (dims, values) in derived.items():
-            var = self._var(name, dims)
-            var[...] = values
-            if "x" in dims:
-                var.coordinates = "distance"
-        self.nc.setncatts(attrs)
+        """Write the final file: the partial file's records with the derived variables ``name -> (dims,
+        values)`` and attributes added in memory (the partial file is only read), then remove it."""
         self.close()
-        ds = xr.load_dataset(self.part, engine="netcdf4")
-        ds = ds.drop_vars("model_state", errors="ignore")
-        write_netcdf(ds, self.path)
-        self.part.unlink()
+        try:
+            with xr.open_dataset(self.part, engine="netcdf4") as part:
+                ds = part.isel(t=slice(0, self.count)).load()
+        except (*WRITE_ERRORS, ValueError) as exc:
+            raise OutputFileError(
+                f"output {str(self.path)!r}: cannot read {str(self.part)!r} ({_first_line(exc)})"
+            ) from None
+        keep = {"t", "x", "distance", *self.names}
+        ds = ds.drop_vars([name for name in ds.variables if name not in keep])  # bookkeeping, older results
+        for name, (dims, values) in derived.items():
+            ds[name] = (dims, np.asarray(values, dtype=float))
+            ds[name].attrs.update(declared_attributes(name))
+        ds.attrs.update(attrs)
+        try:
+            write_netcdf(ds, self.path)
+        except WRITE_ERRORS as exc:
+            kept, cause = str(self.part), _first_line(exc)
+            raise OutputFileError.naming(
+                lambda option: (
+                    f"output {str(self.path)!r}: cannot be written ({cause}); the snapshots are kept "
+                    f"in {kept!r}: make room and continue with {option('resume')}"
+                )
+            ) from None
+        self.part.unlink(missing_ok=True)
         return self.path
 
     def abandon(self, reason: str) -> Path:
         """Record why the run stopped early; keep the partial file for --resume."""
         with deferred_interrupts():
             if self.nc.isopen():
-                self.nc.setncatts({"stop_reason": reason})
-                self.close()
+                try:
+                    if not self.broken:
+                        self.nc.setncatts({"stop_reason": reason})
+                finally:
+                    self.close()
         return self.part
 
     def close(self) -> None:
-        if self.nc.isopen():
-            self.nc.close()
+        """Close the partial file; a failure to (a full disk) leaves what was committed before."""
+        if self.broken:
+            _never_close(self.nc)
+        elif self.nc.isopen():
+            try:
+                self.nc.close()
+            except WRITE_ERRORS:
+                self.broken = True
+                _never_close(self.nc)
 
 
 def finish_run(
@@ -225,3 +371,112 @@ class SnapshotMemory:
             )
             data[name] = (dims, stacked)
         return xr.Dataset(data, coords=coords)
+
+
+# --------------------------------------------------------------------------
+# the partial file's records: checksums, commits, in-between states
+# --------------------------------------------------------------------------
+
+
+_KEPT_OPEN: list[Any] = []
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _never_close(nc: Any) -> None:
+    """Keep a netCDF file whose write failed open until the process ends: netCDF-C cannot close it
+    (it tries to flush what did not fit), and the second close of its garbage collection crashes the
+    interpreter.  What was committed before the failure is on disk already."""
+    import ctypes
+
+    if not any(kept is nc for kept in _KEPT_OPEN):
+        _KEPT_OPEN.append(nc)
+        ctypes.pythonapi.Py_IncRef(ctypes.py_object(nc))  # never collected, so never closed again
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _checksum(t: float, values: list[Any]) -> float:
+    """crc32 of a record's time and values as float64 (exact in a netCDF double)."""
+    crc = zlib.crc32(np.asarray(t, dtype="<f8").tobytes())
+    for value in values:
+        crc = zlib.crc32(np.ascontiguousarray(value, dtype="<f8").tobytes(), crc)
+    return float(crc)
+
+
+def _good_records(nc: Any) -> tuple[int, int]:
+    """``(good, claimed)``: how many leading records read back intact, and how many the file says it
+    committed.  A file of an older heapflow (no checksum) counts by its times (:func:`complete_records`)."""
+    times = np.asarray(nc["t"][:], dtype=float)
+    n = complete_records(times)
+    if CHECKSUM not in nc.variables or COMMITTED not in nc.variables:
+        return n, n
+    claimed = int(np.asarray(nc[COMMITTED][...]))
+    claimed = max(0, min(claimed, times.size))
+    n = min(n, claimed)
+    covers = str(nc[CHECKSUM].getncattr("covers")).split()
+    sums = np.asarray(nc[CHECKSUM][:n], dtype=float)
+    data = [np.asarray(nc[name][:n], dtype=float) for name in covers[1:]]
+    for k in range(n):
+        if _checksum(times[k], [values[k] for values in data]) != sums[k]:
+            return k, claimed
+    return n, claimed
+
+
+def _holds_no_snapshot(part: Path, scene_toml: str | None = None) -> bool:
+    """True for a partial file that holds nothing to resume (created, killed before its first
+    snapshot): an empty file, or a heapflow partial file (of ``scene_toml`` if given) with no record."""
+    import netCDF4
+
+    try:
+        if part.stat().st_size == 0:
+            return scene_toml is None  # --resume refuses an empty file: it cannot tell whose it was
+        with netCDF4.Dataset(part) as nc:
+            nc.set_auto_mask(False)
+            if "scene" not in nc.ncattrs() or MODEL_STATE not in nc.variables:
+                return False
+            if scene_toml is not None and nc.getncattr("scene") != scene_toml:
+                return False
+            good, claimed = _good_records(nc)
+            return good == 0 and claimed == 0
+    except Exception:  # unreadable: not ours to start over
+        return False
+
+
+def _is_leftover(path: Path, scene_toml: str | None) -> bool:
+    """True when ``path`` is a finished run of this scene, so that its partial file is a leftover of
+    the finish (killed between the rename of the final file and the removal of the partial one)."""
+    import netCDF4
+
+    if scene_toml is None or not partial_path(path).is_file():
+        return False
+    try:
+        with netCDF4.Dataset(path) as nc:
+            attrs = set(nc.ncattrs())
+            return (
+                "scene" in attrs
+                and nc.getncattr("scene") == scene_toml
+                and "product" in attrs
+                and nc.getncattr("product") == "run"
+                and MODEL_STATE not in nc.variables
+            )
+    except Exception:  # not a finished heapflow file: not ours to judge
+        return False
+
+
+def _remove_stray_temporaries(path: Path) -> None:
+    """Remove the temporary files an interrupted final write of ``path`` left (``.NAME.XXXX.part``)."""
+    folder = path.parent if str(path.parent) else Path(".")
+    for stray in folder.glob(f".{path.name[:40]}.*.part"):
+        try:
+            if stray.is_file():
+                stray.unlink()
+        except OSError:
+            pass

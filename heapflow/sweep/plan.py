@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -127,6 +128,11 @@ def check_vary(vary: Mapping[str, Sequence[Any]]) -> dict[str, list[Any]]:
     return out
 
 
+#: Members a sweep may have: planning checks each member's scene (0.1 ms each), and even a steady sweep's
+#: members take 45 ms each on a worker.
+MAX_MEMBERS = 100_000
+
+
 @dataclass(frozen=True)
 class Member:
     """One member of a sweep: its position along the sweep dimensions and its scene."""
@@ -150,6 +156,12 @@ def plan(
     values = check_vary(vary)
     keys = list(values)
     shape = tuple(len(values[k]) for k in keys)
+    total = math.prod(shape)
+    if total > MAX_MEMBERS:  # before the members are built: that alone takes 0.1 ms a member
+        counts = " x ".join(str(n) for n in shape)
+        raise SceneError(
+            "--vary", f"{counts} = {total} members, more than {MAX_MEMBERS}; vary fewer values, or split the sweep"
+        )
     members = []
     for flat, index in enumerate(np.ndindex(*shape)):
         overrides = {k: values[k][i] for k, i in zip(keys, index, strict=True)}

@@ -11,7 +11,12 @@ from ...numerics.bdf2 import COUNTERS, MAX_STEPS, OK, STATUS, integrate, new_cou
 from ...numerics.errors import StepperError, step_budget_exceeded
 from ...numerics.jacobian import HALF_BAND, band_limits
 
-__all__ = ["BDF2Solver"]
+__all__ = ["CHUNK_STEPS", "BDF2Solver"]
+
+#: Steps of one call of the compiled loop: the loop state persists between calls (the trajectory is
+#: the same), and a signal is honoured between them, within about a second even where a step takes
+#: milliseconds (nx = 3200: 2 ms) and the next snapshot is far away in simulated time.
+CHUNK_STEPS = 200
 
 
 class BDF2Solver(SolverBase):
@@ -72,22 +77,26 @@ class BDF2Solver(SolverBase):
                 # first call, or the state was changed from outside: start afresh from it
                 loop[:] = new_loop_state(t_start, dt if dt else self.first_step, self.drained)
                 info["restarts"] += 1
-            status = integrate(
-                data,
-                float(t_end),
-                params,
-                self.rtol,
-                self.atol,
-                max_steps,
-                closed,
-                kl,
-                ku,
-                ws,
-                loop,
-                counters,
-                inflow,
-                dx,
-            )
+            while True:  # in chunks of CHUNK_STEPS: between them Python runs, and a Ctrl-C or SIGTERM is raised
+                budget = min(max_steps, int(counters["steps"][0]) + CHUNK_STEPS)
+                status = integrate(
+                    data,
+                    float(t_end),
+                    params,
+                    self.rtol,
+                    self.atol,
+                    budget,
+                    closed,
+                    kl,
+                    ku,
+                    ws,
+                    loop,
+                    counters,
+                    inflow,
+                    dx,
+                )
+                if not (status == MAX_STEPS and budget < max_steps):
+                    break
             self.drained = float(loop["drained_out"][0])
             info.update({name: int(counters[name][0]) for name in COUNTERS})
             info["dt"] = float(loop["h_prev"][0])

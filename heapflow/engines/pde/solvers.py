@@ -65,6 +65,15 @@ def check_explicit_step(model: HeapModel, scene: Scene) -> float:
             f"{limit:.3g} s = min(dx^2/(2 D), 1/(v/dx + v (1 - r + Gamma)/delta)); use numerics.dt <= {limit:.3g}, "
             'or 0 for half of it, or an implicit solver (numerics.solver = "auto")',
         )
+    steps = scene.numerics.t_end / dt
+    if steps > scene.numerics.max_steps:  # py-pde's compiled loop runs to the next snapshot without a signal check
+        raise SceneError(
+            "numerics.dt",
+            f"{dt:g} s needs {steps:.3g} steps to numerics.t_end = {scene.numerics.t_end:g} s, more than "
+            f"numerics.max_steps = {scene.numerics.max_steps}; use numerics.dt >= "
+            f"{scene.numerics.t_end / scene.numerics.max_steps:.3g} s (or 0: half the stability limit), a shorter "
+            'numerics.t_end, or an implicit solver (numerics.solver = "auto")',
+        )
     return dt
 
 
