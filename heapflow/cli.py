@@ -443,10 +443,23 @@ def _table_value(value: Any) -> str:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-    from .io import open_output, scene_of
+    from .io import OutputFileError, open_output, scene_of
 
     with open_output(args.file) as ds:
-        print(summary(ds, scene_of(ds)))
+        scene = scene_of(ds)
+        if "t" in ds.dims and ds.sizes["t"] == 0:
+            print(f"{args.file}: no snapshot yet (a run that has just started, or was stopped before its first)")
+            print(f"  scene      {scene.name}: {scene.title}")
+            return 0
+        try:
+            text = summary(ds, scene)
+        except (KeyError, IndexError, ValueError, TypeError, AttributeError) as exc:
+            detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise OutputFileError(
+                f"file {args.file!r}: has heapflow's attributes but not the contents of a heapflow file "
+                f"({type(exc).__name__}: {detail[:120]}); make it again with heapflow"
+            ) from None
+    print(text)
     return 0
 
 

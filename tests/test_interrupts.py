@@ -36,7 +36,30 @@ def latency(proc: subprocess.Popen[str], how: signal.Signals) -> tuple[float, st
     return time.perf_counter() - sent, err
 
 
-@pytest.mark.parametrize("how", [signal.SIGINT, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)])
+def test_the_compiled_bdf2_loop_returns_to_python_every_chunk(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The stepper calls the compiled loop with a budget of CHUNK_STEPS more steps at a time, so Python (and its
+    signal handlers) runs at least every CHUNK_STEPS steps; the run is the same (experiments/trajectory_check.py:
+    bit-identical)."""
+    from heapflow.engines.pde import bdf2 as face
+
+    calls: list[int] = []
+    real = face.integrate
+
+    def counting(*args):
+        before = int(args[11]["steps"][0])
+        status = real(*args)
+        calls.append(int(args[11]["steps"][0]) - before)
+        return status
+
+    monkeypatch.setattr(face, "integrate", counting)
+    scene = load_scene("lead-beads", {"numerics.nx": 40, "output.interval": 2000.0, "numerics.t_end": 2000.0})
+    run(scene)
+    assert max(calls) <= face.CHUNK_STEPS
+    assert sum(calls) > 2 * face.CHUNK_STEPS and len(calls) >= sum(calls) // face.CHUNK_STEPS
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_stops_the_compiled_bdf2_loop_within_a_second(tmp_path: Path, how: signal.Signals) -> None:
     """nx = 800 with one snapshot at the start and none until t_end: the whole run is one compiled call of
     several seconds (it used to be: the signal waited for it).  The scene's kernels are compiled first, by a

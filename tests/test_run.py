@@ -294,10 +294,11 @@ STEPPERS = [
     "scipy-sparse",
     "scipy",
     "euler",
-    # py-pde compiles its adaptive Runge-Kutta stepper anew in every process (10 s, not cached): `tox -e slow`
+    # py-pde compiles these steppers anew in every process (Runge-Kutta 10 s, implicit 5 s, Crank-Nicolson 4 s;
+    # numba's cache does not reach them): `tox -e slow`
     pytest.param("runge-kutta", marks=pytest.mark.slow),
-    "implicit",
-    "crank-nicolson",
+    pytest.param("implicit", marks=pytest.mark.slow),
+    pytest.param("crank-nicolson", marks=pytest.mark.slow),
     "adams-bashforth",
 ]
 

@@ -188,3 +188,24 @@ def test_a_full_disk_mid_run_is_one_line_and_resumes(cli, tmp_path: Path, uninte
     resumed = cli(*ARGS, "--resume", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     same_result(tmp_path / "run.nc", uninterrupted)
+
+
+def test_a_second_writer_of_the_same_output_is_refused_in_one_line(cli, tmp_path: Path) -> None:
+    """Two runs to the same -o used to mix: one exited 0 with the other's scene in the file, the other failed
+    with a traceback.  The writer holds an fcntl lock; here the test holds it, as a running run would."""
+    import fcntl
+
+    from heapflow.io.sink import lock_path
+
+    holder = open(lock_path(tmp_path / "r.nc"), "w")
+    fcntl.flock(holder, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    try:
+        refused = cli("run", "lead-beads", "-o", "r.nc", "--quiet", "--set", "numerics.nx=20", cwd=tmp_path)
+        refused.assert_refused("another heapflow process is writing it")
+        assert not (tmp_path / "r.nc.part").exists() and not (tmp_path / "r.nc").exists()
+    finally:
+        holder.close()
+    done = cli("run", "lead-beads", "-o", "r.nc", "--quiet", "--set", "numerics.nx=20", "--set", "numerics.t_end=50",
+               cwd=tmp_path)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.nc"]  # no lock file left behind

@@ -80,11 +80,26 @@ class SnapshotFile:
         *,
         overwrite: bool = False,
     ) -> None:
-        import netCDF4
-
         self.path = Path(path)
         self.part = partial_path(self.path)
         output_folder(self.path)
+        self.lock: int | None = _acquire(self.path)  # before anything in the folder is touched
+        try:
+            self._create(attrs, grid, names, state_shape, overwrite)
+        except BaseException:
+            self.release()
+            raise
+
+    def _create(
+        self,
+        attrs: dict[str, str],
+        grid: CellGrid,
+        names: tuple[str, ...],
+        state_shape: tuple[int, int] | None,
+        overwrite: bool,
+    ) -> None:
+        import netCDF4
+
         _remove_stray_temporaries(self.path)
         if not overwrite:
             if self.path.exists():
@@ -156,11 +171,19 @@ class SnapshotFile:
         committed ones do not (a truncated or damaged file), the run resumes from the last good one
         with a :class:`PartialFileWarning`; a file with none is refused.
         """
-        import netCDF4
-
         self = cls.__new__(cls)
         self.path = Path(path)
         self.part = partial_path(self.path)
+        self.lock = _acquire(self.path)
+        try:
+            return self._reopen(scene_toml, state_shape)
+        except BaseException:
+            self.release()
+            raise
+
+    def _reopen(self, scene_toml: str, state_shape: tuple[int, int] | None) -> SnapshotFile:
+        import netCDF4
+
         _remove_stray_temporaries(self.path)
         if self.path.is_file() and self.part.is_file() and _is_leftover(self.path, scene_toml):
             self.part.unlink(missing_ok=True)
@@ -279,7 +302,20 @@ class SnapshotFile:
 
     def finish(self, derived: dict[str, tuple[tuple[str, ...], Any]], attrs: dict[str, str]) -> Path:
         """Write the final file: the partial file's records with the derived variables ``name -> (dims,
-        values)`` and attributes added in memory (the partial file is only read), then remove it."""
+        values)`` and attributes added in memory (the partial file is only read), then remove it.  The
+        lock is given up either way: the run writes nothing more."""
+        try:
+            return self._finish(derived, attrs)
+        finally:
+            self.release()
+
+    def __del__(self) -> None:  # a sink dropped on an error path still gives up its lock
+        try:
+            self.release()
+        except Exception:  # pragma: no cover - interpreter shutdown
+            pass
+
+    def _finish(self, derived: dict[str, tuple[tuple[str, ...], Any]], attrs: dict[str, str]) -> Path:
         self.close()
         try:
             with xr.open_dataset(self.part, engine="netcdf4") as part:
@@ -316,7 +352,15 @@ class SnapshotFile:
                         self.nc.setncatts({"stop_reason": reason})
                 finally:
                     self.close()
+        self.release()
         return self.part
+
+    def release(self) -> None:
+        """Give up the lock on the output (:func:`_acquire`); the next writer may start."""
+        lock = getattr(self, "lock", None)
+        if lock is not None:
+            self.lock = None
+            _release(self.path, lock)
 
     def close(self) -> None:
         """Close the partial file; a failure to (a full disk) leaves what was committed before."""
@@ -385,6 +429,40 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def lock_path(path: Path) -> Path:
+    """The hidden lock file of the output ``path``: ``.FILE.lock`` beside it."""
+    return path.with_name(f".{path.name[:200]}.lock")
+
+
+def _acquire(path: Path) -> int:
+    """An exclusive lock (``fcntl.flock``) on the output ``path``, held while a run writes it: a second
+    writer of the same output (another run, a resume) is refused in one line instead of mixing the two
+    runs' snapshots.  The lock goes with the process, so a killed run leaves none held."""
+    import fcntl
+
+    lock = lock_path(path)
+    try:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+    except OSError as exc:
+        raise OutputFileError(f"output {str(path)!r}: cannot be locked ({_first_line(exc)})") from None
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        os.close(fd)
+        raise OutputFileError(
+            f"output {str(path)!r}: another heapflow process is writing it (it holds {str(lock)!r}); "
+            "wait for it to end, or give another output"
+        ) from None
+    return fd
+
+
+def _release(path: Path, fd: int) -> None:
+    """Remove the lock file and give up the lock (in that order: a writer that opens the file meanwhile
+    finds it gone or locks a new one)."""
+    lock_path(path).unlink(missing_ok=True)
+    os.close(fd)
 
 
 def _never_close(nc: Any) -> None:

@@ -39,7 +39,16 @@ class OutputSize:
 
     @property
     def how(self) -> str:
-        return f"{self.count} {self.what} x {self.per} values"
+        return f"{_count(self.count)} {self.what} x {_count(self.per)} values"
+
+
+def _count(n: int) -> str:
+    """A count as a message shows it: exact up to 10 digits, else to 3 figures (never a 300-digit number)."""
+    if n < 10**10:
+        return str(n)
+    if n < 10**300:
+        return f"{float(n):.3g}"
+    return f"about 10^{len(str(n // 10**300)) + 299}" if n < 10**4000 else "more than 10^4000"
 
 
 def available_memory() -> int:
@@ -55,6 +64,8 @@ def available_memory() -> int:
 
 
 def _gb(n: float) -> str:
+    if n >= 10**300:  # beyond a float's range once divided: say its size in digits
+        return f"{_count(int(n) // 10**9)} GB"
     return f"{n / 1e9:.3g} GB"
 
 

@@ -22,6 +22,7 @@ that a typo never passes silently, in a file or (for mypy) in the code.
 from __future__ import annotations
 
 import dataclasses
+import os
 import tomllib
 import typing
 from collections.abc import Iterable, Mapping
@@ -30,7 +31,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from .schema import KeySpec, SceneError, check_value, choice, key_specs, text
+from .schema import KeySpec, SceneError, Unreadable, check_value, choice, is_control, key_specs, shown, text
 from .sections import JUMP_LAWS, Automaton, Cell, Dynamics, Engine, Material, Numerics, Output, Source
 
 __all__ = [
@@ -221,6 +222,22 @@ def _check_consistency(scene: Scene) -> None:
                 f"got {scene.cell.width!r}; the automaton needs a whole number (>= 2) of columns of width "
                 f"material.jump_length = {scene.material.jump_length!r} m",
             )
+    if scene.cell.width < MIN_JUMPS * scene.material.jump_length:
+        raise SceneError(
+            "cell.width",
+            f"got {scene.cell.width!r}; must hold at least {MIN_JUMPS} jump lengths, >= {MIN_JUMPS} * "
+            f"material.jump_length = {MIN_JUMPS * scene.material.jump_length!r} m (a grain jumps delta at each "
+            "collision: a narrower cell has no room for a slope, and the model, made for many jumps across it, "
+            "divides by zero)",
+        )
+    _check_tolerances(scene)
+    snapshots = scene.numerics.t_end / scene.output.interval
+    if scene.engine == "pde" and not snapshots <= MAX_SNAPSHOTS:
+        raise SceneError(
+            "output.interval",
+            f"got {scene.output.interval!r}; numerics.t_end / output.interval = {snapshots:.3g} snapshots, "
+            f"allowed: at most {MAX_SNAPSHOTS:.0e} (a larger output.interval, or a smaller numerics.t_end)",
+        )
     reach = scene.cell.width / 2 if scene.source.position == "center" else scene.cell.width
     if scene.source.radius >= reach:
         where = "half the cell width" if scene.source.position == "center" else "the cell width"
@@ -228,6 +245,44 @@ def _check_consistency(scene: Scene) -> None:
             "source.radius",
             f"got {scene.source.radius!r}; must be smaller than {where} "
             f"({reach!r} m) for a {scene.source.position} pour",
+        )
+
+
+#: Jump lengths (material.jump_length) a cell must hold at least: the automaton's two columns.
+MIN_JUMPS = 2
+
+#: Snapshots a run may be asked for at most (``numerics.t_end / output.interval``): far above what any
+#: ``output.max_bytes`` lets a run write, but a count that a float and an int still hold exactly.
+MAX_SNAPSHOTS = 1e15
+
+#: Double precision's machine epsilon (``sys.float_info.epsilon``).
+EPS = 2.220446049250313e-16
+
+#: The smallest ``numerics.rtol``: 1000 eps.  A step's error estimate is the difference of two solutions,
+#: each rounded to about eps times the tens to hundreds of operations of a step; below ~1000 eps the
+#: estimate is rounding noise and no step size meets it (scipy itself raises an rtol below 100 eps).
+RTOL_MIN = 1000 * EPS
+
+#: The smallest ``numerics.atol`` (m): eps times a micron.  The heap starts flat at zero height, where the
+#: error test divides by atol alone; a grain's height, a micron at the least for the grains a continuum
+#: model describes, is rounded to eps x its size, so a smaller absolute error is below what any height holds.
+ATOL_MIN = EPS * 1e-6
+
+
+def _check_tolerances(scene: Scene) -> None:
+    """Tolerances that double precision can meet (see :data:`RTOL_MIN` and :data:`ATOL_MIN`)."""
+    rtol, atol = scene.numerics.rtol, scene.numerics.atol
+    if rtol < RTOL_MIN:
+        raise SceneError(
+            "numerics.rtol",
+            f"got {rtol!r}; allowed: a number with {RTOL_MIN:.3g} <= rtol < 1 (1000 x the double-precision "
+            f"epsilon {EPS:.3g}: a step's error estimate is rounding noise below that)",
+        )
+    if atol < ATOL_MIN:
+        raise SceneError(
+            "numerics.atol",
+            f"got {atol!r}; allowed: a number >= {ATOL_MIN:.3g} m (eps x 1 micron: a grain's height, a micron at "
+            "the least, is rounded to that in double precision, so a smaller absolute error cannot be met)",
         )
 
 
@@ -259,6 +314,8 @@ def key_spec(key: str, undotted: str = _UNDOTTED) -> KeySpec:
 
 def _apply_overrides(data: dict[str, Any], overrides: Mapping[str, Any]) -> None:
     for dotted, value in overrides.items():
+        if not isinstance(dotted, str):
+            raise SceneError(shown(dotted), "an override key must be a string, e.g. 'material.restitution'")
         key_spec(str(dotted))
         section, _, key = str(dotted).partition(".")
         if not key:
@@ -275,10 +332,16 @@ def parse_value(raw: str, spec: KeySpec | None = None) -> Any:
     The sweep's ``--vary`` reads its values without a spec: it varies no list.
     """
     raw = raw.strip()
+    if any(is_control(ch) for ch in raw):
+        return Unreadable(f"{shown(raw)}, a value with a control character (a newline?)")
     try:
         value = tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw
+    except RecursionError:
+        return Unreadable(f"a value nested too deep ({shown(raw)})")
+    except ValueError:  # an integer of more digits than Python converts (sys.get_int_max_str_digits)
+        return Unreadable(f"a number of {len(raw)} characters, beyond any number a scene holds")
     if spec is not None and spec.kind == "list[str]" and not isinstance(value, list):
         return [parse_value(item) for item in raw.split(",")]
     return value
@@ -290,8 +353,15 @@ def parse_override(text: str) -> tuple[str, Any]:
     key, sep, raw = text.partition("=")
     key = key.strip()
     if not sep or not key:
-        raise SceneError(text, "an override must look like KEY=VALUE, e.g. material.restitution=0.6")
-    return key, parse_value(raw, key_spec(key))
+        raise SceneError(shown(text), "an override must look like KEY=VALUE, e.g. material.restitution=0.6")
+    spec = key_spec(key)
+    if any(is_control(ch) for ch in raw.strip()):
+        raise SceneError(
+            key,
+            f"got {shown(raw)}, a value with a control character (a newline?); allowed: {spec.allowed}, "
+            "on one line (give each key its own --set)",
+        )
+    return key, parse_value(raw, spec)
 
 
 # --------------------------------------------------------------------------
@@ -316,24 +386,48 @@ def _is_builtin_name(name_or_path: str | Path) -> bool:
 
 def _read_source(name_or_path: str | Path) -> tuple[str, str, str]:
     """Return (name, origin, text) of a built-in scene or a TOML file."""
+    if not isinstance(name_or_path, (str, os.PathLike)) or not str(name_or_path).strip():
+        raise SceneError(
+            "scene",
+            f"got {shown(name_or_path)}; allowed: a built-in scene name ({', '.join(builtin_scenes())}) "
+            "or the path of a .toml file",
+        )
     text_name = str(name_or_path)
-    builtin = resources.files("heapflow.scene.builtin").joinpath(f"{text_name}.toml")
     if _is_builtin_name(name_or_path):
+        builtin = resources.files("heapflow.scene.builtin").joinpath(f"{text_name}.toml")
         if builtin.is_file():
             return text_name, f"built-in scene {text_name}", builtin.read_text(encoding="utf-8")
+        there = _not_a_file(Path(text_name))
         raise SceneError(
-            f"scene {text_name!r}",
-            "no built-in scene of that name; built-in scenes: "
+            f"scene {shown(text_name)}",
+            "no built-in scene of that name"
+            + (f" (and ./{text_name} {there})" if there else "")
+            + "; built-in scenes: "
             + ", ".join(builtin_scenes())
             + " (or give the path to a .toml file)",
         )
     path = Path(name_or_path)
     if not path.is_file():
-        raise SceneError(f"scene file {str(path)!r}", "not found; give a built-in scene name or an existing .toml file")
+        what = _not_a_file(path) or "not found"
+        raise SceneError(
+            f"scene file {shown(str(path))}", f"{what}; give a built-in scene name or an existing .toml file"
+        )
     try:
         return str(path), f"scene file {str(path)!r}", path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneError(f"scene file {str(path)!r}", f"cannot be read ({exc})") from None
+
+
+def _not_a_file(path: Path) -> str:
+    """What is at ``path`` when it is not a regular file ("is a directory", ...), "" when nothing is."""
+    try:
+        if path.is_dir():
+            return "is a directory"
+        if path.exists():
+            return "is not a regular file (a FIFO, socket or device)"
+    except OSError:  # a name too long, a folder without permission: as if nothing were there
+        return ""
+    return ""
 
 
 def _parse_toml(text: str, origin: str) -> dict[str, Any]:
@@ -342,6 +436,26 @@ def _parse_toml(text: str, origin: str) -> dict[str, Any]:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(origin, f"malformed TOML ({str(exc).splitlines()[0]})") from None
+    except RecursionError:
+        raise SceneError(
+            origin, "lists or tables nested too deep; a scene value is a number, a string or a list of strings"
+        ) from None
+    except ValueError:  # an integer of more digits than Python converts (sys.get_int_max_str_digits)
+        raise SceneError(origin, f"{_long_number(text)}; allowed: numbers within +-1.8e308 (a float's range)") from None
+
+
+def _long_number(text: str) -> str:
+    """Where the integer too long to read is: "an integer of N digits at line L"."""
+    import re
+
+    found = max(re.finditer(r"[0-9_]+", text), key=lambda m: m.end() - m.start(), default=None)
+    if found is None:  # pragma: no cover - tomllib's ValueError is only this one
+        return "a number too long to read"
+    line = text.count("\n", 0, found.start()) + 1
+    start = text.rfind("\n", 0, found.start()) + 1
+    key, eq, _ = text[start : found.start()].partition("=")
+    where = f" ({key.strip()})" if eq and key.strip() else ""
+    return f"an integer of {found.end() - found.start()} digits at line {line}{where}"
 
 
 def scene_text(name_or_path: str | Path) -> str:
@@ -441,6 +555,19 @@ def load_scene(
     """
     name, data = _load_data(name_or_path)
     if overrides:
-        items = overrides.items() if isinstance(overrides, Mapping) else overrides
-        _apply_overrides(data, dict(items))
+        _apply_overrides(data, _override_items(overrides))
     return _build(data, name)
+
+
+def _override_items(overrides: Any) -> dict[str, Any]:
+    """``overrides`` (a mapping, or pairs of key and value) as a dict, or a SceneError saying what is allowed."""
+    if isinstance(overrides, Mapping):
+        return dict(overrides)
+    try:
+        return dict(overrides)
+    except (TypeError, ValueError):
+        raise SceneError(
+            "overrides",
+            f"got {shown(overrides)}; allowed: a mapping of dotted keys to values, "
+            "e.g. {'material.restitution': 0.6}, or (key, value) pairs",
+        ) from None

@@ -25,15 +25,19 @@ __all__ = [
     "KeyInfo",
     "KeySpec",
     "SceneError",
+    "Unreadable",
     "check_value",
     "choice",
     "choices_text",
     "field_spec",
     "integer",
+    "is_control",
     "key_specs",
     "names",
     "number",
+    "one_line",
     "quoted",
+    "shown",
     "text",
 ]
 
@@ -46,8 +50,78 @@ class SceneError(ValueError):
     """
 
     def __init__(self, key: str, message: str) -> None:
-        self.key = key
-        super().__init__(f"{key}: {message}")
+        self.key = one_line(key)
+        super().__init__(f"{self.key}: {one_line(message)}")
+
+
+def _escape(ch: str) -> str:
+    code = ord(ch)
+    return {"\n": "\\n", "\t": "\\t", "\r": "\\r"}.get(ch) or (f"\\x{code:02x}" if code <= 0xFF else f"\\u{code:04x}")
+
+
+def is_control(ch: str) -> bool:
+    """A control character (C0, DEL, C1) or a line or paragraph separator: what breaks a line."""
+    return ord(ch) < 0x20 or 0x7F <= ord(ch) <= 0x9F or ch in "\u2028\u2029"
+
+
+def one_line(text: str) -> str:
+    """``text`` with its control characters escaped (``\\n``), so that a message stays one line."""
+    return "".join(_escape(ch) if is_control(ch) else ch for ch in text)
+
+
+#: Characters of a value shown in a message at most; a longer one is cut with "...".
+SHOWN_CHARS = 80
+#: Levels of nested lists and tables shown in a message at most.
+_SHOWN_DEPTH = 4
+
+
+def _digits(value: int) -> int:
+    """The number of decimal digits of ``value`` (without converting it to text, which Python limits)."""
+    bits = abs(value).bit_length()
+    return max(1, int(bits * 0.30102999566398120) + 1)
+
+
+def _shown(value: Any, depth: int) -> str:
+    if isinstance(value, bool) or value is None:
+        return repr(value)
+    if isinstance(value, int):
+        if abs(value) >= 10**SHOWN_CHARS:
+            return f"an integer of about {_digits(value)} digits"
+        return repr(value)
+    if isinstance(value, Unreadable):
+        return value.what
+    if isinstance(value, (list, tuple)):
+        if depth >= _SHOWN_DEPTH:
+            return "[...]"
+        inner = ", ".join(_shown(v, depth + 1) for v in value[:8]) + (", ..." if len(value) > 8 else "")
+        return f"[{inner}]" if isinstance(value, list) else f"({inner}{',' if len(value) == 1 else ''})"
+    if isinstance(value, Mapping):
+        if depth >= _SHOWN_DEPTH:
+            return "{...}"
+        items = list(value.items())
+        inner = ", ".join(f"{_shown(k, depth + 1)}: {_shown(v, depth + 1)}" for k, v in items[:8])
+        return "{" + inner + (", ..." if len(items) > 8 else "") + "}"
+    try:
+        text = repr(value)
+    except Exception:  # a repr that fails (too deep, too long): say what it is
+        text = f"<{type(value).__name__}>"
+    return text
+
+
+def shown(value: Any) -> str:
+    """``value`` as a message shows it: its repr, cut to about :data:`SHOWN_CHARS` characters, nesting to a
+    few levels, a huge integer by its number of digits; never more than one line, never an error."""
+    text = one_line(_shown(value, 0))
+    return text if len(text) <= SHOWN_CHARS else text[: SHOWN_CHARS - 3] + "..."
+
+
+@dataclass(frozen=True)
+class Unreadable:
+    """A command-line value that cannot be a scene value: a number beyond what Python or a float can hold,
+    a list nested too deep.  :func:`heapflow.scene.parse_value` returns it in place of the value, and
+    :func:`check_value` refuses it naming the key (the parser of a value does not know its key)."""
+
+    what: str  # "an integer of 5000 digits", in the message after "got"
 
 
 #: The kinds of value a scene key holds, as :attr:`KeySpec.kind` names them.
@@ -187,27 +261,68 @@ def key_specs(cls: type) -> dict[str, KeySpec]:
     return {f.name: field_spec(cls, f, hints[f.name]) for f in dataclasses.fields(cls) if METADATA_KEY in f.metadata}
 
 
+#: The largest magnitude of a float, what a number key holds (``sys.float_info.max``).
+FLOAT_MAX = 1.7976931348623157e308
+
+
+def _plain(value: Any) -> Any:
+    """A numpy scalar (np.int64, np.float32, np.bool_, np.str_, a 0-d array) as the Python value it is.
+
+    Recognised by its type's module, without importing numpy (the scene layer imports nothing heavy)."""
+    module = type(value).__module__.split(".")[0]
+    if module == "numpy" and getattr(value, "ndim", None) == 0 and callable(getattr(value, "item", None)):
+        return value.item()
+    return value
+
+
 def check_value(key: str, spec: KeySpec, value: Any) -> Any:
-    """Type-check one value of ``key``; return it in canonical form (float, int, str, tuple) or raise SceneError."""
-    refuse = SceneError(key, f"got {value!r}; allowed: {spec.allowed}")
+    """Type-check one value of ``key``; return it in canonical form (float, int, str, tuple) or raise SceneError.
+
+    A numpy scalar is checked as the Python number (or string) it is.
+    """
+    original = value
+    value = _plain(value)
+
+    def refuse(why: str = "") -> SceneError:
+        return SceneError(key, f"got {shown(original)}{why}; allowed: {spec.allowed}")
+
+    if isinstance(value, Unreadable):
+        raise refuse()
     if spec.kind == "float":
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise refuse
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise refuse()
+        if isinstance(value, int) and abs(value) > FLOAT_MAX:
+            raise refuse(f", beyond the range of a number (|x| <= {FLOAT_MAX:.4g})")
+        if not math.isfinite(value):
+            raise refuse()
         value = float(value)
     elif spec.kind == "int":
         if isinstance(value, float) and value.is_integer():
             value = int(value)
         if isinstance(value, bool) or not isinstance(value, int):
-            raise refuse
+            raise refuse()
     elif spec.kind == "str":
         if not isinstance(value, str):
-            raise refuse
+            raise refuse()
+        value = str(value)
     elif spec.kind == "list[str]":
-        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-            raise refuse
-        value = tuple(value)
+        if not isinstance(value, (list, tuple)):
+            raise refuse()
+        items = [_plain(v) for v in value]
+        if not all(isinstance(v, str) for v in items):
+            raise refuse()
+        value = tuple(str(v) for v in items)
     else:  # pragma: no cover - schema error
         raise AssertionError(spec.kind)
-    if not spec.ok(value):
-        raise refuse
+    if not _ok(spec, value):
+        raise refuse()
     return value
+
+
+def _ok(spec: KeySpec, value: Any) -> bool:
+    """``spec.ok(value)``, numpy's warnings of a check that overflows (a product of huge numbers) kept silent."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return bool(spec.ok(value))

@@ -220,7 +220,12 @@ class Numerics:
     solver: Solver = field(default="auto", metadata=choice("time stepper"))
     t_end: float = field(
         default=2000.0,
-        metadata=number("s", "> 0 (s)", lambda v: v > 0, "simulated time at which a run stops at the latest"),
+        metadata=number(
+            "s",
+            "> 0 and <= 1e15 (s)",
+            lambda v: 0 < v <= 1e15,
+            "simulated time at which a run stops at the latest (at most 1e15 s, some 30 million years)",
+        ),
     )
     max_steps: int = field(
         default=2_000_000,
