@@ -100,7 +100,9 @@ SLOW = ("--set", "output.interval=1")
 
 
 def test_a_partial_file_is_neither_clobbered_nor_resumed_for_another_scene(cli, tmp_path: Path) -> None:
-    proc = start_run(tmp_path, *SLOW)
+    # never steady (dh/dt is not uniform to 1e-14): the run goes on to t_end, so the signal cannot come after its
+    # end (once in CI the run finished first, exit 0, with records synced three times each)
+    proc = start_run(tmp_path, *SLOW, "--set", "numerics.steady_tol=1e-14")
     wait_for_snapshots(tmp_path / "run.nc.part", 3, proc)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)

@@ -153,6 +153,7 @@ def test_fit_members_leaves_members_not_done_out(files: dict[str, Path]) -> None
     assert fit.attrs["members_not_fitted"] == "1"
 
 
+@pytest.mark.slow  # a cluster of its own (3 s of the default run's budget): `tox -e slow`
 def test_sweep_prints_no_dashboard_warning_when_port_8787_is_taken(cli, tmp_path: Path) -> None:
     """The scheduler's HTTP routes go to a free port: no "Port 8787 is already in use" on stderr."""
     import socket
