@@ -147,10 +147,27 @@ def _encoding(ds: xr.Dataset) -> dict[str, dict[str, Any]]:
     return enc
 
 
-def _umask() -> int:
+def file_mode() -> int:
+    """The mode a new file gets from the umask (``0o666 & ~umask``): what temporaries are given before
+    they are renamed into place (mkstemp makes them 0600)."""
     mask = os.umask(0)
     os.umask(mask)
-    return mask
+    return 0o666 & ~mask
+
+
+def temporary_beside(path: Path) -> Path:
+    """A new empty hidden file in ``path``'s folder, ``.NAME.XXXXXXXX.part`` (the name cut to 40
+    characters, so that the temporary's name fits 255), which :func:`stray_temporaries` finds."""
+    folder = path.parent if str(path.parent) else Path(".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name[:40]}.", suffix=".part", dir=folder)
+    os.close(fd)
+    return Path(tmp)
+
+
+def stray_temporaries(path: Path) -> list[Path]:
+    """The temporaries of :func:`temporary_beside` for ``path`` that are still there (a kill left them)."""
+    folder = path.parent if str(path.parent) else Path(".")
+    return [stray for stray in folder.glob(f".{path.name[:40]}.*.part") if stray.is_file()]
 
 
 def output_folder(path: Path) -> Path:
@@ -175,15 +192,14 @@ def write_atomically(path: str | os.PathLike[str], write: Callable[[Path], objec
     ``path``, and a symbolic link at ``path`` is replaced, never written through.
     """
     target = Path(path)
-    folder = output_folder(target)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name[:40]}.", suffix=".part", dir=folder)
-    os.close(fd)
+    output_folder(target)
+    tmp = temporary_beside(target)
     try:
-        write(Path(tmp))
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp made it 0600; give it a normal file's mode
+        write(tmp)
+        os.chmod(tmp, file_mode())
         os.replace(tmp, target)
     except BaseException:
-        Path(tmp).unlink(missing_ok=True)
+        tmp.unlink(missing_ok=True)
         raise
     return target
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 import zlib
 from pathlib import Path
@@ -17,9 +16,12 @@ from .netcdf import (
     annotate,
     complete_records,
     declared_attributes,
+    file_mode,
     output_exists,
     output_folder,
     partial_path,
+    stray_temporaries,
+    temporary_beside,
     write_netcdf,
 )
 from .signals import deferred_interrupts
@@ -117,8 +119,7 @@ class SnapshotFile:
         # is never a file a reader (or --resume) finds half-defined; a kill leaves a stray temporary
         # that the next run removes
         try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name[:40]}.", suffix=".part", dir=self.path.parent)
-            os.close(fd)
+            tmp = temporary_beside(self.path)
             self.nc = netCDF4.Dataset(tmp, "w", format="NETCDF3_64BIT_OFFSET")
         except WRITE_ERRORS as exc:
             raise OutputFileError(f"output {str(self.path)!r}: cannot be written ({_first_line(exc)})") from None
@@ -149,11 +150,11 @@ class SnapshotFile:
         nc.setncatts({**attrs, "stop_reason": "running"})
         try:
             nc.sync()
-            os.chmod(tmp, 0o666 & ~_umask())  # mkstemp made it 0600
+            os.chmod(tmp, file_mode())
             os.replace(tmp, self.part)
         except WRITE_ERRORS as exc:
             nc.close()
-            Path(tmp).unlink(missing_ok=True)
+            tmp.unlink(missing_ok=True)
             raise OutputFileError(f"output {str(self.path)!r}: cannot be written ({_first_line(exc)})") from None
         self.names = names
         self.with_state = state_shape is not None
@@ -425,12 +426,6 @@ class SnapshotMemory:
 _KEPT_OPEN: list[Any] = []
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def lock_path(path: Path) -> Path:
     """The hidden lock file of the output ``path``: ``.FILE.lock`` beside it."""
     return path.with_name(f".{path.name[:200]}.lock")
@@ -444,7 +439,7 @@ def _acquire(path: Path) -> int:
 
     lock = lock_path(path)
     try:
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666 & ~_umask())
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, file_mode())
     except OSError as exc:
         raise OutputFileError(f"output {str(path)!r}: cannot be locked ({_first_line(exc)})") from None
     try:
@@ -551,10 +546,8 @@ def _is_leftover(path: Path, scene_toml: str | None) -> bool:
 
 def _remove_stray_temporaries(path: Path) -> None:
     """Remove the temporary files an interrupted final write of ``path`` left (``.NAME.XXXX.part``)."""
-    folder = path.parent if str(path.parent) else Path(".")
-    for stray in folder.glob(f".{path.name[:40]}.*.part"):
+    for stray in stray_temporaries(path):
         try:
-            if stray.is_file():
-                stray.unlink()
+            stray.unlink()
         except OSError:
             pass
