@@ -197,15 +197,22 @@ def _plausible(scene: Scene, model: HeapModel, found: FixedPoint) -> FixedPoint:
     return found._replace(converged=False, message=why)
 
 
+#: The Jacobian's band ``(kl, ku)`` (:func:`~heapflow.numerics.jacobian.band_limits`, probed once a solve: it is
+#: the processes' and the same for every mobility of the continuation).
+Band = tuple[int, int]
+
+
 def _solve(
-    scene: Scene, model: HeapModel, start: np.ndarray, speed: float, scales: np.ndarray, tau: float
+    scene: Scene, model: HeapModel, band: Band, start: np.ndarray, speed: float, scales: np.ndarray, tau: float
 ) -> FixedPoint:
-    kl, ku = band_limits(model)
+    kl, ku = band
     found = solve_translating(model.compiled_params(), start, speed, kl, ku, scales, tau=tau, max_iterations=ATTEMPT)
     return _plausible(scene, model, found)
 
 
-def _continued(scene: Scene, first: np.ndarray, speed: float, scales: np.ndarray) -> tuple[FixedPoint, list[float]]:
+def _continued(
+    scene: Scene, band: Band, first: np.ndarray, speed: float, scales: np.ndarray
+) -> tuple[FixedPoint, list[float]]:
     """Continuation in the mobility: from ``D / 10^8`` (a slow flow, whose excess slope ``q / D`` lies far
     above the flow law's ramp: Newton converges from the march) up by factors of 10 to ``D``, each
     state the start of the next; the path taken, up to where it failed."""
@@ -216,7 +223,7 @@ def _continued(scene: Scene, first: np.ndarray, speed: float, scales: np.ndarray
         d = mobility / 10.0**k
         softer = scene.with_overrides({"dynamics.mobility": d})
         trial = _solve(
-            softer, HeapModel.from_scene(softer), first if found is None else found.state, speed, scales, 1e6
+            softer, HeapModel.from_scene(softer), band, first if found is None else found.state, speed, scales, 1e6
         )
         if trial.converged:
             path.append(d)
@@ -224,17 +231,17 @@ def _continued(scene: Scene, first: np.ndarray, speed: float, scales: np.ndarray
         elif found is not None:
             break
     if found is None:
-        return _solve(scene, HeapModel.from_scene(scene), first, speed, scales, 1e6), []
+        return _solve(scene, HeapModel.from_scene(scene), band, first, speed, scales, 1e6), []
     return found, path
 
 
-def _settled(scene: Scene, model: HeapModel, speed: float) -> tuple[FixedPoint, float]:
+def _settled(scene: Scene, model: HeapModel, band: Band, speed: float) -> tuple[FixedPoint, float]:
     """Continuation in time: the transient integrated from the empty cell (the compiled BDF2 loop of a
     run, at the scene's tolerances) to ``1, 2, 4, ...`` s, up to ``numerics.t_end`` or
     :data:`SETTLE_UNTIL`, and Newton tried from each; the time it took (inf: never)."""
     state = model.initial_state()
     nf, n = state.shape
-    kl, ku = band_limits(model)
+    kl, ku = band
     ws = workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
     loop, counts = new_loop_state(0.0, 1e-6), new_counts()
     numerics = scene.numerics
@@ -262,7 +269,6 @@ def _settled(scene: Scene, model: HeapModel, speed: float) -> tuple[FixedPoint, 
         if status != OK:
             break
         trial = _lifted(model, state) if closed else state
-        kl, ku = band_limits(model)
         found = _plausible(
             scene,
             model,
@@ -300,26 +306,28 @@ def solve_scene(scene: Scene, *, start: np.ndarray | None = None, stability: boo
         tried.setdefault(name, result.message)
         return result
 
-    found = attempt("the march", _solve(scene, model, first, speed, scales, 1e6))
+    band = band_limits(model)
+    found = attempt("the march", _solve(scene, model, band, first, speed, scales, 1e6))
     if not found.converged and given is not None:  # a neighbour's state: where the march does not reach
         # from pseudo steps of 1 s: a state that is close but not within Newton's reach (an open film) is
         # first relaxed toward it
-        found = attempt("the given start", _solve(scene, model, given, speed, _scales(scene, given), 1.0))
+        found = attempt("the given start", _solve(scene, model, band, given, speed, _scales(scene, given), 1.0))
         if found.converged:
             how.append("started from the given state")
     if not found.converged and closed:
-        found = attempt("the closed form", _solve(scene, model, _closed_form_start(scene, model), speed, scales, 1e6))
+        closed_form = _closed_form_start(scene, model)
+        found = attempt("the closed form", _solve(scene, model, band, closed_form, speed, scales, 1e6))
         if found.converged:
             how.append("started from the closed form")
     if not found.converged:
-        found, path = _continued(scene, first, speed, scales)
+        found, path = _continued(scene, band, first, speed, scales)
         attempt("continuation in the mobility", found)
         if path:
             how.append(f"continued in dynamics.mobility through {', '.join(f'{d:g}' for d in path)} m2/s")
         if found.converged and path and path[-1] != float(scene.dynamics.mobility):
-            found = attempt("the mobility's end", _solve(scene, model, found.state, speed, scales, 1e6))
+            found = attempt("the mobility's end", _solve(scene, model, band, found.state, speed, scales, 1e6))
     if not found.converged:
-        found, settled = _settled(scene, model, speed)
+        found, settled = _settled(scene, model, band, speed)
         attempt("continuation in time", found)
         if found.converged:
             how.append(f"started from the transient integrated to t = {settled:g} s")
@@ -329,8 +337,7 @@ def solve_scene(scene: Scene, *, start: np.ndarray | None = None, stability: boo
     eigenvalues = None
     margin = 0.0
     if stability:
-        kl, ku = band_limits(model)
-        jacobian = co_moving_jacobian(model.compiled_params(), found.state, kl, ku)
+        jacobian = co_moving_jacobian(model.compiled_params(), found.state, *band)
         eigenvalues = leading_eigenvalues(jacobian, 3, translation=closed, count=MODES)
         margin = NEUTRAL * float(np.max(np.abs(jacobian)))
     return TranslatingState(model, found.state, speed, found, tuple(how), eigenvalues, margin)

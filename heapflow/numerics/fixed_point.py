@@ -81,8 +81,9 @@ class FixedPoint(NamedTuple):
 
 
 def co_moving_residual(params: object, state: np.ndarray, speed: float) -> np.ndarray:
-    """``f(state) - speed u``: the co-moving frame's rate, zero at the translating state."""
-    rate = np.asarray(evolution_rate(state.copy(), 0.0, params))
+    """``f(state) - speed u``: the co-moving frame's rate, zero at the translating state (``state`` is only
+    read, as in the time stepper's loop)."""
+    rate = np.asarray(evolution_rate(state, 0.0, params))
     rate[0] -= speed
     return rate
 
