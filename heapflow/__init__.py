@@ -12,14 +12,13 @@ the command line's ``--help`` do not pay for py-pde, numba, xarray and scipy:
 
 from __future__ import annotations
 
+import os
 import sys
 
 
 def _interrupted_at_start(signum: int, frame: object) -> None:
     """Ctrl-C while the ``heapflow`` console script imports its command line: one line, status 130
     (``heapflow.cli.main`` puts Python's own handler back as soon as it starts)."""
-    import os
-
     os.write(2, b"heapflow: interrupted\n")
     os._exit(130)
 
@@ -34,6 +33,18 @@ if (getattr(sys.modules.get("__main__"), "__file__", None) or "").replace("\\", 
 
     if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
         signal.signal(signal.SIGINT, _interrupted_at_start)
+
+# A sweep's worker process, spawned by dask's nanny from a process that marked the environment
+# (heapflow.sweep.cluster.WORKER_ENV): Ctrl-C at a terminal reaches the whole process group, and a
+# worker stopped by it prints a traceback ("Nanny failed to start", KeyboardInterrupt in asyncio)
+# while its parent is closing the cluster in order.  The worker leaves Ctrl-C to its parent, which
+# closes it (and a worker whose parent is gone exits by itself: distributed watches the parent).
+if os.environ.get("HEAPFLOW_SWEEP_WORKER") == "1" and "multiprocessing.spawn" in sys.modules:
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 import importlib  # noqa: E402
 import types  # noqa: E402

@@ -1,9 +1,10 @@
 """The ``heapflow`` command line.
 
 ``heapflow scenes`` | ``steady SCENE`` | ``run SCENE`` | ``sweep SCENE --vary ...`` | ``show FILE.nc``.
-Bad input is refused with one line on stderr and exit status 2, never a
-traceback; a failed run (or a sweep with a failed member) exits with 1, an
-interrupted one with 130.
+Bad input, or an output that cannot be written (no permission, a full disk),
+is refused with one line on stderr and exit status 2, never a traceback; a
+failed run (or a sweep with a failed member) exits with 1, an interrupted one
+with 130.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 EXIT_BAD_INPUT = 2
+#: Exit status of an interrupted command (Ctrl-C or SIGTERM), as a shell gives for SIGINT.
+EXIT_INTERRUPTED = 130
 
 
 class _Parser(argparse.ArgumentParser):
@@ -280,7 +283,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             + (f"; {advice}" if advice else ""),
             file=sys.stderr,
         )
-        return 130
+        return EXIT_INTERRUPTED
     return 0
 
 
@@ -313,7 +316,10 @@ def _run_summary(ds: Any, scene: Any, path: Path, wall: float) -> str:
         lines.append(f"  fit        {problem}")
     deviation = float(ds["deviation_from_analytic"]) if "deviation_from_analytic" in ds else float("nan")
     if deviation == deviation:  # NaN for an open cell, which the closed form does not describe
-        lines.append(f"  deviation  {deviation:.3g} of the relief from the analytic profile")
+        why = ""
+        if "closed form is no reference" in str(ds.attrs.get("warnings", "")):  # model.validity
+            why = " (no reference here: the closed form's relief is below the finite mobility's offset, see warnings)"
+        lines.append(f"  deviation  {deviation:.3g} of the relief from the analytic profile{why}")
     if "cumulative_outflow" in ds:  # open edges: what left, and the balance that counts it
         out, poured = float(ds["cumulative_outflow"][-1]), scene.source.flux * float(ds["t"][-1])
         balance = (
@@ -443,24 +449,57 @@ def _table_value(value: Any) -> str:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-    from .io import OutputFileError, open_output, scene_of
+    from .io import open_output, scene_of
+    from .io.netcdf import NO_SNAPSHOT
 
     with open_output(args.file) as ds:
         scene = scene_of(ds)
-        if "t" in ds.dims and ds.sizes["t"] == 0:
-            print(f"{args.file}: no snapshot yet (a run that has just started, or was stopped before its first)")
+        if _no_snapshot(ds):
+            print(f"{args.file}: {NO_SNAPSHOT}")
             print(f"  scene      {scene.name}: {scene.title}")
             return 0
-        try:
-            text = summary(ds, scene)
-        except (KeyError, IndexError, ValueError, TypeError, AttributeError) as exc:
-            detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise OutputFileError(
-                f"file {args.file!r}: has heapflow's attributes but not the contents of a heapflow file "
-                f"({type(exc).__name__}: {detail[:120]}); make it again with heapflow"
-            ) from None
+        text = _summary_of(ds, scene, args.file)
     print(text)
     return 0
+
+
+#: What reading a file with heapflow's attributes but other contents raises (a variable missing, of
+#: another shape or type).
+_CONTENT_ERRORS = (KeyError, IndexError, ValueError, TypeError, AttributeError)
+
+
+def _no_snapshot(ds: Any) -> bool:
+    """True for the file of a run that has not written its first snapshot (a partial file)."""
+    return "t" in ds.dims and ds.sizes["t"] == 0
+
+
+def _refuse_without_snapshot(ds: Any, file: str, doing: str) -> None:
+    """OutputFileError for a file without a snapshot (``show`` summarises it; plot and fit have nothing to do)."""
+    from .io import OutputFileError
+    from .io.netcdf import NO_SNAPSHOT
+
+    if _no_snapshot(ds):
+        raise OutputFileError(f"file {file!r}: {NO_SNAPSHOT}; nothing to {doing}")
+
+
+def _other_contents(file: str, exc: BaseException) -> Any:
+    """The refusal of a file with heapflow's attributes but not the contents of a heapflow file."""
+    from .io import OutputFileError
+
+    detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return OutputFileError(
+        f"file {file!r}: has heapflow's attributes but not the contents of a heapflow file "
+        f"({type(exc).__name__}: {detail[:120]}); make it again with heapflow"
+    )
+
+
+def _summary_of(ds: Any, scene: Any, file: str) -> str:
+    """:func:`summary`, or the one-line refusal of a file whose contents are not a heapflow file's
+    (what ``show`` prints; ``plot`` checks a file by it before drawing)."""
+    try:
+        return summary(ds, scene)
+    except _CONTENT_ERRORS as exc:
+        raise _other_contents(file, exc) from None
 
 
 def _write_fit(fit: Any, source: Any, args: argparse.Namespace) -> None:
@@ -524,6 +563,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     if args.output and Path(args.output).suffix.lower() != ".nc":
         raise OutputFileError(f"-o {args.output!r}: the fit is written as netCDF; give a .nc file")
     with open_output(args.file) as ds:
+        _refuse_without_snapshot(ds, args.file, "fit")
         if is_sweep(ds):
             fit = _fit_sweep(ds.load(), args)
             if args.output:
@@ -625,7 +665,7 @@ def _fit_warnings_in_one_line() -> Iterator[None]:
 
 def _cmd_plot(args: argparse.Namespace) -> int:
     from .analysis.plotting import plot_file
-    from .io import OutputFileError, output_folder
+    from .io import OutputFileError, open_output, output_folder, scene_of
 
     out = Path(args.output) if args.output else Path(args.file).with_suffix(".png")
     if out.suffix.lower() != ".png":
@@ -636,10 +676,18 @@ def _cmd_plot(args: argparse.Namespace) -> int:
         raise OutputFileError(f"-o {str(out)!r}: is the file being plotted; give another file")
     if out.exists() and not args.overwrite:
         raise OutputFileError(f"output {str(out)!r}: exists; pass --overwrite to replace it")
+    with open_output(args.file) as ds:  # what show refuses, plot refuses in the same words
+        _refuse_without_snapshot(ds, args.file, "plot")
+        _summary_of(ds, scene_of(ds), args.file)
     try:
-        print(f"wrote {plot_file(args.file, out)}")
+        written = plot_file(args.file, out)  # an output that cannot be written: OutputWriteError, one line
+    except OutputFileError:
+        raise
     except ValueError as exc:
         raise OutputFileError(f"file {args.file!r}: cannot plot: {exc}") from None
+    except _CONTENT_ERRORS as exc:  # a variable the figure needs is missing or of another kind
+        raise _other_contents(args.file, exc) from None
+    print(f"wrote {written}")
     return 0
 
 
@@ -758,9 +806,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     try:
         _python_interrupts()
-        return _main(argv)
+        code = _main(argv)
     except KeyboardInterrupt:
-        return _interrupted()
+        code = _interrupted()
+    if argv is None and code == EXIT_INTERRUPTED:
+        _exit_at_once(code)
+    return code
+
+
+def _exit_at_once(code: int) -> None:
+    """End the interrupted ``heapflow`` process now, without the interpreter's teardown.
+
+    Everything is saved by then (the partial file abandoned and closed, the message printed); what
+    is left is Python unloading numba, LLVM and py-pde, 0.3 to 0.4 s measured after a run, which
+    a user who pressed Ctrl-C should not wait for.  Not when child processes are still there (a
+    sweep's cluster shutting down): they are left to the normal exit."""
+    import logging
+    import multiprocessing
+
+    if multiprocessing.active_children():
+        return
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
 
 
 def _python_interrupts() -> None:
@@ -781,7 +853,7 @@ def _interrupted() -> int:
         print("heapflow: interrupted", file=sys.stderr)
     except KeyboardInterrupt:  # pragma: no cover - a second Ctrl-C while saying so
         pass
-    return 130
+    return EXIT_INTERRUPTED
 
 
 def _loaded(module: str, name: str) -> tuple[type[BaseException], ...]:
@@ -848,7 +920,22 @@ def _main(argv: Sequence[str] | None) -> int:
         if isinstance(exc, _loaded("driver", "RunError")):
             print(f"heapflow: run failed: {exc}", file=sys.stderr)
             return 1
+        if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+            # the OS refused a file no command turned into a message (a folder the user may not
+            # write, a full disk): the file and the cause, in one line
+            print(f"heapflow: error: {_os_error_line(exc)}", file=sys.stderr)
+            return EXIT_BAD_INPUT
         raise
+
+
+def _os_error_line(exc: OSError) -> str:
+    """``'ro/k.nc.members': Permission denied`` (both files of a rename)."""
+
+    def name(file: Any) -> str:
+        return repr(os.fsdecode(file) if isinstance(file, (str, bytes, os.PathLike)) else str(file))
+
+    names = name(exc.filename) + (f" -> {name(exc.filename2)}" if exc.filename2 is not None else "")
+    return f"{names}: {exc.strerror}"
 
 
 if __name__ == "__main__":  # pragma: no cover

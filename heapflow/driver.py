@@ -27,7 +27,7 @@ import xarray as xr
 
 from .analysis import fit_translation, mass_balance_error, shape_deviation, steady_profile
 from .engines import EngineError, ResumeError, make_engine
-from .io import OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes
+from .io import OutputFileError, SnapshotFile, SnapshotMemory, finish_run, global_attributes, open_output
 from .io.signals import deferred_interrupts, sigterm_as_interrupt
 from .model import finite_mobility_height, steady_model
 
@@ -93,7 +93,8 @@ def run(
     when the run ends; an existing file is refused unless ``overwrite``.  A run
     interrupted (Ctrl-C, SIGTERM) keeps the partial file and returns what it
     holds, with a ``stop_reason`` starting with "interrupted"; ``resume=True``
-    continues it from its last snapshot (engines that can: the pde engine).
+    continues it from its last snapshot (engines that can: the pde engine), starts it when
+    nothing was written yet, and returns a run finished already as it is (each with a warning).
     ``progress`` draws a progress bar; ``history`` replaces the file's history entry
     (the command line passes the command as typed).
     Raises :class:`RunError` when the engine fails or the state turns
@@ -114,15 +115,19 @@ def run(
     recorded = _History(engine.grid, engine.dx, keep=engine.window)
     sink: SnapshotFile | SnapshotMemory
     if path is not None and resume:
-        # the committed records that read back intact (a partial file with none is started over)
-        sink = SnapshotFile.resume(path, attrs, engine.grid, engine.names, engine.state_shape)
+        # the committed records that read back intact (a partial file with none, or none at all, is started
+        # over; a run finished already is returned as it is)
+        resumed = SnapshotFile.resume(path, attrs, engine.grid, engine.names, engine.state_shape)
+        if resumed is None:
+            return xr.load_dataset(path, engine="netcdf4")
+        sink = resumed
         if sink.count:
             times, states, series = sink.records()
             try:
-                for snap in engine.restore(times, states, series):
+                for snap in engine.restore(times, states, series, sink.checkpoint):
                     recorded.add(snap)
             except ResumeError as exc:
-                sink.abandon(str(sink.nc.getncattr("stop_reason")))
+                sink.abandon(str(sink.nc.getncattr("stop_reason")))  # as it was (abandon pads it again)
                 why = str(exc)
                 raise OutputFileError.naming(lambda option: f"{option('resume')}: {why}") from None
     elif path is not None:
@@ -134,7 +139,7 @@ def run(
     def emit(snap: Snapshot) -> None:
         count = sink.count
         try:
-            sink.append(snap.t, snap.fields, snap.state)
+            sink.append(snap.t, snap.fields, snap.state, snap.checkpoint)
         finally:  # a Ctrl-C held while the record was written is raised after it: the record counts
             if sink.count > count:
                 recorded.add(snap)
@@ -165,7 +170,8 @@ def run(
             sink.abandon(reason)
         raise KeyboardInterrupt
     if outcome.interrupted and isinstance(sink, SnapshotFile):
-        return xr.load_dataset(sink.abandon(reason), engine="netcdf4")
+        with open_output(sink.abandon(reason)) as partial:  # the committed records, stop_reason unpadded
+            return partial.load()
     # The engine has finished: a Ctrl-C from here on is held until the file is complete and then
     # dropped, so a run whose output is written never ends as interrupted (nor leaves a "running" .part).
     ds: xr.Dataset | None = None

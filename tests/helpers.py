@@ -8,14 +8,15 @@ from pathlib import Path
 
 
 def wait_for_snapshots(part: Path, count: int, proc: subprocess.Popen[str], timeout: float = 120.0) -> None:
-    """Poll the partial file (netCDF-3, readable while it grows) until it holds `count` complete snapshots.
+    """Poll the partial file (netCDF-3, readable while it grows) until it holds `count` committed snapshots.
 
-    The record count grows before a record's time is written (the time goes last), so the
-    records are counted as `heapflow.io.complete_records` counts them, as a reader of the file would.
+    A record's fields, time and commit are written (and fsynced) one after the other, so the
+    records are counted as `--resume` and `heapflow show` count them
+    (`heapflow.io.netcdf.intact_records`: committed, their checksum intact), not by their times.
     """
     import netCDF4
 
-    from heapflow.io import complete_records
+    from heapflow.io.netcdf import intact_records
 
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -23,7 +24,8 @@ def wait_for_snapshots(part: Path, count: int, proc: subprocess.Popen[str], time
         if part.exists():
             try:
                 with netCDF4.Dataset(part) as nc:
-                    if complete_records(nc["t"][:]) >= count:
+                    nc.set_auto_mask(False)
+                    if intact_records(nc)[0] >= count:
                         return
             except (OSError, KeyError, RuntimeError):
                 pass  # created but not yet through its header

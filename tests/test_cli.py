@@ -219,10 +219,10 @@ def test_output_errors_name_flags_on_the_command_line_and_arguments_from_python(
             "pass resume=True to continue it or overwrite=True to start again",
         ),
         (
-            ("run", "lead-beads", "-o", "new.nc", "--resume", *small),
-            lambda: run(scene, tmp_path / "new.nc", resume=True),
-            "--resume: no interrupted run at",
-            "resume=True: no interrupted run at",
+            ("run", "lead-beads", "-o", "cut.nc", "--resume", *small),
+            lambda: run(scene, tmp_path / "cut.nc", resume=True),
+            "--resume: 'cut.nc.part' is not a readable netCDF file",
+            "is not a readable netCDF file",
         ),
         (
             ("run", "lead-beads", "-o", "new.nc", "--resume", "--set", "engine=automaton", "--quiet"),

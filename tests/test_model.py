@@ -427,6 +427,25 @@ def test_an_unwritable_cache_falls_back_to_compiling_in_memory(tmp_path, monkeyp
     assert again(3.0) == 7.0 and not again.stats.cache_hits, "nothing was cached"
 
 
+def test_a_damaged_cache_entry_is_a_miss_and_is_written_again(tmp_path, monkeypatch):
+    """An entry cut short (a power cut while numba wrote it, found by tests/test_kill_harness.py) made
+    every run fail with "pickle data was truncated"; it is compiled again and saved anew."""
+    monkeypatch.setenv("HEAPFLOW_CACHE_DIR", str(tmp_path / "cache"))
+    kernel_file = tmp_path / "heapflow_test_kernel.py"
+    kernel_file.write_text(KERNEL.format(value=2.0))
+    (tmp_path / "heapflow_test_caller.py").write_text(CALLER)
+    first = _fresh_caller(tmp_path, monkeypatch)
+    assert first(3.0) == 7.0
+    directory = Path(first.stats.cache_path)
+    for which in ("*.nbc", "*.nbi"):  # the data, then the index
+        for entry in directory.glob(which):
+            entry.write_bytes(entry.read_bytes()[: entry.stat().st_size // 2])
+        damaged = _fresh_caller(tmp_path, monkeypatch)
+        assert damaged(3.0) == 7.0 and not damaged.stats.cache_hits
+        again = _fresh_caller(tmp_path, monkeypatch)
+        assert again(3.0) == 7.0 and again.stats.cache_hits, "written again"
+
+
 def test_the_jump_law_is_one_law_in_every_form() -> None:
     """delta(e) = delta_0 + beta max(e, 0): the scalar, its compiled twin, the array twin and the steady model's."""
     from heapflow import EnergyJumpModel

@@ -65,20 +65,13 @@ def test_killed_run_keeps_its_snapshots_and_resumes_to_the_same_state(
     assert not part.exists()
     with xr.open_dataset(tmp_path / "run.nc") as done:
         assert done.attrs["stop_reason"].startswith("steady") and done.attrs["resumed_at"]
-        # the restarted integrator takes other steps, so steadiness is confirmed at another time: the test
-        # compares dh/dt's non-uniformity with steady_tol = 1e-6, the level of the integration's own
-        # noise (rtol 1e-6), so when it falls below is set by that noise; measured up to 4 intervals
-        # later (40 s, CI) at this interval and up to 8 at 1 s intervals (t = 1280 s either way, restarts
-        # at t = 300 to 1300 s); 10 intervals leaves a factor 2.5.  The state itself is checked below.
-        assert abs(float(done["t"][-1]) - float(uninterrupted["t"][-1])) <= 10 * 10.0
-        common = np.intersect1d(done["t"].values, uninterrupted["t"].values)
-        assert common.size >= 120
-        # the same states within the solver's tolerance (rtol 1e-6, atol 1e-9 on heights of ~0.1 m)
-        scale = float(np.abs(uninterrupted["height"]).max())
-        gap = done["height"].sel(t=common) - uninterrupted["height"].sel(t=common)
-        assert float(np.abs(gap).max()) < 1e-5 * scale
-        assert float(done["translation_speed"]) == pytest.approx(float(uninterrupted["translation_speed"]), rel=1e-9)
-        assert float(np.abs(done["steady_shape"] - uninterrupted["steady_shape"]).max()) < 1e-5 * scale
+        # the resume goes on from the solver checkpoint beside the partial file (the BDF2 loop's whole state
+        # at a snapshot): the same steps, so the same numbers bit for bit, and the steady state confirmed
+        # at the same snapshot
+        np.testing.assert_array_equal(done["t"].values, uninterrupted["t"].values)
+        np.testing.assert_array_equal(done["height"].values, uninterrupted["height"].values)
+        np.testing.assert_array_equal(done["steady_shape"].values, uninterrupted["steady_shape"].values)
+        assert float(done["translation_speed"]) == float(uninterrupted["translation_speed"])
 
 
 def test_existing_output_is_not_overwritten(cli, tmp_path: Path) -> None:
@@ -133,8 +126,13 @@ def test_resume_refuses_a_corrupt_partial_file(cli, tmp_path: Path, content: byt
 
 
 def test_resume_without_a_partial_file(cli, tmp_path: Path) -> None:
-    proc = cli("run", "lead-beads", "-o", "run.nc", "--quiet", "--resume", cwd=tmp_path)
-    assert proc.returncode == 2 and "no interrupted run" in proc.stderr
+    """--resume alone ends any interrupted run: killed before its partial file was made, it is started."""
+    small = ("--set", "numerics.nx=20", "--set", "numerics.t_end=30")
+    proc = cli("run", "lead-beads", "-o", "run.nc", "--quiet", *small, "--resume", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.strip() == "heapflow: warning: nothing to resume at 'run.nc.part': starting the run"
+    with xr.open_dataset(tmp_path / "run.nc") as done:
+        assert float(done["t"][0]) == 0.0 and "resumed_at" not in done.attrs
     with pytest.raises(OutputFileError, match="not resumable"):
         run(load_scene("lead-beads", {"engine": "automaton"}), tmp_path / "a.nc", resume=True)
 

@@ -4,6 +4,7 @@ file can leave is recognised by the next run or ``--resume``, which ends on the 
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from heapflow import OutputFileError, load_scene, run
+from heapflow import OutputFileError, load_scene, open_output, run
 from heapflow.io import sink as sink_module
 
 NX = 20
@@ -143,9 +144,12 @@ def test_a_leftover_part_beside_the_finished_file_is_removed(
     assert cli(*ARGS, "--resume", cwd=tmp_path).returncode == 0
     before = path.read_bytes()
     shutil.copy(tmp_path / "saved", part)  # killed between the rename and the removal of the .part
-    proc = cli(*ARGS, "--resume", cwd=tmp_path)
-    assert proc.returncode == 2 and "is a finished run" in proc.stderr and "removed the leftover" in proc.stderr
+    proc = cli(*ARGS, "--resume", cwd=tmp_path)  # a finished run: --resume succeeds, and says so
+    assert proc.returncode == 0 and "is a finished run" in proc.stderr and "removed the leftover" in proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and not part.exists() and path.read_bytes() == before
+    again = cli(*ARGS, "--resume", cwd=tmp_path)  # and without the leftover
+    assert again.returncode == 0 and "is a finished run; nothing to resume" in again.stderr
+    assert len(again.stderr.strip().splitlines()) == 1 and path.read_bytes() == before
     shutil.copy(tmp_path / "saved", part)
     plain = cli(*ARGS, cwd=tmp_path)
     assert plain.returncode == 2 and "exists; pass --overwrite" in plain.stderr and not part.exists()
@@ -187,7 +191,7 @@ def test_a_full_disk_mid_run_is_one_line_and_resumes(cli, tmp_path: Path, uninte
     assert len(lines) == 1 and "'run.nc.part': cannot be written (File too large)" in lines[0], proc.stderr
     resumed = cli(*ARGS, "--resume", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
-    same_result(tmp_path / "run.nc", uninterrupted)
+    same_result(tmp_path / "run.nc", uninterrupted, rtol=1e-5)  # resumed mid-run: the integrator restarts there
 
 
 def test_a_second_writer_of_the_same_output_is_refused_in_one_line(cli, tmp_path: Path) -> None:
@@ -209,3 +213,97 @@ def test_a_second_writer_of_the_same_output_is_refused_in_one_line(cli, tmp_path
                cwd=tmp_path)  # fmt: skip
     assert done.returncode == 0, done.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.nc"]  # no lock file left behind
+
+
+def test_each_commit_is_fsynced_and_so_is_the_final_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Dataset.sync() only hands the records to the OS: a power cut could lose a commit the run went on
+    from.  Each record is fsynced before its commit and after it, the final file before its rename and
+    the folder after it."""
+    synced: list[str] = []
+    fsync = os.fsync
+
+    def recording(fd: int) -> None:
+        synced.append(os.readlink(f"/proc/self/fd/{fd}"))
+        fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", recording)
+    ds = run(load_scene("lead-beads", {**SCENE, "numerics.t_end": 50.0}), tmp_path / "run.nc")
+    records = ds.sizes["t"]
+    part = str(tmp_path / "run.nc.part")
+    temporaries = [name for name in synced if Path(name).name.startswith(".run.nc.") and name.endswith(".part")]
+    assert synced.count(part) >= 2 * records, synced
+    assert temporaries and synced.index(temporaries[-1]) > len(synced) - 4  # the final file's temporary
+    assert synced.count(str(tmp_path)) >= 2  # the folder, after each rename
+
+
+def test_abandon_rewrites_the_stop_reason_in_place(cli, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Setting stop_reason on the netCDF-3 partial file grew its header, and netCDF moved every record
+    to make room (a kill meanwhile would have corrupted them).  It is reserved at a fixed length."""
+    from heapflow.io import SnapshotFile
+    from heapflow.io.netcdf import STOP_REASON_LENGTH
+
+    killed_at_finish(tmp_path, monkeypatch, KeyboardInterrupt())
+    part = tmp_path / "run.nc.part"
+    with netCDF4.Dataset(part) as nc:
+        scene_toml, shape = nc.getncattr("scene"), nc["model_state"].shape[1:]
+        assert len(nc.getncattr("stop_reason").encode()) == STOP_REASON_LENGTH
+    before = part.read_bytes()
+    reason = "interrupted (Ctrl-C or SIGTERM) at t = 1290 s; continue with --resume, " + "é" * 700  # cut to fit
+    SnapshotFile.reopen(tmp_path / "run.nc", scene_toml, shape).abandon(reason)
+    after = part.read_bytes()
+    assert len(after) == len(before)
+    changed = np.flatnonzero(np.frombuffer(before, np.uint8) != np.frombuffer(after, np.uint8))
+    assert changed.size and changed[-1] - changed[0] < STOP_REASON_LENGTH  # the reason's bytes only: no record moved
+    with open_output(part) as ds:
+        assert ds.attrs["stop_reason"] == reason.encode()[:STOP_REASON_LENGTH].decode(errors="ignore").rstrip()
+    shown = cli("show", "run.nc.part", cwd=tmp_path)
+    assert shown.returncode == 0 and "  stopped    interrupted (Ctrl-C or SIGTERM) at t = 1290 s;" in shown.stdout
+    assert not any(line.endswith(" ") for line in shown.stdout.splitlines())
+
+
+def test_show_of_a_part_counts_only_its_committed_records(cli, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A record whose time is written but whose commit is not (a kill between the two) was shown, and
+    read by open_output, as a snapshot; --resume never counted it."""
+    killed_at_finish(tmp_path, monkeypatch, KeyboardInterrupt())
+    part = tmp_path / "run.nc.part"
+    with netCDF4.Dataset(part, "a") as nc:
+        n = int(nc["committed_records"][...])
+        nc["committed_records"].assignValue(n - 1)
+    with open_output(part) as ds:
+        assert ds.sizes["t"] == n - 1
+    shown = cli("show", "run.nc.part", cwd=tmp_path)
+    assert shown.returncode == 0 and f"  times      {n - 1} snapshots" in shown.stdout, shown.stdout
+    with netCDF4.Dataset(part, "a") as nc:  # a damaged record (checksum mismatch) ends the intact ones too
+        nc["height"][n - 5, 0] = 1.0
+    with open_output(part) as ds:
+        assert ds.sizes["t"] == n - 5
+
+
+SMALL = ("run", "lead-beads", "-o", "r.nc", "--quiet", "--set", "numerics.nx=20", "--set", "numerics.t_end=50")
+
+
+def test_a_symlinked_part_is_never_written_through(cli, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """--overwrite replaces a symbolic link at FILE.part; a plain run and --resume refuse it in one line;
+    the file it points to is never touched, nor through a symbolic link in place of the lock file."""
+    target = tmp_path / "v"
+    target.write_text("data\n")
+    part = tmp_path / "r.nc.part"
+    part.symlink_to("v")
+    cli(*SMALL, cwd=tmp_path).assert_refused("'r.nc.part' is a symbolic link, never written through")
+    assert target.read_text() == "data\n" and part.is_symlink()
+    cli(*SMALL, "--resume", cwd=tmp_path).assert_refused("--resume: 'r.nc.part' is a symbolic link")
+    assert target.read_text() == "data\n" and part.is_symlink()
+    done = cli(*SMALL, "--overwrite", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert target.read_text() == "data\n" and not part.exists() and not part.is_symlink()
+    # an interrupted run's partial file behind the link: --resume would have appended to it through the link
+    killed_at_finish(tmp_path, monkeypatch, KeyboardInterrupt())
+    (tmp_path / "run.nc.part").rename(tmp_path / "elsewhere.part")
+    (tmp_path / "run.nc.part").symlink_to("elsewhere.part")
+    before = (tmp_path / "elsewhere.part").read_bytes()
+    cli(*ARGS, "--resume", cwd=tmp_path).assert_refused("--resume: 'run.nc.part' is a symbolic link")
+    assert (tmp_path / "elsewhere.part").read_bytes() == before and not (tmp_path / "run.nc").exists()
+    lock = tmp_path / ".r2.nc.lock"
+    lock.symlink_to("v")
+    cli(*SMALL[:3], "r2.nc", *SMALL[4:], cwd=tmp_path).assert_refused("is a symbolic link, never written through")
+    assert target.read_text() == "data\n" and lock.is_symlink() and not (tmp_path / "r2.nc").exists()

@@ -257,7 +257,42 @@ def _unresolved(result: dict[str, float], spacing: float) -> bool:
     return not (result["xi"] >= spacing)
 
 
+#: A profile whose range is at most this fraction of its distance extent (a mean slope of 1e-9: a
+#: surface level to the solver's default height tolerance, numerics.atol = 1e-9 m, over a metre) ...
+MIN_RELIEF_SLOPE = 1e-9
+#: ... or at most this fraction of its largest height (a million roundings of a float64 level, whose
+#: last digit is 1.1e-16 of it) has no relief to fit: theta_c comes out as the optimiser's noise
+#: (-1.3e-49 for an all-zero profile) and xi as its start value.
+MIN_RELIEF_LEVEL = 1e-10
+
+
+def _check_finite(h: np.ndarray) -> None:
+    """Refuse (ValueError, one line) a profile with NaN or inf heights (before its dip is looked for)."""
+    bad = int(np.count_nonzero(~np.isfinite(h)))
+    if bad:
+        raise ValueError(
+            f"fit_profile: the profile holds {bad} non-finite height{'s' if bad > 1 else ''} (NaN or inf) of "
+            f"{h.size}; allowed: finite heights"
+        )
+
+
+def _check_relief(x: np.ndarray, y: np.ndarray, start: float) -> None:
+    """Refuse (ValueError, one line) fitted points that have no relief."""
+    relief, span = float(np.ptp(y)), float(np.ptp(x))
+    level = float(np.max(np.abs(y)))
+    floor = max(MIN_RELIEF_SLOPE * span, MIN_RELIEF_LEVEL * level)
+    if not relief > floor:
+        raise ValueError(
+            f"fit_profile: the profile has no relief beyond distance {start:g} m (its heights span {relief:.3g} m "
+            f"over {span:.3g} m, at a level of {level:.3g} m; at least {floor:.3g} m needed: "
+            f"{MIN_RELIEF_SLOPE:g} of the extent or {MIN_RELIEF_LEVEL:g} of the level): a level surface has no "
+            "theta_c or xi to fit"
+        )
+
+
 def _fit_one(d: np.ndarray, h: np.ndarray, exclude: float, form: str, regime: str | None) -> dict[str, Any]:
+    _check_finite(h)
+    _check_relief(d, h, float(d.min()) if d.size else 0.0)  # before the dip: a rim in rounding noise is none
     dip = _dip(d, h)
     origin = dip["dip_extent"]  # beyond a dip the profile is level at the rim: count x from there
     start = max(exclude, origin)
@@ -265,6 +300,7 @@ def _fit_one(d: np.ndarray, h: np.ndarray, exclude: float, form: str, regime: st
     x, y = d[keep] - origin, h[keep]
     if x.size < 4:
         raise ValueError(f"fit_profile: only {x.size} points beyond distance {start:g} m; need at least 4")
+    _check_relief(x, y, start)
     spacing = float(np.median(np.diff(x)))
     if form == "exponential" and regime == "complex":
         raise ValueError(

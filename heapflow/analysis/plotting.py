@@ -32,6 +32,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 
 from ..io import open_output, scene_of, write_atomically
+from ..io.netcdf import NO_SNAPSHOT
 from .fitting import fit_profile, fitted_curve
 from .members import is_sweep, member_scene, members, varied
 from .steady import steady_profile
@@ -343,6 +344,8 @@ def figure_of(ds: xr.Dataset, snapshots: int = 10) -> Figure:
             raise ValueError(f"a fit (heapflow fit -o); plot the file it fitted, {ds.attrs.get('fitted_file', '?')}")
         if "height" not in ds and "steady_shape" not in ds:
             raise ValueError("holds neither steady_shape nor height to plot")
+        if "t" in ds.dims and ds.sizes["t"] == 0:
+            raise ValueError(f"{NO_SNAPSHOT}; nothing to plot")
         return _single(ds, snapshots)
 
 

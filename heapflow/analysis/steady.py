@@ -79,5 +79,69 @@ def steady_profile(scene: Scene) -> xr.Dataset:
 
     grid = CellGrid.from_scene(scene)
     model = steady_model(scene)
-    fields = model.solve(grid.distance)
-    return steady_dataset(scene, grid, model, fields)
+    with np.errstate(all="ignore"):  # an overflow is refused below in one line, not warned about by numpy
+        try:
+            fields = model.solve(grid.distance)
+        except (RuntimeError, ValueError) as exc:  # the numerical profiles' solve_ivp, e.g. at trap_energy = 1e308
+            _refuse_extreme(scene, exc)
+            raise
+        ds = steady_dataset(scene, grid, model, fields)
+    _check_finite(scene, ds)
+    return ds
+
+
+#: A key this many decades from a laboratory heap's scale is named when the numerical profile fails.
+EXTREME_DECADES = 30.0
+
+
+def _refuse_extreme(scene: Scene, exc: Exception) -> None:
+    """Raise SceneError naming the most extreme key when the solve failed on a scene far from any heap's
+    scale (more than :data:`EXTREME_DECADES` from it); return otherwise (the caller re-raises)."""
+    from ..model.validity import LAB_SCALE, extreme_key
+    from ..scene import SceneError
+
+    key, decades = extreme_key(scene, _PROFILE_KEYS)
+    if decades > EXTREME_DECADES:
+        raise SceneError(
+            key,
+            f"got {float(scene.get(key)):g}: the steady profile cannot be computed ({exc}); {key} is the key farthest "
+            f"from a laboratory heap's scale, {decades:.0f} decades from {LAB_SCALE[key]:g}; allowed: a value within "
+            f"{EXTREME_DECADES:g} decades of it",
+        ) from None
+
+
+#: The scene keys the steady profile is computed from.
+_PROFILE_KEYS = (
+    "material.trap_energy",
+    "material.jump_length",
+    "material.gamma",
+    "material.restitution",
+    "material.jump_growth",
+    "source.drop_height",
+    "source.radius",
+    "cell.width",
+)
+
+
+def _check_finite(scene: Scene, ds: xr.Dataset) -> None:
+    """Refuse (SceneError, one line) a steady profile that overflowed float64, naming the scene key
+    farthest, in decades, from a laboratory heap's scale: beyond float64 the closed form (a product of
+    exponentials and the scene's lengths, docs/model.md) has no digits left to give."""
+    from ..model.validity import LAB_SCALE, extreme_key
+    from ..scene import SceneError
+
+    for name, var in ds.data_vars.items():
+        values = np.asarray(var.values, dtype=float)
+        bad = np.flatnonzero(~np.isfinite(values.reshape(-1)))
+        if not bad.size:
+            continue
+        key, decades = extreme_key(scene, _PROFILE_KEYS)
+        where = ""
+        if var.dims == ("x",):
+            where = f" at {float(ds['distance'].values[bad[0]]):.3g} m from the source"
+        raise SceneError(
+            key,
+            f"got {float(scene.get(key)):g}: the steady profile is beyond float64 ({name} "
+            f"{values.reshape(-1)[bad[0]]:g}{where}; {key} is the key farthest from a laboratory heap's scale, "
+            f"{decades:.0f} decades from {LAB_SCALE[key]:g}); allowed: a value whose profile stays finite",
+        )

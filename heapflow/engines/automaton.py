@@ -259,7 +259,11 @@ class AutomatonEngine:
         self.progress = Progress(self.total, "grain", "heapflow automaton")
 
     def restore(
-        self, times: NDArray[np.float64], states: NDArray[np.float64], series: Mapping[str, NDArray[np.float64]]
+        self,
+        times: NDArray[np.float64],
+        states: NDArray[np.float64],
+        series: Mapping[str, NDArray[np.float64]],
+        checkpoint: Mapping[str, NDArray[np.float64]] | None = None,
     ) -> list[Snapshot]:
         raise ResumeError("automaton runs are not resumable; run again")
 

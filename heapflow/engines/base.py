@@ -55,7 +55,10 @@ class Snapshot:
     ``output.variables`` holds); ``state``: the full state a resumable engine continues
     from (``model_state`` in the partial file), else None; ``progress``: how far the run
     is, in :attr:`Progress.unit` (the bar never moves back); ``status``: a short text the
-    progress bar shows beside it (the pde engine's translation residual), or "".
+    progress bar shows beside it (the pde engine's translation residual), or "";
+    ``checkpoint``: the solver's own state at this snapshot (arrays by name), from which
+    :meth:`Engine.restore` continues the run exactly as it would have gone on, or None (the
+    solver has none: a resumed run then starts its solver afresh from ``state``).
     """
 
     t: float
@@ -64,6 +67,7 @@ class Snapshot:
     state: NDArray[np.float64] | None = None
     progress: float = 0.0
     status: str = ""
+    checkpoint: Mapping[str, NDArray[np.float64]] | None = None
 
 
 #: The driver's callback: takes one snapshot (to the sink, the history, the progress bar).
@@ -131,10 +135,15 @@ class Engine(Protocol):
     progress: Progress
 
     def restore(
-        self, times: NDArray[np.float64], states: NDArray[np.float64], series: Mapping[str, NDArray[np.float64]]
+        self,
+        times: NDArray[np.float64],
+        states: NDArray[np.float64],
+        series: Mapping[str, NDArray[np.float64]],
+        checkpoint: Mapping[str, NDArray[np.float64]] | None = None,
     ) -> list[Snapshot]:
         """Take the snapshots of an interrupted run (times, states and the stored time series of
-        :data:`heapflow.io.TIME_SERIES` it has); return them for the history.
+        :data:`heapflow.io.TIME_SERIES` it has, and the solver's :attr:`Snapshot.checkpoint` at the
+        last of them if one was kept); return them for the history.
 
         :meth:`run` then continues after the last one.  Raises :class:`ResumeError` when
         there is nothing left to compute.

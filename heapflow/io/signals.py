@@ -4,7 +4,7 @@
   stopped by ``kill`` ends like one stopped by Ctrl-C (the driver keeps its partial file).
 * :func:`deferred_interrupts`: within the block Ctrl-C and SIGTERM are held and acted on
   afterwards, so a KeyboardInterrupt never lands inside the netCDF library halfway
-  through a record or a file's header.
+  through a record or a file's header; :func:`held_interrupts` holds them and says which came.
 
 Signal handlers can only be set in the main thread; elsewhere (a dask worker's thread)
 both blocks change nothing.
@@ -18,7 +18,7 @@ import threading
 from collections.abc import Callable, Iterator
 from typing import Any
 
-__all__ = ["deferred_interrupts", "sigterm_as_interrupt"]
+__all__ = ["deferred_interrupts", "held_interrupts", "sigterm_as_interrupt"]
 
 Handler = Callable[[int, Any], None]
 
@@ -50,10 +50,18 @@ def sigterm_as_interrupt() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def deferred_interrupts() -> Iterator[None]:
-    """Hold Ctrl-C and SIGTERM while the block runs; raise KeyboardInterrupt after it if one came."""
+def held_interrupts() -> Iterator[list[int]]:
+    """Hold Ctrl-C and SIGTERM while the block runs; yield the list of the signals that came, for the
+    block's caller to act on (also when the block raised)."""
     caught: list[int] = []
     with _handlers(lambda signum, frame: caught.append(signum), signal.SIGINT, signal.SIGTERM):
+        yield caught
+
+
+@contextlib.contextmanager
+def deferred_interrupts() -> Iterator[None]:
+    """Hold Ctrl-C and SIGTERM while the block runs; raise KeyboardInterrupt after it if one came."""
+    with held_interrupts() as caught:
         yield
     if caught:
         raise KeyboardInterrupt

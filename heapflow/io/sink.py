@@ -2,24 +2,36 @@
 
 from __future__ import annotations
 
+import math
 import os
+import time
 import warnings
-import zlib
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import xarray as xr
 
+from .faults import fault_point
 from .netcdf import (
+    BOOKKEEPING,
+    CHECKSUM,
+    COMMITTED,
+    MODEL_STATE,
     OutputFileError,
+    OutputWriteError,
     annotate,
-    complete_records,
     declared_attributes,
     file_mode,
+    fsync_folder,
+    intact_records,
     output_exists,
     output_folder,
+    padded_reason,
     partial_path,
+    record_checksum,
+    stop_reason_of,
     stray_temporaries,
     temporary_beside,
     write_netcdf,
@@ -29,7 +41,7 @@ from .signals import deferred_interrupts
 if TYPE_CHECKING:
     from ..model.grid import CellGrid
 
-__all__ = ["TIME_SERIES", "PartialFileWarning", "SnapshotFile", "SnapshotMemory", "finish_run"]
+__all__ = ["TIME_SERIES", "PartialFileWarning", "ResumeNotice", "SnapshotFile", "SnapshotMemory", "finish_run"]
 
 # --------------------------------------------------------------------------
 # time series: snapshots streamed during a run
@@ -38,14 +50,9 @@ __all__ = ["TIME_SERIES", "PartialFileWarning", "SnapshotFile", "SnapshotMemory"
 #: Output variables that are time series of one value (the rest are fields on x).
 TIME_SERIES = ("drop_height", "outflow", "cumulative_outflow")
 
-
-#: The partial file's bookkeeping, never in the final file: the state to resume from, each record's
-#: checksum (crc32 of its time and values, written with them) and the count of committed records
-#: (a scalar, written and synced after the record's time: the commit).
-MODEL_STATE = "model_state"
-CHECKSUM = "record_checksum"
-COMMITTED = "committed_records"
-BOOKKEEPING = (MODEL_STATE, CHECKSUM, COMMITTED)
+#: Wall-clock seconds between two solver checkpoints written beside the partial file (the first is
+#: written at once): a resumed run recomputes at most this much, the same numbers bit for bit.
+CHECKPOINT_SECONDS = 1.0
 
 #: What netCDF4 raises when a write fails (a full disk, a file size limit, an I/O error).
 WRITE_ERRORS = (OSError, RuntimeError)
@@ -53,6 +60,11 @@ WRITE_ERRORS = (OSError, RuntimeError)
 
 class PartialFileWarning(UserWarning):
     """A partial file whose last committed snapshots do not read back intact: resumed before them."""
+
+
+class ResumeNotice(UserWarning):
+    """What ``--resume`` found instead of an interrupted run: nothing (the run starts from t = 0), or
+    the run finished already (its file is returned as it is)."""
 
 
 def _resume_error(message: str) -> OutputFileError:
@@ -71,6 +83,12 @@ class SnapshotFile:
     writes the final netCDF4 file under ``FILE`` (atomically, by rename) and removes
     the partial one; :meth:`abandon` records why the run stopped early and keeps it.
     """
+
+    #: The solver checkpoint read by :meth:`reopen` (the engine's arrays at the last kept record), else None.
+    checkpoint: dict[str, np.ndarray] | None
+    _pending: tuple[int, float, float, Mapping[str, np.ndarray]] | None  # (record, checksum, t, arrays)
+    _written_at: float
+    _checkpoints_written: int
 
     def __init__(
         self,
@@ -103,10 +121,18 @@ class SnapshotFile:
         import netCDF4
 
         _remove_stray_temporaries(self.path)
+        if self.part.is_symlink() and not overwrite:
+            raise OutputFileError.naming(
+                lambda option: (
+                    f"output {str(self.path)!r}: {str(self.part)!r} is a symbolic link, never written through; "
+                    f"remove it, or pass {option('overwrite')} to replace the link"
+                )
+            )
         if not overwrite:
             if self.path.exists():
                 if _is_leftover(self.path, attrs.get("scene")):
                     self.part.unlink(missing_ok=True)  # the finished run's own partial file
+                    checkpoint_path(self.path).unlink(missing_ok=True)
                 raise output_exists(self.path)
             if self.part.exists() and not _holds_no_snapshot(self.part):
                 raise OutputFileError.naming(
@@ -147,20 +173,29 @@ class SnapshotFile:
         committed = nc.createVariable(COMMITTED, "i4", (), fill_value=False)
         committed.long_name = "number of leading records completely written"
         committed.assignValue(0)
-        nc.setncatts({**attrs, "stop_reason": "running"})
+        # stop_reason keeps its reserved length: abandon() rewrites it in place, never growing the header
+        nc.setncatts({**attrs, "stop_reason": padded_reason("running")})
+        self.fd: int | None = None
         try:
             nc.sync()
+            self.fd = os.open(tmp, os.O_RDONLY)  # the inode's: it stays valid across the rename
+            os.fsync(self.fd)
             os.chmod(tmp, file_mode())
-            os.replace(tmp, self.part)
+            os.replace(tmp, self.part)  # a symbolic link there (--overwrite) is replaced, not written through
         except WRITE_ERRORS as exc:
             nc.close()
+            self._close_fd()
             tmp.unlink(missing_ok=True)
             raise OutputFileError(f"output {str(self.path)!r}: cannot be written ({_first_line(exc)})") from None
+        checkpoint_path(self.path).unlink(missing_ok=True)  # an older run's, of no record of this one
+        fsync_folder(self.path.parent if str(self.path.parent) else Path("."))
+        fault_point("part-created")
         self.names = names
         self.with_state = state_shape is not None
         self.checked = True
         self.broken = False
         self.count = 0
+        self._checkpoints_begin()
 
     @classmethod
     def reopen(
@@ -175,8 +210,10 @@ class SnapshotFile:
         self = cls.__new__(cls)
         self.path = Path(path)
         self.part = partial_path(self.path)
+        self.fd = None
         self.lock = _acquire(self.path)
         try:
+            _remove_stray_temporaries(self.path)
             return self._reopen(scene_toml, state_shape)
         except BaseException:
             self.release()
@@ -185,9 +222,14 @@ class SnapshotFile:
     def _reopen(self, scene_toml: str, state_shape: tuple[int, int] | None) -> SnapshotFile:
         import netCDF4
 
-        _remove_stray_temporaries(self.path)
+        if self.part.is_symlink():
+            raise _resume_error(
+                f"{str(self.part)!r} is a symbolic link, never written through; "
+                "move the partial file it points to in its place"
+            )
         if self.path.is_file() and self.part.is_file() and _is_leftover(self.path, scene_toml):
             self.part.unlink(missing_ok=True)
+            checkpoint_path(self.path).unlink(missing_ok=True)
             raise _resume_error(
                 f"{str(self.path)!r} is a finished run; there is nothing to resume "
                 f"(removed the leftover {str(self.part)!r})"
@@ -202,6 +244,11 @@ class SnapshotFile:
             raise _resume_error(f"{str(self.part)!r} is not a readable netCDF file ({_first_line(exc)})") from None
         nc = self.nc
         nc.set_auto_mask(False)
+        try:
+            self.fd = os.open(self.part, os.O_RDONLY)  # to fsync each commit (:meth:`append`)
+        except OSError as exc:
+            nc.close()
+            raise _resume_error(f"{str(self.part)!r} cannot be opened ({_first_line(exc)})") from None
         if "scene" not in nc.ncattrs() or MODEL_STATE not in nc.variables or "t" not in nc.variables:
             nc.close()
             raise _resume_error(f"{str(self.part)!r} is not a partial heapflow run")
@@ -238,6 +285,11 @@ class SnapshotFile:
                 stacklevel=3,
             )
         self.count = good  # later records were cut short or are damaged; they get overwritten
+        self._checkpoints_begin()
+        if self.checked and good:
+            found = _read_checkpoint(self.path, nc, good)
+            if found is not None:  # resumed from the checkpoint's record: the rest is recomputed as it was
+                self.count, self.checkpoint = found
         return self
 
     @classmethod
@@ -248,13 +300,44 @@ class SnapshotFile:
         grid: CellGrid,
         names: tuple[str, ...],
         state_shape: tuple[int, int] | None,
-    ) -> SnapshotFile:
-        """The sink of ``--resume``: the interrupted run's partial file reopened, or a new one when that
-        holds no snapshot (nothing is lost by starting over)."""
-        part = partial_path(Path(path))
-        if part.is_file() and not Path(path).exists() and _holds_no_snapshot(part, attrs.get("scene")):
-            return cls(path, attrs, grid, names, state_shape, overwrite=True)
-        return cls.reopen(path, attrs["scene"], state_shape)
+    ) -> SnapshotFile | None:
+        """The sink of ``--resume``, so that it alone ends any interrupted run: the interrupted run's
+        partial file reopened; a new one when there is none and no ``FILE`` either (killed before
+        the partial file was made) or it holds no snapshot (nothing is lost by starting over), with a
+        :class:`ResumeNotice` for the first; None when ``FILE`` is a finished run of this scene (killed
+        after its final rename: a leftover partial file is removed), with a :class:`ResumeNotice`."""
+        self = cls.__new__(cls)
+        self.path = Path(path)
+        self.part = partial_path(self.path)
+        self.fd = None
+        output_folder(self.path)
+        self.lock = _acquire(self.path)
+        scene_toml = attrs["scene"]
+        try:
+            _remove_stray_temporaries(self.path)
+            if self.part.is_symlink():
+                return self._reopen(scene_toml, state_shape)  # refused in one line
+            if self.path.is_file() and _is_finished(self.path, scene_toml):
+                left = self.part.is_file()
+                self.part.unlink(missing_ok=True)
+                checkpoint_path(self.path).unlink(missing_ok=True)
+                notice = f"{str(self.path)!r} is a finished run; nothing to resume"
+                if left:
+                    notice += f" (removed the leftover {str(self.part)!r})"
+                warnings.warn(notice, ResumeNotice, stacklevel=3)
+                self.release()
+                return None
+            if not self.part.exists() and not self.path.exists():
+                warnings.warn(f"nothing to resume at {str(self.part)!r}: starting the run", ResumeNotice, stacklevel=3)
+                self._create(attrs, grid, names, state_shape, overwrite=True)
+                return self
+            if self.part.is_file() and not self.path.exists() and _holds_no_snapshot(self.part, scene_toml):
+                self._create(attrs, grid, names, state_shape, overwrite=True)
+                return self
+            return self._reopen(scene_toml, state_shape)
+        except BaseException:
+            self.release()
+            raise
 
     def records(self) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """The times, model states and time series of the records resumed from (validated by reopen)."""
@@ -276,8 +359,32 @@ class SnapshotFile:
         var.setncatts(declared_attributes(name))
         return var
 
-    def append(self, t: float, fields: dict[str, np.ndarray], state: np.ndarray | None = None) -> None:
-        """Write one record: its fields, state and checksum, then its time, then the commit (each synced)."""
+    def _fsync(self) -> None:
+        """Flush what netCDF handed the OS to the disk (any descriptor of the file's inode will do)."""
+        if self.fd is not None:
+            os.fsync(self.fd)
+
+    def _close_fd(self) -> None:
+        fd, self.fd = getattr(self, "fd", None), None
+        if fd is not None:
+            try:
+                os.close(fd)
+            except OSError:  # pragma: no cover - closed already
+                pass
+
+    def append(
+        self,
+        t: float,
+        fields: dict[str, np.ndarray],
+        state: np.ndarray | None = None,
+        checkpoint: Mapping[str, np.ndarray] | None = None,
+    ) -> None:
+        """Write one record: its fields, state and checksum, then its time, then the commit (each synced,
+        the time and the commit fsynced).
+
+        ``checkpoint``: the solver's state at this record (the engine's, from which a resumed run goes on
+        exactly as this one), kept and written beside the file (:func:`checkpoint_path`) at once if
+        none was written for :data:`CHECKPOINT_SECONDS`, else at the next record or :meth:`abandon`."""
         k = self.count
         with deferred_interrupts():
             try:
@@ -288,18 +395,56 @@ class SnapshotFile:
                 if self.with_state and state is not None:
                     self.nc[MODEL_STATE][k, ...] = state
                     values.append(state)
+                checksum = _checksum(t, values)
                 if self.checked:
-                    self.nc[CHECKSUM][k] = _checksum(t, values)
+                    self.nc[CHECKSUM][k] = checksum
                 self.nc.sync()  # the fields are on disk before their time is written...
                 self.nc["t"][k] = t
                 self.nc.sync()  # ...and the time before the commit, whenever the process dies
+                self._fsync()  # (sync hands them to the OS; fsync to the disk, against a power cut)
+                fault_point("record-uncommitted", k)
                 if self.checked:
                     self.nc[COMMITTED].assignValue(k + 1)
                     self.nc.sync()
+                    self._fsync()  # the commit durable before the run goes on
             except WRITE_ERRORS as exc:
                 self.broken = True
                 raise OutputFileError(f"output {str(self.part)!r}: cannot be written ({_first_line(exc)})") from None
             self.count += 1
+            if checkpoint is not None and self.checked:
+                self._pending = (k, checksum, float(t), checkpoint)
+                if time.monotonic() - self._written_at >= CHECKPOINT_SECONDS:
+                    self._write_checkpoint()
+
+    def _checkpoints_begin(self) -> None:
+        self.checkpoint = None
+        self._pending = None
+        self._written_at = -math.inf
+        self._checkpoints_written = 0
+
+    def _write_checkpoint(self) -> None:
+        """Write the pending checkpoint beside the file, atomically; a failure (a full disk) leaves the
+        one before, from which a resume recomputes a little more."""
+        if self._pending is None:
+            return
+        k, checksum, t, arrays = self._pending
+        stored = {f"{SOLVER_PREFIX}{name}": np.asarray(value) for name, value in arrays.items()}
+
+        savez: Any = np.savez  # (its annotations take the arrays' names for its own keywords)
+        tmp = temporary_beside(self.path)  # a stray the next run removes, like the final file's
+        try:
+            with open(tmp, "wb") as out:
+                savez(out, record=np.int64(k), record_checksum=np.float64(checksum), t=np.float64(t), **stored)
+                out.flush()
+                os.fsync(out.fileno())
+            fault_point("checkpoint-written", self._checkpoints_written)
+            os.replace(tmp, checkpoint_path(self.path))  # complete or not there: the one before stays
+        except WRITE_ERRORS:
+            tmp.unlink(missing_ok=True)
+            return
+        self._pending = None
+        self._written_at = time.monotonic()
+        self._checkpoints_written += 1
 
     def finish(self, derived: dict[str, tuple[tuple[str, ...], Any]], attrs: dict[str, str]) -> Path:
         """Write the final file: the partial file's records with the derived variables ``name -> (dims,
@@ -325,6 +470,8 @@ class SnapshotFile:
             raise OutputFileError(
                 f"output {str(self.path)!r}: cannot read {str(self.part)!r} ({_first_line(exc)})"
             ) from None
+        if "stop_reason" in ds.attrs:  # the partial file's, padded to its reserved length
+            ds.attrs["stop_reason"] = stop_reason_of(ds.attrs["stop_reason"])
         keep = {"t", "x", "distance", *self.names}
         ds = ds.drop_vars([name for name in ds.variables if name not in keep])  # bookkeeping, older results
         for name, (dims, values) in derived.items():
@@ -334,25 +481,41 @@ class SnapshotFile:
         try:
             write_netcdf(ds, self.path)
         except WRITE_ERRORS as exc:
-            kept, cause = str(self.part), _first_line(exc)
+            kept, cause = str(self.part), exc.cause if isinstance(exc, OutputWriteError) else _first_line(exc)
             raise OutputFileError.naming(
                 lambda option: (
                     f"output {str(self.path)!r}: cannot be written ({cause}); the snapshots are kept "
                     f"in {kept!r}: make room and continue with {option('resume')}"
                 )
             ) from None
+        fault_point("renamed")
         self.part.unlink(missing_ok=True)
+        checkpoint_path(self.path).unlink(missing_ok=True)
+        fsync_folder(self.path.parent if str(self.path.parent) else Path("."))
         return self.path
 
     def abandon(self, reason: str) -> Path:
-        """Record why the run stopped early; keep the partial file for --resume."""
+        """Record why the run stopped early; keep the partial file for --resume.
+
+        The reason is written over the reserved ``stop_reason`` (:func:`~heapflow.io.netcdf.padded_reason`):
+        the same number of bytes in place, so the header never grows and no record moves; a kill
+        meanwhile leaves the records as they were."""
         with deferred_interrupts():
+            if not self.broken:
+                self._write_checkpoint()  # the last record's: a resume goes on from it exactly
             if self.nc.isopen():
                 try:
                     if not self.broken:
-                        self.nc.setncatts({"stop_reason": reason})
+                        self.nc.setncatts({"stop_reason": padded_reason(stop_reason_of(reason))})
+                        fault_point("abandon")
                 finally:
                     self.close()
+                if not self.broken:
+                    try:
+                        self._fsync()
+                    except OSError:
+                        pass  # the reason is a courtesy; the records were fsynced when committed
+        self._close_fd()
         self.release()
         return self.part
 
@@ -362,6 +525,7 @@ class SnapshotFile:
         if lock is not None:
             self.lock = None
             _release(self.path, lock)
+        self._close_fd()
 
     def close(self) -> None:
         """Close the partial file; a failure to (a full disk) leaves what was committed before."""
@@ -400,7 +564,13 @@ class SnapshotMemory:
         self.values: dict[str, list[np.ndarray]] = {name: [] for name in names}
         self.count = 0
 
-    def append(self, t: float, fields: dict[str, np.ndarray], state: np.ndarray | None = None) -> None:
+    def append(
+        self,
+        t: float,
+        fields: dict[str, np.ndarray],
+        state: np.ndarray | None = None,
+        checkpoint: Mapping[str, np.ndarray] | None = None,
+    ) -> None:
         self.times.append(float(t))
         for name in self.names:
             self.values[name].append(np.array(fields[name], dtype=float))
@@ -438,8 +608,12 @@ def _acquire(path: Path) -> int:
     import fcntl
 
     lock = lock_path(path)
+    if lock.is_symlink():
+        raise OutputFileError(
+            f"output {str(path)!r}: its lock file {str(lock)!r} is a symbolic link, never written through; remove it"
+        )
     try:
-        fd = os.open(lock, os.O_RDWR | os.O_CREAT, file_mode())
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), file_mode())
     except OSError as exc:
         raise OutputFileError(f"output {str(path)!r}: cannot be locked ({_first_line(exc)})") from None
     try:
@@ -476,31 +650,9 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-def _checksum(t: float, values: list[Any]) -> float:
-    """crc32 of a record's time and values as float64 (exact in a netCDF double)."""
-    crc = zlib.crc32(np.asarray(t, dtype="<f8").tobytes())
-    for value in values:
-        crc = zlib.crc32(np.ascontiguousarray(value, dtype="<f8").tobytes(), crc)
-    return float(crc)
-
-
-def _good_records(nc: Any) -> tuple[int, int]:
-    """``(good, claimed)``: how many leading records read back intact, and how many the file says it
-    committed.  A file of an older heapflow (no checksum) counts by its times (:func:`complete_records`)."""
-    times = np.asarray(nc["t"][:], dtype=float)
-    n = complete_records(times)
-    if CHECKSUM not in nc.variables or COMMITTED not in nc.variables:
-        return n, n
-    claimed = int(np.asarray(nc[COMMITTED][...]))
-    claimed = max(0, min(claimed, times.size))
-    n = min(n, claimed)
-    covers = str(nc[CHECKSUM].getncattr("covers")).split()
-    sums = np.asarray(nc[CHECKSUM][:n], dtype=float)
-    data = [np.asarray(nc[name][:n], dtype=float) for name in covers[1:]]
-    for k in range(n):
-        if _checksum(times[k], [values[k] for values in data]) != sums[k]:
-            return k, claimed
-    return n, claimed
+#: The record helpers of :mod:`heapflow.io.netcdf`, under the names the write path has used.
+_checksum = record_checksum
+_good_records = intact_records
 
 
 def _holds_no_snapshot(part: Path, scene_toml: str | None = None) -> bool:
@@ -526,9 +678,14 @@ def _holds_no_snapshot(part: Path, scene_toml: str | None = None) -> bool:
 def _is_leftover(path: Path, scene_toml: str | None) -> bool:
     """True when ``path`` is a finished run of this scene, so that its partial file is a leftover of
     the finish (killed between the rename of the final file and the removal of the partial one)."""
+    return partial_path(path).is_file() and _is_finished(path, scene_toml)
+
+
+def _is_finished(path: Path, scene_toml: str | None) -> bool:
+    """True when ``path`` is a finished run (heapflow's ``run`` product, no model state) of this scene."""
     import netCDF4
 
-    if scene_toml is None or not partial_path(path).is_file():
+    if scene_toml is None:
         return False
     try:
         with netCDF4.Dataset(path) as nc:
@@ -542,6 +699,41 @@ def _is_leftover(path: Path, scene_toml: str | None) -> bool:
             )
     except Exception:  # not a finished heapflow file: not ours to judge
         return False
+
+
+#: The prefix of the solver's arrays in a checkpoint file (beside its record, checksum and time).
+SOLVER_PREFIX = "solver."
+
+
+def checkpoint_path(path: Path) -> Path:
+    """The hidden solver checkpoint of the output ``path``: ``.FILE.checkpoint`` beside it (an
+    uncompressed ``.npz``), replaced atomically as a run goes on and removed when it is finished."""
+    return path.with_name(f".{path.name[:200]}.checkpoint")
+
+
+def _read_checkpoint(path: Path, nc: Any, good: int) -> tuple[int, dict[str, np.ndarray]] | None:
+    """``(count, arrays)``: the records to keep and the solver's arrays, when the checkpoint beside
+    ``path`` belongs to one of the ``good`` intact records of ``nc`` (its index, time and checksum);
+    None when there is none or it does not (a resume then goes on from the last record's state)."""
+    where = checkpoint_path(path)
+    if not where.is_file() or where.is_symlink():
+        return None
+    try:
+        with np.load(where, allow_pickle=False) as stored:
+            k = int(stored["record"])
+            checksum, t = float(stored["record_checksum"]), float(stored["t"])
+            arrays = {
+                name[len(SOLVER_PREFIX) :]: np.array(stored[name])
+                for name in stored.files
+                if name.startswith(SOLVER_PREFIX)
+            }
+    except Exception:  # unreadable or of another format: not a checkpoint to trust
+        return None
+    if not 0 <= k < good or not arrays:
+        return None
+    if float(nc[CHECKSUM][k]) != checksum or float(nc["t"][k]) != t:
+        return None
+    return k + 1, arrays
 
 
 def _remove_stray_temporaries(path: Path) -> None:

@@ -121,7 +121,8 @@ class _Impl(CompileResultCacheImpl):
 class DiskCache(FunctionCache):
     """numba's function cache: the directory looked up at each load and save, the stamp fixed at definition.
 
-    An unreadable or unwritable directory is a miss: the function is compiled in memory.
+    An unreadable or unwritable directory is a miss: the function is compiled in memory; a damaged
+    entry (its index or data cut short) is a miss too, and is written again.
     """
 
     _impl_class = _Impl
@@ -153,8 +154,14 @@ class DiskCache(FunctionCache):
             return None
         try:
             cache_file = self._file()
+        except OSError:
+            return None
+        try:
             data = cache_file.load(self._index_key(sig, target_context.codegen()))
         except OSError:
+            return None
+        except Exception:  # an entry cut short or damaged (a power cut while it was written): a miss
+            self._forget(cache_file)
             return None
         if data is None:
             return None
@@ -165,7 +172,19 @@ class DiskCache(FunctionCache):
                 os.utime(path)
             except OSError:
                 pass
-        return self._impl.rebuild(target_context, data)
+        try:
+            return self._impl.rebuild(target_context, data)
+        except Exception:  # a damaged entry that unpickled: a miss, compiled again
+            self._forget(cache_file)
+            return None
+
+    @staticmethod
+    def _forget(cache_file: IndexDataCacheFile) -> None:
+        """Remove the index of a damaged entry, so that the function compiled again is saved anew."""
+        try:
+            os.unlink(cache_file._index_path)
+        except (OSError, AttributeError):
+            pass
 
     def _save_overload(self, sig: Any, data: Any) -> None:
         if not self._enabled or not self._impl.check_cachable(data):

@@ -34,10 +34,15 @@ if TYPE_CHECKING:
     from ..scene import Scene
 
 __all__ = [
+    "LAB_SCALE",
     "MAX_JUMP_FRACTION",
+    "MIN_RELIEF_OVER_MOBILITY",
     "ModelValidityWarning",
+    "closed_form_validity",
+    "extreme_key",
     "first_jump",
     "jump_law_validity",
+    "mobility_offset",
     "validity_attributes",
     "wall_distance",
 ]
@@ -86,8 +91,99 @@ def jump_law_validity(scene: Scene) -> str | None:
     )
 
 
+#: The closed form is the transient run's reference (``deviation_from_analytic``) only where its relief
+#: in the cell is at least this many times the finite mobility's own offset of the surface: below,
+#: the mobility alone makes a deviation above 1 / MIN_RELIEF_OVER_MOBILITY = 0.1 of the relief.
+MIN_RELIEF_OVER_MOBILITY = 10.0
+
+
+def mobility_offset(scene: Scene) -> float:
+    """How far (m) the finite mobility D moves the steady surface at the wall from the critical state's:
+    the flux on one side, ``q`` (W/2 for a centre pour, W for a side pour), falls linearly from the
+    source to the wall, and the slope exceeds the critical one by ``q(x) / D``, so the surface moves by
+    ``q L / (2 D)`` (the lead scene's ``W L / (4 D)`` = 2.5e-5 m)."""
+    flux = scene.source.flux / 2 if scene.source.position == "center" else scene.source.flux
+    return float(flux * wall_distance(scene) / (2 * scene.dynamics.mobility))
+
+
+def closed_form_validity(scene: Scene) -> str | None:
+    """One line saying that the closed form is no reference for the scene's transient run, or None.
+
+    A small Gamma slows the closure: the slope variable relaxes to gamma_inf over the slow decay length
+    ``xi_+ = -delta / lambda_+ ~ (1 - r) delta / (r Gamma)`` (docs/model.md), so where xi_+ is many
+    times the distance L from the source to the wall the slope stays far below theta_c in the cell,
+    and the closed form's relief there shrinks with Gamma (3.4e-12 m at Gamma = 1e-12 for the lead
+    scene, where xi_+ = 2e9 m).  The transient model's steady shape then is the finite mobility's
+    (:func:`mobility_offset`, 2.5e-5 m), and ``deviation_from_analytic``, relative to the closed
+    form's relief, is large (4.6e6) though the run is right (``deviation_from_finite_mobility``,
+    5e-5).  Judged for a point source and constant jumps (the closed form's scenes).
+    """
+    if scene.material.jump_law != "constant" or scene.source.radius > 0:
+        return None
+    import numpy as np
+
+    from .grid import CellGrid
+    from .steady import SteadyModel
+
+    model = SteadyModel.from_scene(scene)
+    reach = wall_distance(scene)
+    try:
+        with np.errstate(all="ignore"):  # on the cells, as the steady profile and the run's reference
+            height = model.solve(CellGrid.from_scene(scene).distance)["height"]
+            relief, offset = float(np.ptp(height)), mobility_offset(scene)
+    except (OverflowError, ZeroDivisionError, FloatingPointError):  # beyond float64: judged elsewhere
+        return None
+    if not (np.isfinite(relief) and np.isfinite(offset) and relief < MIN_RELIEF_OVER_MOBILITY * offset):
+        return None
+    slow = ""
+    if model.xi_plus > reach:  # the usual cause: a small Gamma
+        slow = (
+            f"; its slow decay length xi_+ = {model.xi_plus:.3g} m is {model.xi_plus / reach:.3g} times the "
+            f"{reach:.3g} m from the source to the wall (material.gamma = {scene.material.gamma:g}): the slope stays "
+            "below theta_c in the cell"
+        )
+    return (
+        f"the closed form is no reference for this scene's run: its relief in the cell, {relief:.3g} m, is below "
+        f"{MIN_RELIEF_OVER_MOBILITY:g} times the {offset:.3g} m by which the finite mobility (dynamics.mobility = "
+        f"{scene.dynamics.mobility:g} m2 s-1) moves the surface{slow}; deviation_from_analytic measures the "
+        "mobility, deviation_from_finite_mobility the run"
+    )
+
+
+#: The scale of a laboratory heap (the built-in scenes' order of magnitude) of the keys the models
+#: are computed from: what :func:`extreme_key` measures a value against.
+LAB_SCALE = {
+    "material.trap_energy": 1e-2,
+    "material.jump_length": 1e-2,
+    "material.gamma": 1.0,
+    "material.restitution": 0.5,
+    "material.jump_growth": 1.0,
+    "source.drop_height": 1e-2,
+    "source.flux": 1e-5,
+    "source.radius": 1e-2,
+    "cell.width": 1e-2,
+    "dynamics.mobility": 1e-2,
+    "dynamics.grain_speed": 0.5,
+    "numerics.flux_smoothing": 1e-4,
+}
+
+
+def extreme_key(scene: Scene, keys: tuple[str, ...] = tuple(LAB_SCALE)) -> tuple[str, float]:
+    """The key of ``keys`` farthest from :data:`LAB_SCALE`, in decades, and that distance: the one to
+    name when a model overflows float64 (a value of 0 counts as none)."""
+    import math
+
+    def decades(key: str) -> float:
+        value = abs(float(scene.get(key)))
+        return abs(math.log10(value / LAB_SCALE[key])) if value > 0 else 0.0
+
+    key = max(keys, key=decades)
+    return key, decades(key)
+
+
 def validity_attributes(scene: Scene, stacklevel: int = 2, unless_called_from: str | None = None) -> dict[str, str]:
-    """``{"warnings": text}`` for a file's global attributes when :func:`jump_law_validity` objects
+    """``{"warnings": text}`` for a file's global attributes when :func:`jump_law_validity` or
+    :func:`closed_form_validity` objects (both: joined by "; ")
     (issuing the text as a :class:`ModelValidityWarning` too), else ``{}``.
 
     ``stacklevel`` counts from the caller of this function, as for :func:`warnings.warn`.  With
@@ -95,9 +191,10 @@ def validity_attributes(scene: Scene, stacklevel: int = 2, unless_called_from: s
     function of that module is on the call stack: a run, which has warned already, computes the
     steady profile of its own scene.
     """
-    text = jump_law_validity(scene)
-    if text is None:
+    found = [why for why in (jump_law_validity(scene), closed_form_validity(scene)) if why]
+    if not found:
         return {}
+    text = "; ".join(found)
     if unless_called_from is None or not _on_stack(unless_called_from):
         warnings.warn(text, ModelValidityWarning, stacklevel=stacklevel + 1)
     return {"warnings": text}

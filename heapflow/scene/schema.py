@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 __all__ = [
+    "MAX_TEXT_CHARS",
     "METADATA_KEY",
     "KeyInfo",
     "KeySpec",
@@ -188,13 +189,21 @@ def choice(description: str) -> Metadata:
     return {METADATA_KEY: KeyInfo("", description)}
 
 
-def _any(value: Any) -> bool:
-    return True
+#: The longest value of a free-text key (``title``, ``description``), in characters.  The scene, with
+#: its text, goes into every output file's ``scene`` attribute (and every member file of a sweep), and
+#: the size guard (``output.max_bytes``) counts the snapshots, not the text: a 50 MB description made
+#: a 50 MB file it never counted.  Ten thousand characters are some three pages, far more than a
+#: description of where a scene's numbers come from needs (the built-in scenes' are under 200).
+MAX_TEXT_CHARS = 10_000
+
+
+def _short(value: Any) -> bool:
+    return len(value) <= MAX_TEXT_CHARS
 
 
 def text(description: str) -> Metadata:
-    """Metadata of a free-text ``str`` key."""
-    return {METADATA_KEY: KeyInfo("", description, "a string", _any)}
+    """Metadata of a free-text ``str`` key: at most :data:`MAX_TEXT_CHARS` characters."""
+    return {METADATA_KEY: KeyInfo("", description, f"a string of at most {MAX_TEXT_CHARS} characters", _short)}
 
 
 def names(
@@ -305,6 +314,8 @@ def check_value(key: str, spec: KeySpec, value: Any) -> Any:
         if not isinstance(value, str):
             raise refuse()
         value = str(value)
+        if len(value) > SHOWN_CHARS and not _ok(spec, value):  # the message shows only its start
+            raise refuse(f" (a string of {len(value)} characters)")
     elif spec.kind == "list[str]":
         if not isinstance(value, (list, tuple)):
             raise refuse()

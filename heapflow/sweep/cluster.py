@@ -8,6 +8,7 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from ..io.signals import deferred_interrupts, held_interrupts
 from .member import MemberResult, run_member, solve_chain
 from .plan import Member, SweepError, chains
 from .store import (
@@ -23,6 +24,11 @@ if TYPE_CHECKING:
 #: (and the progress bar moves), each long enough that most members start from a neighbour's state.
 CHUNKS_PER_WORKER = 4
 
+#: Set in the environment a local cluster's worker processes inherit: ``import heapflow`` in such a
+#: spawned process makes it ignore Ctrl-C (heapflow/__init__.py), which its parent handles by closing
+#: the cluster in order (a terminal's Ctrl-C reaches the whole process group).
+WORKER_ENV = "HEAPFLOW_SWEEP_WORKER"
+
 
 def connect(workers: int | None, scheduler: str | None, n_members: int) -> tuple[Client, Any]:
     from distributed import Client, LocalCluster
@@ -33,7 +39,30 @@ def connect(workers: int | None, scheduler: str | None, n_members: int) -> tuple
         except (OSError, ValueError, TypeError) as exc:
             raise SweepError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
     n = workers if workers is not None else max(1, min(os.cpu_count() or 1, n_members))
-    cluster = LocalCluster(
+    os.environ[WORKER_ENV] = "1"  # the workers spawned now and any the nanny restarts later
+    cluster: Any = None
+    client: Any = None
+    # Ctrl-C held while the cluster starts: a LocalCluster cut halfway is left to distributed's atexit
+    # hook, which prints a traceback ("AssertionError: Status.init") as the process exits.  A start
+    # that fails meanwhile ("Nanny failed to start": the terminal's Ctrl-C reached a starting worker
+    # process too) is the interrupt's doing, and ends as one.
+    with held_interrupts() as caught:
+        try:
+            cluster = _local_cluster(LocalCluster, n)
+            client = Client(cluster)
+        except BaseException:
+            shut_down(client, cluster)
+            if caught:
+                raise KeyboardInterrupt from None
+            raise
+    if caught:
+        shut_down(client, cluster)
+        raise KeyboardInterrupt
+    return client, cluster
+
+
+def _local_cluster(local_cluster: Any, n: int) -> Any:
+    return local_cluster(
         n_workers=n,
         threads_per_worker=1,
         processes=True,
@@ -46,11 +75,21 @@ def connect(workers: int | None, scheduler: str | None, n_members: int) -> tuple
         # gone and log an ERROR with a traceback, which is noise, not a result (seen in CI)
         silence_logs=logging.CRITICAL,
     )
-    try:
-        return Client(cluster), cluster
-    except BaseException:
-        cluster.close()
-        raise
+
+
+def shut_down(client: Any, cluster: Any) -> None:
+    """Close the client, then the cluster (None: not there), with Ctrl-C held until both are closed.
+
+    A close cut by Ctrl-C leaves the cluster to distributed's atexit hook, which waits up to 10 s for
+    it (measured: exit 10.4 s after a Ctrl-C that came as the last member finished) and can print a
+    traceback; held, the Ctrl-C is raised once both are closed (a fraction of a second)."""
+    with deferred_interrupts():
+        try:
+            if client is not None:
+                client.close()
+        finally:
+            if cluster is not None:
+                cluster.close()
 
 
 def run_members(
@@ -75,9 +114,7 @@ def run_members(
         try:
             create_store(store, identity)
         except BaseException:
-            client.close()
-            if cluster is not None:
-                cluster.close()
+            shut_down(client, cluster)
             raise
     bar = tqdm(
         total=total,
@@ -117,6 +154,4 @@ def run_members(
                     bar.write(f"heapflow sweep: member {member.label()} failed: {result.message}")
     finally:
         bar.close()
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        shut_down(client, cluster)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -55,6 +57,25 @@ class BDF2Solver(SolverBase):
         self.max_steps = max_steps
         #: The outflow over the computed domain's open edge integrated from the start (m2).
         self.drained = 0.0
+        self._live: dict[str, np.ndarray] | None = None  # the stepper's arrays (make_stepper)
+        self._resume: Mapping[str, np.ndarray] | None = None
+
+    def checkpoint(self) -> dict[str, np.ndarray] | None:
+        """The stepper's whole state (copies): its workspace, loop record, counters and the state and time
+        it handed back last (NaN before the first step: the stepper then starts afresh, as the run
+        did), from which :meth:`resume_from` continues bit for bit; None before :meth:`make_stepper`.
+        Taken at a snapshot, it continues the run from that snapshot exactly as the run would have
+        gone on (the loop's steps do not depend on where py-pde interrupts it)."""
+        if self._live is None:
+            return None
+        return {name: np.array(value, copy=True) for name, value in self._live.items()}
+
+    def resume_from(self, checkpoint: Mapping[str, np.ndarray]) -> None:
+        """Continue from :meth:`checkpoint`'s arrays at the next :meth:`make_stepper` (a resumed run).
+
+        The stepper then goes on from the loop's own last states, not afresh from the snapshot it is
+        handed (which is the checkpoint's ``handed_y``, at ``handed_t``)."""
+        self._resume = checkpoint
 
     def make_stepper(self, state: Any, dt: float | None = None) -> Any:
         model = self.pde.model  # type: ignore[attr-defined]
@@ -67,13 +88,25 @@ class BDF2Solver(SolverBase):
         max_steps = self.max_steps if self.max_steps is not None else np.iinfo(np.int64).max
         closed = bool(model.edge.conserves_mass)
         inflow, dx = float(model.source_flux), float(model.domain.grid.dx)
-        handed: dict[str, Any] = {"t": None, "y": None}
+        handed_t, handed_y = np.full(1, np.nan), np.full((nf, n), np.nan)
+        live = {**ws._asdict(), "loop": loop, "counters": counters, "handed_t": handed_t, "handed_y": handed_y}
+        if self._resume is not None and _fits(live, self._resume):
+            for name, target in live.items():
+                target[...] = self._resume[name]
+            self.drained = float(loop["drained_out"][0])
+        elif self._resume is not None:  # another heapflow's: started afresh from the snapshot handed in
+            warnings.warn(
+                "the solver checkpoint beside the partial file is not this heapflow's: the run goes on from its "
+                "last snapshot afresh (the same solution to the tolerances, not bit for bit)",
+                stacklevel=2,
+            )
+        self._live = live
         info = self.info
         info.update(dt=dt, steps=0, restarts=0, dt_adaptive=True, stochastic=False, method=self.name)
 
         def stepper(state_obj: Any, t_start: float, t_end: float) -> float:
             data = state_obj.data
-            if handed["t"] != t_start or not np.array_equal(handed["y"], data):
+            if handed_t[0] != t_start or not np.array_equal(handed_y, data):
                 # first call, or the state was changed from outside: start afresh from it
                 loop[:] = new_loop_state(t_start, dt if dt else self.first_step, self.drained)
                 info["restarts"] += 1
@@ -111,7 +144,15 @@ class BDF2Solver(SolverBase):
                 )
             if not np.all(np.isfinite(data)):
                 raise StepperError(f"the state became non-finite (NaN or Inf) by t = {t_end:g} s")
-            handed["t"], handed["y"] = t_end, data.copy()
+            handed_t[0] = t_end
+            handed_y[...] = data
             return t_end
 
         return stepper
+
+
+def _fits(live: dict[str, np.ndarray], stored: Mapping[str, np.ndarray]) -> bool:
+    """Whether a checkpoint has the stepper's arrays, each of the same name, shape and type."""
+    return set(stored) == set(live) and all(
+        stored[name].shape == target.shape and stored[name].dtype == target.dtype for name, target in live.items()
+    )

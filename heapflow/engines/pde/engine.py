@@ -16,6 +16,7 @@ run cleanly ("User interrupted simulation"): it becomes an interrupted outcome.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import TYPE_CHECKING, Any, ClassVar
 
@@ -23,7 +24,9 @@ import numpy as np
 from pde.solvers import Controller
 
 from ...model import HeapModel
-from ...scene import OutputSize
+from ...model.heap import STATE_FIELDS
+from ...model.validity import LAB_SCALE, extreme_key
+from ...scene import OutputSize, SceneError
 from ..base import Emit, EngineError, Outcome, Progress, ResumeError, Snapshot, SteadyWindow
 from .pde import HeapPDE
 from .solvers import check_explicit_step, make_solver
@@ -37,13 +40,91 @@ if TYPE_CHECKING:
     from ...model import CellGrid
     from ...scene import Scene
 
-__all__ = ["PDEEngine"]
+__all__ = ["PDEEngine", "implausible_state", "plausible_bounds"]
 
 #: py-pde's stop reason when a KeyboardInterrupt reached its controller's loop.
 PY_PDE_INTERRUPTED = "User interrupted simulation"
 
 #: ``solver`` attribute of ``numerics.solver = "auto"``.
 AUTO_SOLVER = "auto (bdf2: compiled variable-step BDF2, Newton on the banded Jacobian)"
+
+
+#: Factor on the height that the poured area allows, and on the energy and slope scales of a state
+#: (:func:`plausible_bounds`).
+PLAUSIBLE_MARGIN = 10.0
+
+
+def plausible_bounds(scene: Scene, model: HeapModel, t: float) -> tuple[float, float, float, float]:
+    """``(h_min, h_max, e_max, g_max)``: what a state of ``scene`` at time ``t`` can hold, generously.
+
+    Heights stay above the floor (to within one floor layer, ``jump_length``: the flow stops on a bare
+    floor, which keeps h >= 0 to the solver's tolerance; measured -2e-11 m at Z0 = 0), and the cell holds at
+    most the area poured, ``W t``: no cell of width dx can stand higher than ``W t / dx`` (the
+    whole pour in one cell), walls or open edges alike; :data:`PLAUSIBLE_MARGIN` times that, plus
+    the drop height and a floor layer, bounds a height.  A grain's energy is its impact energy plus
+    what it gained falling down the heap, ``e <= Z0 + relief`` (docs/model.md, Eq. 2), so
+    ``|e| <= margin (Z0 + u + h_max)``.  The slope variable integrates the closure,
+    ``delta dg/dx = Gamma (u - e)``, over at most ``L / delta`` jumps from the source, so
+    ``|g| <= margin (gamma_inf + (1 + Gamma L / delta) (Z0 + u + h_max))``.
+    Measured over the built-in scenes and their variants (side, open, fixed funnel, funnel radius,
+    energy jump law, Gamma 1e-3 to 1, Z0 0 to 1 m, 600 to 3000 s): heights reach 0.05 of their bound,
+    energies and slope variables up to 0.9 of their scales before the margin (the slope variable at Z0 = 0).
+    """
+    m, src = scene.material, scene.source
+    floor = m.jump_length
+    h_max = PLAUSIBLE_MARGIN * src.flux * max(t, 0.0) / model.domain.dx + src.drop_height + floor
+    energy = src.drop_height + m.trap_energy + h_max
+    e_max = PLAUSIBLE_MARGIN * energy
+    gamma_inf = (1.0 - m.restitution) * m.trap_energy / m.restitution
+    g_max = PLAUSIBLE_MARGIN * (gamma_inf + (1.0 + m.gamma * model.domain.length / m.jump_length) * energy)
+    return -floor, h_max, e_max, g_max
+
+
+def implausible_state(scene: Scene, model: HeapModel, t: float, state: NDArray[np.float64]) -> str:
+    """Why ``state`` (height, energy, slope variable) at ``t`` cannot be one of ``scene``'s run, or "".
+
+    The bounds are :func:`plausible_bounds`; the message names the first value outside them, where
+    it is (from the source) and the bound."""
+    if not 0.0 <= t:
+        return f"a time before the start, t = {t:g} s"
+    if state.shape != (3, model.domain.n):
+        return f"a state of shape {state.shape}, this scene's has {(3, model.domain.n)}"
+    h_min, h_max, e_max, g_max = plausible_bounds(scene, model, t)
+    dx = model.domain.dx
+    h, e, g = state
+    checks = (
+        ("height", h, h_min, h_max, 0.5),  # h on the cell centres, e and g on the faces downstream
+        ("energy", e, -e_max, e_max, 1.0),
+        ("slope variable", g, -g_max, g_max, 1.0),
+    )
+    for what, values, low, high, offset in checks:
+        bad = np.flatnonzero(~((values >= low) & (values <= high)))
+        if bad.size:
+            k = int(bad[0])
+            where = f"{(k + offset) * dx:.3g} m from the source"
+            limit = f"at least {low:.3g} m" if values[k] < low else f"at most {high:.3g} m"
+            return f"{what} {values[k]:.3g} m at {where}; {limit}"
+    return ""
+
+
+def _check_start(scene: Scene, model: HeapModel, initial: NDArray[np.float64]) -> None:
+    """Refuse (SceneError, one line, before any file is touched) a scene whose initial state or rates
+    overflow float64, naming the key farthest from a laboratory heap's scale
+    (:func:`heapflow.model.validity.extreme_key`): the stepper would fail at t = 0 on them."""
+    with np.errstate(all="ignore"):
+        rates = model.evolution_rate(initial, 0.0) if np.all(np.isfinite(initial)) else initial
+    bad = np.argwhere(~np.isfinite(rates))
+    if not bad.size:
+        return
+    field, k = (int(i) for i in bad[0])
+    what = ("the initial " if rates is initial else "the rate of the initial ") + STATE_FIELDS[field].replace("_", " ")
+    key, decades = extreme_key(scene)
+    raise SceneError(
+        key,
+        f"got {float(scene.get(key)):g}: {what} is beyond float64 ({rates[field, k]:g} at "
+        f"{(k + 0.5) * model.domain.dx:.3g} m from the source; {key} is the key farthest from a laboratory heap's "
+        f"scale, {decades:.0f} decades from {LAB_SCALE[key]:g}); allowed: a value whose model stays finite",
+    )
 
 
 class PDEEngine:
@@ -87,9 +168,13 @@ class PDEEngine:
         # the way to the steady state, with t_end as the ceiling (see snapshot())
         self.progress = Progress(100.0, "%", "heapflow run")
         self.t_start = 0.0
-        self.initial: NDArray[np.float64] = model.initial_state()
+        with np.errstate(all="ignore"):  # an overflow is refused in one line, not warned about by numpy
+            self.initial: NDArray[np.float64] = model.initial_state()
+        _check_start(scene, model, self.initial)
         self.state_shape: tuple[int, int] | None = (int(self.initial.shape[0]), int(self.initial.shape[1]))
         self.resumed = False
+        #: The solver's checkpoint at the last restored snapshot (:meth:`restore`), else None.
+        self.checkpoint: Mapping[str, NDArray[np.float64]] | None = None
 
     def snapshot(
         self, t: float, fields: dict[str, Any], data: NDArray[np.float64], drained: float | None = None
@@ -122,8 +207,18 @@ class PDEEngine:
         return Snapshot(float(t), fields, self.model.domain.to_cell(data[0]), data, 100.0 * share, status)
 
     def restore(
-        self, times: NDArray[np.float64], states: NDArray[np.float64], series: Mapping[str, NDArray[np.float64]]
+        self,
+        times: NDArray[np.float64],
+        states: NDArray[np.float64],
+        series: Mapping[str, NDArray[np.float64]],
+        checkpoint: Mapping[str, NDArray[np.float64]] | None = None,
     ) -> list[Snapshot]:
+        for t, data in zip(times, states, strict=True):  # before anything else: a foreign state would
+            why = implausible_state(self.scene, self.model, float(t), data)  # run for minutes, then fail
+            if why:
+                raise ResumeError(
+                    f"the partial file's snapshot at t = {float(t):g} s is not a state of this scene ({why})"
+                )
         done = []
         stored = series.get("cumulative_outflow")
         for k, (t, data) in enumerate(zip(times, states, strict=True)):
@@ -131,6 +226,7 @@ class PDEEngine:
             done.append(self.snapshot(float(t), {}, data, drained))  # observed by the steady tracker
         self.t_start, self.initial = float(times[-1]), states[-1]
         self.resumed = True
+        self.checkpoint = checkpoint
         if self.t_start >= self.t_end:
             raise ResumeError(f"the run already reached numerics.t_end = {self.t_end:g} s")
         return done
@@ -143,9 +239,16 @@ class PDEEngine:
         exact = self.open and hasattr(solver, "drained")
         if exact and self.last_outflow is not None:
             solver.drained = self.last_outflow[2] / self.edges
+        # bdf2 keeps its whole state at each snapshot: a resumed run goes on from it bit for bit
+        checkpoints = hasattr(solver, "checkpoint")
+        if checkpoints and self.checkpoint is not None:
+            solver.resume_from(self.checkpoint)
 
         def take(t: float, fields: dict[str, Any], data: NDArray[np.float64]) -> None:
-            emit(self.snapshot(t, fields, data, solver.drained * self.edges if exact else None))
+            snap = self.snapshot(t, fields, data, solver.drained * self.edges if exact else None)
+            if checkpoints:
+                snap = dataclasses.replace(snap, checkpoint=solver.checkpoint())
+            emit(snap)
 
         snapshots = SnapshotTracker(
             model, self.names, take, self.interval, after=self.t_start if self.resumed else None
