@@ -356,12 +356,16 @@ def _final_write(cwd: Path) -> bool:
     ids=["one member written", "three members written", "final write"],
 )
 def test_ctrl_c_during_a_sweep_exits_at_once(tmp_path: Path, when, group: bool) -> None:
-    """Measured (10 trials each way): exit 130 within 0.3 to 3.6 s; before, once 10.4 s (Ctrl-C as the last member
-    finished: the close it cut was left to distributed's atexit hook), once a hang in the final write, and, sent to
-    the group as a terminal does, the workers' KeyboardInterrupt tracebacks in every trial while members ran."""
+    """Ctrl-C is held while the members run and looked at every 0.05 s; then the local cluster's workers are
+    killed (their members are lost either way) and it closes at once.  Measured, 10 trials of each case: exit 130
+    0.04 to 0.08 s after the signal while members run; in the final write the file is completed (exit 0, as a
+    run's finish) within 0.36 to 0.82 s.  Before: exit within 0.3 to 3.6 s (a graceful close waits for the
+    busy workers), once 10.4 s (Ctrl-C as the last member finished: the close it cut was left to distributed's
+    atexit hook), once a hang in the final write, "Exception ignored" tracebacks from xarray's file cache, and,
+    sent to the group as a terminal does, the workers' KeyboardInterrupt tracebacks in every trial."""
     code, seconds, err = _interrupt_sweep(tmp_path, when, group)
     assert code in (0, 130), err
-    assert seconds < 5.0, err
+    assert seconds < (2.0 if when is _final_write else 1.0), (seconds, err)  # a factor 2.5 to 12 on the measured
     assert "Traceback" not in err and "IOLoop is closed" not in err, err
     if code == 130:
         assert err.strip().splitlines()[-1].startswith("heapflow: sweep interrupted"), err

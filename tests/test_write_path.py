@@ -31,8 +31,9 @@ def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> xr.Dataset:
 
 def same_result(path: Path, reference: xr.Dataset, rtol: float = 1e-9) -> None:
     """The finished file holds the uninterrupted run's snapshot times and steady shape (1e-9 of the
-    relief).  A run resumed far from its end (``rtol`` given) restarts its integrator there: it
-    confirms steadiness within a few snapshots of the uninterrupted run (tests/test_reliability.py)."""
+    relief).  A run resumed without a solver checkpoint of its last intact record (``rtol`` given: a
+    truncated file) restarts its integrator there: the same solution to the tolerances (rtol 1e-6;
+    measured 5e-9 to 1.3e-8 of the relief), steadiness confirmed within a few snapshots."""
     with xr.open_dataset(path) as done:
         if rtol == 1e-9:
             np.testing.assert_array_equal(done["t"].values, reference["t"].values)
@@ -104,6 +105,7 @@ def test_a_truncated_part_resumes_from_its_last_intact_snapshot(
     resumed = cli(*ARGS, "--resume", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     assert "read back intact" in resumed.stderr and len(resumed.stderr.strip().splitlines()) == 1
+    # the checkpoint beside it is of a record cut off: the solver starts afresh from the last intact record
     same_result(path, uninterrupted, rtol=1e-5)
     with xr.open_dataset(path) as done:
         assert float(done.attrs["resumed_at"].split()[0]) < float(uninterrupted["t"][-1]) / 2
@@ -191,7 +193,9 @@ def test_a_full_disk_mid_run_is_one_line_and_resumes(cli, tmp_path: Path, uninte
     assert len(lines) == 1 and "'run.nc.part': cannot be written (File too large)" in lines[0], proc.stderr
     resumed = cli(*ARGS, "--resume", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
-    same_result(tmp_path / "run.nc", uninterrupted, rtol=1e-5)  # resumed mid-run: the integrator restarts there
+    # from the solver checkpoint of an intact record (the one the full disk refused is never renamed into
+    # place): the uninterrupted run's numbers
+    same_result(tmp_path / "run.nc", uninterrupted)
 
 
 def test_a_second_writer_of_the_same_output_is_refused_in_one_line(cli, tmp_path: Path) -> None:

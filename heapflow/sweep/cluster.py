@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -77,19 +79,44 @@ def _local_cluster(local_cluster: Any, n: int) -> Any:
     )
 
 
-def shut_down(client: Any, cluster: Any) -> None:
+def shut_down(client: Any, cluster: Any, *, interrupted: bool = False) -> None:
     """Close the client, then the cluster (None: not there), with Ctrl-C held until both are closed.
 
     A close cut by Ctrl-C leaves the cluster to distributed's atexit hook, which waits up to 10 s for
     it (measured: exit 10.4 s after a Ctrl-C that came as the last member finished) and can print a
-    traceback; held, the Ctrl-C is raised once both are closed (a fraction of a second)."""
+    traceback; held, the Ctrl-C is raised once both are closed.  ``interrupted``: the sweep stops
+    now, so a local cluster's worker processes are killed first (:func:`_stop_workers`)."""
+    quiet = logging.getLogger("distributed")
+    level = quiet.level
     with deferred_interrupts():
         try:
+            if interrupted and cluster is not None:
+                # the scheduler (in this process) logs the killed workers' closed connections with a
+                # traceback ("CommClosedError"): expected here, so not shown
+                quiet.setLevel(logging.CRITICAL)
+                _stop_workers(cluster)
             if client is not None:
                 client.close()
         finally:
-            if cluster is not None:
-                cluster.close()
+            try:
+                if cluster is not None:
+                    cluster.close()
+            finally:
+                quiet.setLevel(level)
+
+
+def _stop_workers(cluster: Any) -> None:
+    """SIGKILL the worker processes of our local cluster: the members they run are lost either way (a
+    rerun runs them; what is finished is in the store already), and a worker busy in compiled code
+    answers a close only when its member ends.  Measured, two workers busy: the cluster closed in
+    4.0 s gracefully, in 0.01 s with its workers killed first."""
+    for nanny in list(getattr(cluster, "workers", {}).values()):
+        pid = getattr(nanny, "pid", None)
+        if isinstance(pid, int) and pid > 0:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:  # gone already
+                pass
 
 
 def run_members(
@@ -106,7 +133,6 @@ def run_members(
     total: int,
     steady: bool = False,
 ) -> None:
-    from distributed import as_completed
     from tqdm.auto import tqdm
 
     client, cluster = connect(workers, scheduler, len(todo))
@@ -124,34 +150,59 @@ def run_members(
         disable=None if progress else True,
         mininterval=0.5,
     )
-    try:
-        futures: dict[Any, list[Member]] = {}
-        if steady:
-            workers_there = max(1, sum(client.nthreads().values()))
-            for chunk in chains(todo, CHUNKS_PER_WORKER * workers_there):
-                texts = [(member.scene.to_toml(), member.scene.name) for member in chunk]
-                futures[client.submit(solve_chain, texts, pure=False)] = chunk
+    # Ctrl-C and SIGTERM are held from here until the cluster is closed, and looked at between the
+    # members' results (every POLL_SECONDS): a KeyboardInterrupt raised anywhere inside distributed,
+    # tqdm or a member's file write left tracebacks ("IOLoop is closed") or a close waiting on a lock
+    with held_interrupts() as caught:
+        try:
+            futures: dict[Any, list[Member]] = {}
+            if steady:
+                workers_there = max(1, sum(client.nthreads().values()))
+                for chunk in chains(todo, CHUNKS_PER_WORKER * workers_there):
+                    texts = [(member.scene.to_toml(), member.scene.name) for member in chunk]
+                    futures[client.submit(solve_chain, texts, pure=False)] = chunk
+            else:
+                for member in todo:
+                    run_path = str(run_file(store, member)) if snapshots and store is not None else None
+                    future = client.submit(run_member, member.scene.to_toml(), member.scene.name, run_path, pure=False)
+                    futures[future] = [member]
+            for future in _completed(futures, caught):
+                chunk = futures[future]
+                try:
+                    found = future.result()
+                    returned = found if steady else [found]
+                except Exception as exc:  # the worker died, or the task could not run
+                    returned = [MemberResult("failed", f"{type(exc).__name__}: {exc}")] * len(chunk)
+                for member, result in zip(chunk, returned, strict=False):  # a chunk cut short: the rest pending
+                    if result.status == "interrupted":
+                        continue  # still pending: a rerun runs it
+                    results[member.flat] = result
+                    if store is not None:
+                        write_member(store, member, result, steady)
+                    bar.update(1)
+                    if result.status == "failed" and not bar.disable:
+                        bar.write(f"heapflow sweep: member {member.label()} failed: {result.message}")
+        finally:
+            bar.close()
+            if caught and cluster is None:  # another's scheduler: what is left of ours is not run
+                client.cancel(list(futures))
+            shut_down(client, cluster, interrupted=bool(caught))
+    if caught:
+        raise KeyboardInterrupt
+
+
+#: Seconds between two looks for a Ctrl-C while no member's result is ready.
+POLL_SECONDS = 0.05
+
+
+def _completed(futures: dict[Any, list[Member]], caught: list[int]) -> Any:
+    """The futures as they complete (``distributed.as_completed``), until a held Ctrl-C or SIGTERM
+    has come (``caught``): then the rest is left to the shutdown."""
+    from distributed import as_completed
+
+    ready = as_completed(futures)
+    while not caught and not ready.is_empty():
+        if ready.has_ready():
+            yield from ready.next_batch(block=False)
         else:
-            for member in todo:
-                run_path = str(run_file(store, member)) if snapshots and store is not None else None
-                future = client.submit(run_member, member.scene.to_toml(), member.scene.name, run_path, pure=False)
-                futures[future] = [member]
-        for future in as_completed(futures):
-            chunk = futures[future]
-            try:
-                found = future.result()
-                returned = found if steady else [found]
-            except Exception as exc:  # the worker died, or the task could not run
-                returned = [MemberResult("failed", f"{type(exc).__name__}: {exc}")] * len(chunk)
-            for member, result in zip(chunk, returned, strict=False):  # a chunk cut short: the rest pending
-                if result.status == "interrupted":
-                    continue  # still pending: a rerun runs it
-                results[member.flat] = result
-                if store is not None:
-                    write_member(store, member, result, steady)
-                bar.update(1)
-                if result.status == "failed" and not bar.disable:
-                    bar.write(f"heapflow sweep: member {member.label()} failed: {result.message}")
-    finally:
-        bar.close()
-        shut_down(client, cluster)
+            time.sleep(POLL_SECONDS)

@@ -29,6 +29,7 @@ from typing import Any
 import xarray as xr
 
 from ..io import write_netcdf
+from ..io.signals import held_interrupts
 from ..scene import (
     Scene,
     load_scene,
@@ -126,10 +127,14 @@ def sweep(
             total=len(members),
             steady=steady,
         )
-    ds = combine(scene, values, members, results, history=history, steady=steady)
-    if target is not None and store is not None:
-        write_netcdf(ds, target)
-        if all(r.status == "done" for r in results.values()) and len(results) == len(members) and not snapshots:
-            remove_store(store)
-        ds = xr.load_dataset(target, engine="netcdf4")
+    # Every member has its result: a Ctrl-C from here on is held until the file is complete and then
+    # dropped, as a run's finish does (a KeyboardInterrupt inside the netCDF write or xarray's file
+    # cache printed "Exception ignored" tracebacks; the sweep's result is there, so it is a success)
+    with held_interrupts():
+        ds = combine(scene, values, members, results, history=history, steady=steady)
+        if target is not None and store is not None:
+            write_netcdf(ds, target)
+            if all(r.status == "done" for r in results.values()) and len(results) == len(members) and not snapshots:
+                remove_store(store)
+            ds = xr.load_dataset(target, engine="netcdf4")
     return ds
