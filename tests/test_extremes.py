@@ -344,6 +344,18 @@ def _members_written(n: int):
     return when
 
 
+class _StartingUp:
+    """While dask starts the cluster: ``seconds`` after the sweep was started (the first call)."""
+
+    def __init__(self, seconds: float) -> None:
+        self.seconds, self.start = seconds, None
+
+    def __call__(self, cwd: Path) -> bool:
+        if self.start is None:
+            self.start = time.monotonic()
+        return time.monotonic() - self.start > self.seconds
+
+
 def _final_write(cwd: Path) -> bool:
     return any(p.name == "s.nc" or (p.name.startswith(".s.nc.") and p.name.endswith(".part")) for p in cwd.iterdir())
 
@@ -352,17 +364,26 @@ def _final_write(cwd: Path) -> bool:
 @pytest.mark.parametrize("group", [False, True], ids=["to the process", "to its group"])
 @pytest.mark.parametrize(
     "when",
-    [_members_written(1), _members_written(3), _final_write],
-    ids=["one member written", "three members written", "final write"],
+    [
+        lambda: _StartingUp(1.5),
+        lambda: _StartingUp(2.0),
+        lambda: _members_written(1),
+        lambda: _members_written(3),
+        lambda: _final_write,
+    ],
+    ids=["starting 1.5 s", "starting 2.0 s", "one member written", "three members written", "final write"],
 )
 def test_ctrl_c_during_a_sweep_exits_at_once(tmp_path: Path, when, group: bool) -> None:
     """Ctrl-C is held while the members run and looked at every 0.05 s; then the local cluster's workers are
-    killed (their members are lost either way) and it closes at once.  Measured, 10 trials of each case: exit 130
-    0.04 to 0.08 s after the signal while members run; in the final write the file is completed (exit 0, as a
+    killed (their members are lost either way) and it closes at once.  Measured, 5 to 10 trials of each case: exit 130
+    0.04 to 0.32 s after the signal while members run; in the final write the file is completed (exit 0, as a
     run's finish) within 0.36 to 0.82 s.  Before: exit within 0.3 to 3.6 s (a graceful close waits for the
     busy workers), once 10.4 s (Ctrl-C as the last member finished: the close it cut was left to distributed's
     atexit hook), once a hang in the final write, "Exception ignored" tracebacks from xarray's file cache, and,
-    sent to the group as a terminal does, the workers' KeyboardInterrupt tracebacks in every trial."""
+    sent to the group as a terminal does, the workers' KeyboardInterrupt tracebacks in every trial (and, while the
+    cluster started, in 3 of 10 trials with the workers spawned afresh: now they are forked from a server that
+    ignores Ctrl-C; 40 trials over the first 3 s, none)."""
+    when = when()  # each test its own (a start-up's clock starts at its first look)
     code, seconds, err = _interrupt_sweep(tmp_path, when, group)
     assert code in (0, 130), err
     assert seconds < (2.0 if when is _final_write else 1.0), (seconds, err)  # a factor 2.5 to 12 on the measured

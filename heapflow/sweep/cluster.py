@@ -42,6 +42,7 @@ def connect(workers: int | None, scheduler: str | None, n_members: int) -> tuple
             raise SweepError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
     n = workers if workers is not None else max(1, min(os.cpu_count() or 1, n_members))
     os.environ[WORKER_ENV] = "1"  # the workers spawned now and any the nanny restarts later
+    _fork_workers_that_ignore_ctrl_c()
     cluster: Any = None
     client: Any = None
     # Ctrl-C held while the cluster starts: a LocalCluster cut halfway is left to distributed's atexit
@@ -61,6 +62,37 @@ def connect(workers: int | None, scheduler: str | None, n_members: int) -> tuple
         shut_down(client, cluster)
         raise KeyboardInterrupt
     return client, cluster
+
+
+def _fork_workers_that_ignore_ctrl_c() -> None:
+    """Have the local cluster's worker processes forked from multiprocessing's fork server, started
+    here with Ctrl-C ignored (SIG_IGN is inherited across exec and fork, and Python keeps an inherited
+    SIG_IGN): a worker then ignores a terminal's Ctrl-C from its first instruction, which its parent
+    handles (:func:`shut_down`).  Spawned afresh (dask's default), a worker took the Ctrl-C while it
+    imported dask, before heapflow's import could ignore it, and printed a traceback (3 of 10 trials
+    of a Ctrl-C to the group 1.5 to 2.1 s into a sweep).  The parent ignores Ctrl-C only while it
+    starts the server (a few milliseconds, once a process); the server preloads heapflow and
+    distributed, so the workers start faster too.  Where there is no fork server (Windows), workers
+    are spawned as before."""
+    import multiprocessing
+    import threading
+
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return
+    from multiprocessing import forkserver
+
+    import dask
+
+    dask.config.set({"distributed.worker.multiprocessing-method": "forkserver"})
+    multiprocessing.get_context("forkserver").set_forkserver_preload(["heapflow", "distributed"])
+    if threading.current_thread() is not threading.main_thread():
+        forkserver.ensure_running()
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        forkserver.ensure_running()
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _local_cluster(local_cluster: Any, n: int) -> Any:
