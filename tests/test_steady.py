@@ -420,3 +420,39 @@ def test_steady_profile_picks_the_solution_of_its_jump_law() -> None:
     assert energy.attrs["steady_solution"].startswith("numerical")
     assert float(energy["theta_c"]) < float(const["theta_c"])  # delta(u) > delta_0
     assert float(np.abs(energy["height"] - const["height"]).max()) > 0.01 * float(np.ptp(const["height"].values))
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {"material.jump_law": "energy", "material.jump_growth": 0.1},
+        {"material.jump_law": "energy", "material.jump_growth": 0.1, "material.gamma": 1.0},  # complex regime
+        {"material.jump_law": "energy", "material.jump_growth": 0.1, "source.radius": 0.01},  # a funnel
+    ],
+    ids=["energy law", "complex regime", "funnel"],
+)
+def test_the_far_field_continues_the_integrated_profile(monkeypatch: pytest.MonkeyPatch, overrides) -> None:
+    """Past 60 decay lengths, at its fixed point, a numerical profile is its far field (e, gamma constant, h
+    linear): the same as integrating on, to the integration's own error (rtol 1e-12 over some 200 decay
+    lengths: measured 2e-12 of the relief; bound 1e-10), and a cell of 1e6 m needs a bounded number of
+    right-hand-side evaluations (it integrated for minutes, about one step per decay length)."""
+    from heapflow.model import steady as steady_module
+    from heapflow.model import steady_model
+
+    model = steady_model(load_scene("lead-beads", overrides))
+    x = np.linspace(0.0, 3.0, 3001)  # 3 m: some 200 xi_+, the far field from about 0.9 m on
+    continued = model.solve(x)
+    monkeypatch.setattr(steady_module, "FAR_FIELD_DECAYS", 1e9)
+    integrated = model.solve(x)
+    monkeypatch.undo()
+    relief = float(np.abs(integrated["height"]).max())
+    assert float(np.abs(continued["height"] - integrated["height"]).max()) < 1e-10 * relief
+    assert float(np.abs(continued["energy"] - integrated["energy"]).max()) < 1e-10 * model.drop_height
+    calls = []
+    rhs = type(model).rhs
+    monkeypatch.setattr(type(model), "rhs", lambda self, s, y: calls.append(s) or rhs(self, s, y))
+    far = model.solve(np.array([0.0, 1e6]))
+    assert len(calls) < 20_000
+    # the far field's slope is the fixed point's, gamma_inf / delta(u)
+    slope = (far["height"][1] - continued["height"][-1]) / (1e6 - 3.0)
+    assert slope == pytest.approx(-model.gamma_inf / model.far_jump_length, rel=1e-9)

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy import special
@@ -48,6 +48,10 @@ if TYPE_CHECKING:
     from ..scene import Scene
 
 __all__ = ["EnergyJumpModel", "FunnelModel", "SteadyModel", "steady_model"]
+
+#: Decay lengths of the slower mode after which an integrated profile that has reached its fixed point
+#: to the tolerances is continued as its far field (:meth:`EnergyJumpModel._integrate`): e^-60 = 9e-27.
+FAR_FIELD_DECAYS = 60.0
 
 #: Below this |q| s the difference quotient b of the integrated exponential is
 #: summed as a series; there the direct quotient would lose up to
@@ -277,10 +281,54 @@ class EnergyJumpModel(SteadyModel):
         delta = jump_length_at(e, self.jump_length, self.jump_growth)
         return [((r - 1) * e + r * gam) / delta, self.gamma * (self.trap_energy - e) / delta, -gam / delta]
 
-    def solve(self, distance: ArrayLike) -> dict[str, NDArray[np.float64]]:
-        """Energy e (m), slope variable gamma (m), slope ``gamma / delta(e)`` and height h (m, 0 at the source)."""
+    def _integrate(
+        self,
+        rhs: Any,
+        a: float,
+        b: float,
+        y: list[float],
+        flat: NDArray[np.float64],
+        values: NDArray[np.float64],
+        atol: NDArray[np.float64],
+    ) -> list[float]:
+        """Integrate ``rhs`` (DOP853) from ``a`` to ``b`` starting at ``y``, filling ``values`` at the
+        points of ``flat`` in ``(a, b]``; return the state at ``b``.
+
+        Past :data:`FAR_FIELD_DECAYS` decay lengths of the slower mode (``xi_+``) beyond ``a``, once
+        ``e`` and ``gamma`` are at their fixed point ``(u, gamma_inf)`` to the tolerances, the rest
+        is the far field itself: ``e`` and ``gamma`` constant, ``h`` falling at ``gamma / delta(e)``.
+        An explicit method steps about one decay length at a time, so a cell of 1e6 m took minutes;
+        the far field is exact to what the integration had left (``e^-60`` of the start's distance
+        from the fixed point, below the tolerances)."""
         from scipy.integrate import solve_ivp
 
+        far = a + FAR_FIELD_DECAYS * max(self.xi_plus, self.xi_minus)
+        fixed = np.array([self.trap_energy, self.gamma_inf])
+        start = a
+        while True:
+            end = min(b, far)
+            sol = solve_ivp(rhs, (start, end), y, method="DOP853", rtol=self.rtol, atol=atol, dense_output=True)
+            if not sol.success:  # pragma: no cover - the system is smooth for delta > 0
+                raise RuntimeError(f"steady profile: integration failed ({sol.message})")
+            inside = (flat > start) & (flat <= end)
+            if inside.any():
+                values[:, inside] = sol.sol(flat[inside])
+            y = list(sol.y[:, -1])
+            if end >= b:
+                return y
+            settled = np.all(np.abs(np.array(y[:2]) - fixed) <= self.rtol * (np.abs(fixed) + atol[:2] / self.rtol))
+            if settled:
+                break
+            start, far = end, end + FAR_FIELD_DECAYS * max(self.xi_plus, self.xi_minus)
+        e_far, gamma_far, h_far = y
+        beyond = flat > end
+        values[0, beyond] = e_far
+        values[1, beyond] = gamma_far
+        values[2, beyond] = h_far - gamma_far / float(self.jump(e_far)) * (flat[beyond] - end)
+        return [e_far, gamma_far, h_far - gamma_far / float(self.jump(e_far)) * (b - end)]
+
+    def solve(self, distance: ArrayLike) -> dict[str, NDArray[np.float64]]:
+        """Energy e (m), slope variable gamma (m), slope ``gamma / delta(e)`` and height h (m, 0 at the source)."""
         x = np.asarray(distance, dtype=float)
         if np.any(x < 0) or not np.all(np.isfinite(x)):
             raise ValueError("distance must be finite and >= 0")
@@ -289,18 +337,8 @@ class EnergyJumpModel(SteadyModel):
         scale = max(self.drop_height, self.trap_energy)
         y0 = [self.drop_height, 0.0, 0.0]
         if x_max > 0:
-            sol = solve_ivp(
-                self.rhs,
-                (0.0, x_max),
-                y0,
-                method="DOP853",
-                rtol=self.rtol,
-                atol=self.rtol * scale * np.array([1.0, 1.0, 1.0]),
-                dense_output=True,
-            )
-            if not sol.success:  # pragma: no cover - the system is smooth for delta > 0
-                raise RuntimeError(f"steady profile: integration failed ({sol.message})")
-            values = sol.sol(flat)
+            values = np.empty((3, flat.size))
+            self._integrate(self.rhs, 0.0, x_max, y0, flat, values, self.rtol * scale * np.ones(3))
             values[:, flat == 0] = np.array(y0)[:, None]
         else:
             values = np.repeat(np.array(y0)[:, None], flat.size, axis=1)
@@ -362,7 +400,6 @@ class FunnelModel(EnergyJumpModel):
 
     def solve(self, distance: ArrayLike) -> dict[str, NDArray[np.float64]]:
         """Energy e (m), slope variable gamma (m), slope ``gamma / delta(e)`` and height h (m, 0 at the source)."""
-        from scipy.integrate import solve_ivp
 
         x = np.asarray(distance, dtype=float)
         if np.any(x < 0) or not np.all(np.isfinite(x)):
@@ -378,15 +415,8 @@ class FunnelModel(EnergyJumpModel):
         values[:, near] = np.array([self.start(float(xi)) for xi in flat[near]]).T.reshape(3, -1)
         y = self.start(x0)
         for rhs, (a, b) in ((self.rhs_landing, (x0, self.radius)), (self.rhs, (self.radius, x_max))):
-            if b <= a:
-                continue
-            sol = solve_ivp(rhs, (a, b), y, method="DOP853", rtol=self.rtol, atol=atol, dense_output=True)
-            if not sol.success:  # pragma: no cover - smooth on each piece
-                raise RuntimeError(f"steady profile with a funnel: integration failed ({sol.message})")
-            inside = (flat > a) & (flat <= b)
-            if inside.any():
-                values[:, inside] = sol.sol(flat[inside])
-            y = list(sol.y[:, -1])
+            if b > a:
+                y = self._integrate(rhs, a, b, y, flat, values, atol)
         e, gam, h = values
         out = {"energy": e, "gamma": gam, "slope": gam / self.jump(e), "height": h}
         return {name: v.reshape(x.shape) for name, v in out.items()}
