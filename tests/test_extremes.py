@@ -180,8 +180,9 @@ def test_the_text_keys_are_found() -> None:
 
 @pytest.mark.parametrize("key", TEXT_KEYS)
 def test_a_text_key_is_capped(cli, tmp_path: Path, key: str) -> None:
-    with pytest.raises(SceneError, match=f"a string of {50_000_000} characters"):
-        load_scene("lead-beads", {key: "x" * 50_000_000})
+    size = 50_000_000 if key == "description" else 1_000_000  # the 50 MB once (5 s), a large one else
+    with pytest.raises(SceneError, match=f"a string of {size} characters"):
+        load_scene("lead-beads", {key: "x" * size})
     load_scene("lead-beads", {key: "x" * MAX_TEXT_CHARS})  # the limit itself is allowed
     proc = cli("steady", "lead-beads", "--set", f"{key}={'x' * (MAX_TEXT_CHARS + 1)}", cwd=tmp_path)
     proc.assert_refused(f"{key}: got")

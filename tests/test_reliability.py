@@ -20,6 +20,10 @@ from helpers import wait_for_snapshots
 from heapflow import OutputFileError, load_scene, open_output, run
 
 SCENE = {"numerics.nx": 40}  # steady at about t = 1250 s, a few seconds of wall time
+#: The killed runs' snapshots every 2 s (about 650 to the steady state, each record fsynced): the
+#: signal after the 30th must find the run going.  At the default 10 s (130 records, 0.4 s of wall
+#: time) it once came as the run finished, in CI under load: run.nc complete, exit 0.
+KILLED = ("--set", "output.interval=2")
 
 
 def start_run(cwd: Path, *extra: str) -> subprocess.Popen[str]:
@@ -31,7 +35,7 @@ def start_run(cwd: Path, *extra: str) -> subprocess.Popen[str]:
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> xr.Dataset:
-    return run(load_scene("lead-beads", SCENE), tmp_path_factory.mktemp("full") / "run.nc")
+    return run(load_scene("lead-beads", {**SCENE, "output.interval": 2.0}), tmp_path_factory.mktemp("full") / "run.nc")
 
 
 @pytest.mark.parametrize(
@@ -48,7 +52,7 @@ def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> xr.Dataset:
 def test_killed_run_keeps_its_snapshots_and_resumes_to_the_same_state(
     cli, tmp_path: Path, how: signal.Signals, uninterrupted: xr.Dataset
 ) -> None:
-    proc = start_run(tmp_path)
+    proc = start_run(tmp_path, *KILLED)
     part = tmp_path / "run.nc.part"
     wait_for_snapshots(part, 30, proc)
     os.kill(proc.pid, how)
@@ -60,7 +64,9 @@ def test_killed_run_keeps_its_snapshots_and_resumes_to_the_same_state(
         np.testing.assert_array_equal(cut["t"].values, uninterrupted["t"].values[:kept])
         if how != signal.SIGKILL:
             assert cut.attrs["stop_reason"].startswith("interrupted")
-    resumed = cli("run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", "--resume", cwd=tmp_path)
+    resumed = cli(
+        "run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=40", *KILLED, "--resume", cwd=tmp_path
+    )
     assert resumed.returncode == 0, resumed.stderr
     assert not part.exists()
     with xr.open_dataset(tmp_path / "run.nc") as done:
