@@ -20,7 +20,7 @@ import xarray as xr
 from heapflow import SceneError, fit_profile, load_scene, run
 from heapflow.engines import PDEEngine, make_engine
 from heapflow.engines.pde.engine import implausible_state
-from heapflow.io.sink import _checksum
+from heapflow.io.netcdf import record_checksum as _checksum
 from heapflow.model.validity import closed_form_validity, validity_attributes
 from heapflow.scene.scene import SCHEMA, TOP_LEVEL
 from heapflow.scene.schema import MAX_TEXT_CHARS

@@ -56,9 +56,10 @@ class Snapshot:
     from (``model_state`` in the partial file), else None; ``progress``: how far the run
     is, in :attr:`Progress.unit` (the bar never moves back); ``status``: a short text the
     progress bar shows beside it (the pde engine's translation residual), or "";
-    ``checkpoint``: the solver's own state at this snapshot (arrays by name), from which
-    :meth:`Engine.restore` continues the run exactly as it would have gone on, or None (the
-    solver has none: a resumed run then starts its solver afresh from ``state``).
+    ``checkpoint``: takes the solver's own state at this snapshot (a copy of its arrays by name),
+    from which :meth:`Engine.restore` continues the run exactly as it would have gone on; called by
+    a sink that keeps it, while the snapshot is handed over (a run in memory never copies it); None
+    where the solver has none (a resumed run then starts its solver afresh from ``state``).
     """
 
     t: float
@@ -67,7 +68,7 @@ class Snapshot:
     state: NDArray[np.float64] | None = None
     progress: float = 0.0
     status: str = ""
-    checkpoint: Mapping[str, NDArray[np.float64]] | None = None
+    checkpoint: Callable[[], Mapping[str, NDArray[np.float64]] | None] | None = None
 
 
 #: The driver's callback: takes one snapshot (to the sink, the history, the progress bar).

@@ -6,7 +6,7 @@ import math
 import os
 import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -19,6 +19,7 @@ from .netcdf import (
     CHECKSUM,
     COMMITTED,
     MODEL_STATE,
+    WRITE_ERRORS,
     OutputFileError,
     OutputWriteError,
     annotate,
@@ -53,9 +54,6 @@ TIME_SERIES = ("drop_height", "outflow", "cumulative_outflow")
 #: Wall-clock seconds between two solver checkpoints written beside the partial file (the first is
 #: written at once): a resumed run recomputes at most this much, the same numbers bit for bit.
 CHECKPOINT_SECONDS = 1.0
-
-#: What netCDF4 raises when a write fails (a full disk, a file size limit, an I/O error).
-WRITE_ERRORS = (OSError, RuntimeError)
 
 
 class PartialFileWarning(UserWarning):
@@ -264,7 +262,7 @@ class SnapshotFile:
         self.checked = CHECKSUM in nc.variables and COMMITTED in nc.variables
         self.broken = False
         try:
-            good, claimed = _good_records(nc)
+            good, claimed = intact_records(nc)
             if state_shape is not None and tuple(nc[MODEL_STATE].shape[1:]) != tuple(state_shape):
                 raise ValueError(f"its model state has shape {nc[MODEL_STATE].shape[1:]}, not {state_shape}")
             while good and not np.all(np.isfinite(np.asarray(nc[MODEL_STATE][good - 1], dtype=float))):
@@ -377,7 +375,7 @@ class SnapshotFile:
         t: float,
         fields: dict[str, np.ndarray],
         state: np.ndarray | None = None,
-        checkpoint: Mapping[str, np.ndarray] | None = None,
+        checkpoint: Callable[[], Mapping[str, np.ndarray] | None] | None = None,
     ) -> None:
         """Write one record: its fields, state and checksum, then its time, then the commit (each synced,
         the time and the commit fsynced).
@@ -395,7 +393,7 @@ class SnapshotFile:
                 if self.with_state and state is not None:
                     self.nc[MODEL_STATE][k, ...] = state
                     values.append(state)
-                checksum = _checksum(t, values)
+                checksum = record_checksum(t, values)
                 if self.checked:
                     self.nc[CHECKSUM][k] = checksum
                 self.nc.sync()  # the fields are on disk before their time is written...
@@ -411,8 +409,9 @@ class SnapshotFile:
                 self.broken = True
                 raise OutputFileError(f"output {str(self.part)!r}: cannot be written ({_first_line(exc)})") from None
             self.count += 1
-            if checkpoint is not None and self.checked:
-                self._pending = (k, checksum, float(t), checkpoint)
+            arrays = checkpoint() if checkpoint is not None and self.checked else None
+            if arrays is not None:
+                self._pending = (k, checksum, float(t), arrays)
                 if time.monotonic() - self._written_at >= CHECKPOINT_SECONDS:
                     self._write_checkpoint()
 
@@ -569,8 +568,8 @@ class SnapshotMemory:
         t: float,
         fields: dict[str, np.ndarray],
         state: np.ndarray | None = None,
-        checkpoint: Mapping[str, np.ndarray] | None = None,
-    ) -> None:
+        checkpoint: Callable[[], Mapping[str, np.ndarray] | None] | None = None,
+    ) -> None:  # the checkpoint is not taken: a run in memory cannot be resumed
         self.times.append(float(t))
         for name in self.names:
             self.values[name].append(np.array(fields[name], dtype=float))
@@ -650,11 +649,6 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0] if text else type(exc).__name__
 
 
-#: The record helpers of :mod:`heapflow.io.netcdf`, under the names the write path has used.
-_checksum = record_checksum
-_good_records = intact_records
-
-
 def _holds_no_snapshot(part: Path, scene_toml: str | None = None) -> bool:
     """True for a partial file that holds nothing to resume (created, killed before its first
     snapshot): an empty file, or a heapflow partial file (of ``scene_toml`` if given) with no record."""
@@ -669,7 +663,7 @@ def _holds_no_snapshot(part: Path, scene_toml: str | None = None) -> bool:
                 return False
             if scene_toml is not None and nc.getncattr("scene") != scene_toml:
                 return False
-            good, claimed = _good_records(nc)
+            good, claimed = intact_records(nc)
             return good == 0 and claimed == 0
     except Exception:  # unreadable: not ours to start over
         return False

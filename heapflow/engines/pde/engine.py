@@ -247,7 +247,7 @@ class PDEEngine:
         def take(t: float, fields: dict[str, Any], data: NDArray[np.float64]) -> None:
             snap = self.snapshot(t, fields, data, solver.drained * self.edges if exact else None)
             if checkpoints:
-                snap = dataclasses.replace(snap, checkpoint=solver.checkpoint())
+                snap = dataclasses.replace(snap, checkpoint=solver.checkpoint)  # copied if a sink keeps it
             emit(snap)
 
         snapshots = SnapshotTracker(
