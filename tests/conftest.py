@@ -117,3 +117,15 @@ def cli(capfd: pytest.CaptureFixture[str]) -> Callable[..., CliResult]:
         return invoke(capfd, *args, cwd=cwd)
 
     return call
+
+
+@pytest.fixture(scope="module")
+def steady_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A steady profile's file of lead-beads at 20 cells, one per test module."""
+    from heapflow import load_scene
+    from heapflow.analysis import steady_profile
+    from heapflow.io import write_netcdf
+
+    path = tmp_path_factory.mktemp("steady") / "s.nc"
+    write_netcdf(steady_profile(load_scene("lead-beads", overrides={"numerics.nx": 20})), path)
+    return path

@@ -31,3 +31,15 @@ def wait_for_snapshots(part: Path, count: int, proc: subprocess.Popen[str], time
                 pass  # created but not yet through its header
         time.sleep(0.05)
     raise AssertionError(f"no {count} snapshots in {part} after {timeout} s")
+
+
+def with_attrs_of(source: Path, ds: object, path: Path, **extra: str) -> Path:
+    """Write the Dataset `ds` to `path` with the global attributes of the heapflow file `source` (and
+    `extra`): a file that looks like heapflow's without being one."""
+    import xarray as xr
+
+    assert isinstance(ds, xr.Dataset)
+    with xr.open_dataset(source) as src:
+        ds.attrs = {**src.attrs, **extra}
+    ds.to_netcdf(path, engine="netcdf4")
+    return path

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
+from helpers import with_attrs_of
 
 from heapflow import SceneError, load_scene
 from heapflow.scene import parse_override, parse_value
@@ -170,28 +171,11 @@ def test_tolerances_at_the_bounds_are_accepted() -> None:
 # ---------------------------------------------------------------- heapflow show of odd files
 
 
-@pytest.fixture(scope="module")
-def steady_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from heapflow.analysis import steady_profile
-    from heapflow.io import write_netcdf
-
-    path = tmp_path_factory.mktemp("show") / "s.nc"
-    write_netcdf(steady_profile(load_scene("lead-beads", overrides={"numerics.nx": 20})), path)
-    return path
-
-
-def _with_attrs_of(source: Path, ds: xr.Dataset, path: Path, **extra: str) -> Path:
-    with xr.open_dataset(source) as src:
-        ds.attrs = {**src.attrs, **extra}
-    ds.to_netcdf(path, engine="netcdf4")
-    return path
-
-
 def test_show_of_a_part_without_snapshots(cli, tmp_path: Path, steady_file: Path) -> None:
     empty = xr.Dataset(
         {"height": (("t", "x"), np.zeros((0, 20)))}, coords={"t": np.zeros(0), "x": np.linspace(0, 0.2, 20)}
     )
-    path = _with_attrs_of(steady_file, empty, tmp_path / "r.nc.part", product="run")
+    path = with_attrs_of(steady_file, empty, tmp_path / "r.nc.part", product="run")
     proc = cli("show", str(path))
     assert proc.returncode == 0, proc.stderr
     assert "no snapshot yet" in proc.stdout
@@ -205,7 +189,7 @@ def test_show_of_other_contents_is_one_line(cli, tmp_path: Path, steady_file: Pa
     else:
         ds = xr.Dataset({"height": (("x",), np.zeros(3))})
         extra = {"stop_reason": "done", "engine": "automaton"}
-    path = _with_attrs_of(steady_file, ds, tmp_path / "odd.nc", **extra)
+    path = with_attrs_of(steady_file, ds, tmp_path / "odd.nc", **extra)
     cli("show", str(path)).assert_refused("odd.nc")
 
 

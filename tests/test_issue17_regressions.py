@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
-from helpers import wait_for_snapshots
+from helpers import wait_for_snapshots, with_attrs_of
 
 from heapflow import load_scene, run
 
@@ -23,29 +23,12 @@ SWEEP = ("--set", "numerics.nx=20", "--vary", "source.drop_height=0.01,0.02", "-
 RUN = ("run", "lead-beads", "-o", "run.nc", "--quiet", "--set", "numerics.nx=20")
 
 
-@pytest.fixture(scope="module")
-def steady_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from heapflow.analysis import steady_profile
-    from heapflow.io import write_netcdf
-
-    path = tmp_path_factory.mktemp("steady") / "s.nc"
-    write_netcdf(steady_profile(load_scene("lead-beads", overrides={"numerics.nx": 20})), path)
-    return path
-
-
-def _with_attrs_of(source: Path, ds: xr.Dataset, path: Path, **extra: str) -> Path:
-    with xr.open_dataset(source) as src:
-        ds.attrs = {**src.attrs, **extra}
-    ds.to_netcdf(path, engine="netcdf4")
-    return path
-
-
 def _part_without_snapshots(steady_file: Path, folder: Path) -> Path:
     """What a run that has just started leaves: heapflow's attributes, no snapshot yet."""
     empty = xr.Dataset(
         {"height": (("t", "x"), np.zeros((0, 20)))}, coords={"t": np.zeros(0), "x": np.linspace(0, 0.2, 20)}
     )
-    return _with_attrs_of(steady_file, empty, folder / "r.nc.part", product="run")
+    return with_attrs_of(steady_file, empty, folder / "r.nc.part", product="run")
 
 
 def _heapflow(*args: str) -> list[str]:
@@ -82,7 +65,7 @@ def test_plot_of_other_contents_is_one_line(cli, tmp_path: Path, steady_file: Pa
     else:
         ds = xr.Dataset({"height": (("x",), np.zeros(3))})
         extra = {"stop_reason": "done", "engine": "automaton"}
-    path = _with_attrs_of(steady_file, ds, tmp_path / "odd.nc", **extra)
+    path = with_attrs_of(steady_file, ds, tmp_path / "odd.nc", **extra)
     cli("plot", str(path), "-o", str(tmp_path / "odd.png")).assert_refused("odd.nc")
     assert not (tmp_path / "odd.png").exists()
 
