@@ -11,6 +11,13 @@ Cosmic-ray edits the source file of each mutant, so this never runs in the worki
 repository is cloned (HEAD) into a temporary folder, ``mutation.toml`` copied in, and every session
 runs there with its own ``HEAPFLOW_CACHE_DIR`` (the kernels recompile for each mutant of
 heapflow/model or heapflow/numerics anyway: the cache key is a fingerprint of those modules).
+
+``--rerun-survivors`` (with the ``--workdir`` of an earlier run) brings each clone up to HEAD, keeps
+the first pass's summary as ``NAME.first.json`` and runs the survivors again against the tests of
+today (valid while the mutated module itself is unchanged: the driver checks that).  ``--write-doc``
+writes the tables of docs/mutation.md from the JSON summaries of one or more ``--results`` folders,
+with the survivors that ``[[equivalent]]`` entries of mutation.toml class as equivalent taken out of
+the second score.
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ import json
 import os
 import random
 import shutil
+import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -27,7 +35,15 @@ import time
 import tomllib
 from pathlib import Path
 
+from _docs import write_between_markers
+
 REPO = Path(__file__).resolve().parent.parent
+DOC = REPO / "docs" / "mutation.md"
+NOT_SAMPLED = "not sampled"
+BEGIN, END = (
+    "<!-- mutation_report: begin (written by experiments/mutation_report.py --write-doc) -->",
+    ("<!-- mutation_report: end -->"),
+)
 
 
 def cosmic_ray_exe(name: str) -> str:
@@ -62,7 +78,7 @@ def write_config(path: Path, common: dict, module_path: str, tests: list[str], p
 
 
 def sample(session: Path, n: int, seed: int) -> int:
-    """Mark all but a seeded random ``n`` of the pending mutants skipped; return how many remain."""
+    """Mark all but a seeded random ``n`` of the pending mutants skipped; return how many there were."""
     from cosmic_ray.work_db import WorkDB, use_db
     from cosmic_ray.work_item import WorkerOutcome, WorkResult
 
@@ -71,53 +87,84 @@ def sample(session: Path, n: int, seed: int) -> int:
             db.pending_work_items,
             key=lambda w: (w.mutations[0].start_pos, w.mutations[0].operator_name, w.mutations[0].occurrence),
         )
-        if n >= len(pending):
-            return len(pending)
-        keep = {w.job_id for w in random.Random(seed).sample(pending, n)}
-        drop = [w.job_id for w in pending if w.job_id not in keep]
-        db.set_multiple_results(drop, WorkResult(worker_outcome=WorkerOutcome.SKIPPED, output="not sampled"))
-        return n
+        if 0 < n < len(pending):
+            keep = {w.job_id for w in random.Random(seed).sample(pending, n)}
+            drop = [w.job_id for w in pending if w.job_id not in keep]
+            db.set_multiple_results(drop, WorkResult(worker_outcome=WorkerOutcome.SKIPPED, output=NOT_SAMPLED))
+        return len(pending)
 
 
-def summarise(session: Path, module_path: str, seconds: float) -> dict:
+def changed_lines(diff: str) -> tuple[str, str]:
+    """The original and the mutated source line of a one-line mutant's diff, stripped."""
+    body = [ln for ln in (diff or "").splitlines() if ln[:1] in "+-" and ln[:3] not in ("+++", "---")]
+    before = " ".join(ln[1:].strip() for ln in body if ln.startswith("-"))
+    after = " ".join(ln[1:].strip() for ln in body if ln.startswith("+"))
+    return before, after
+
+
+def summarise(session: Path, module_path: str, seconds: float, seed: int, sample_size: int) -> dict:
+    """Counts and every run mutant of one session (a survivor with its diff)."""
     from cosmic_ray.work_db import WorkDB, use_db
     from cosmic_ray.work_item import TestOutcome, WorkerOutcome
 
-    out = {
+    out: dict = {
         "module": module_path,
+        "seed": seed,
+        "sample": sample_size,
         "seconds": round(seconds, 1),
+        "pool": 0,  # mutants after the operator filter
         "killed": 0,
         "survived": 0,
         "timeout": 0,
         "incompetent": 0,
-        "skipped": 0,
         "pending": 0,
-        "survivors": [],
+        "mutants": [],
     }
     with use_db(str(session), WorkDB.Mode.open) as db:
         results = dict(db.results)
         for item in db.work_items:
             m = item.mutations[0]
             r = results.get(item.job_id)
+            if r is not None and r.worker_outcome == WorkerOutcome.SKIPPED:
+                out["pool"] += r.output == NOT_SAMPLED
+                continue
+            out["pool"] += 1
             if r is None:
                 out["pending"] += 1
-            elif r.worker_outcome == WorkerOutcome.SKIPPED:
-                out["skipped"] += 1
-            elif r.test_outcome == TestOutcome.SURVIVED:
-                out["survived"] += 1
-                out["survivors"].append({"line": m.start_pos[0], "operator": m.operator_name, "diff": r.diff})
+                continue
+            if r.test_outcome == TestOutcome.SURVIVED:
+                outcome = "survived"
             elif r.test_outcome == TestOutcome.INCOMPETENT:
-                out["incompetent"] += 1
+                outcome = "incompetent"
             elif (r.output or "").strip().lower() == "timeout":  # not a failure whose output says "timeout"
-                out["timeout"] += 1
+                outcome = "timeout"
             else:
-                out["killed"] += 1
+                outcome = "killed"
+            out[outcome] += 1
+            entry = {"line": m.start_pos[0], "operator": m.operator_name, "occurrence": m.occurrence}
+            entry["outcome"] = outcome
+            if outcome == "survived":
+                entry["diff"] = r.diff
+            elif outcome == "killed":
+                entry["killed_by"] = failing_test(r.output or "")
+            out["mutants"].append(entry)
     run = out["killed"] + out["survived"] + out["timeout"]
     out["run"] = run
     out["score"] = round(100.0 * (out["killed"] + out["timeout"]) / run, 1) if run else None
-    out["seconds_per_mutant"] = round(seconds / run, 1) if run else None
-    out["survivors"].sort(key=lambda s: s["line"])
+    out["mutants"].sort(key=lambda v: (v["line"], v["operator"], v["occurrence"]))
     return out
+
+
+def failing_test(output: str) -> str:
+    """The first test pytest's summary names as failed (or errored) in a mutant's test output."""
+    for line in output.splitlines():
+        if line.startswith(("FAILED ", "ERROR ")):
+            return line.split(" ", 1)[1].split(" - ", 1)[0].strip()
+    return ""
+
+
+def survivors(summary: dict) -> list[dict]:
+    return [v for v in summary["mutants"] if v["outcome"] == "survived"]
 
 
 def markdown(summary: dict) -> str:
@@ -125,20 +172,159 @@ def markdown(summary: dict) -> str:
     rows = [
         f"## {s['module']}",
         "",
-        f"mutants run {s['run']}, killed {s['killed']}, survived {s['survived']}, timed out {s['timeout']}, "
-        f"incompetent {s['incompetent']}, not run (filtered or not sampled) {s['skipped']}, pending {s['pending']}; "
-        f"score {s['score']} %; {s['seconds']} s ({s['seconds_per_mutant']} s a mutant)",
+        f"mutants run {s['run']} of {s['pool']}, killed {s['killed']}, survived {s['survived']}, "
+        f"timed out {s['timeout']}, incompetent {s['incompetent']}, pending {s['pending']}; "
+        f"score {s['score']} %; {s['seconds']} s",
         "",
     ]
-    for v in s["survivors"]:
-        diff = "\n".join(ln for ln in (v["diff"] or "").splitlines() if ln[:1] in "+-" and ln[:3] not in ("+++", "---"))
-        rows += [
-            f"- {s['module']}:{v['line']} {v['operator']}",
-            "  ```diff",
-            *("  " + ln for ln in diff.splitlines()),
-            "  ```",
-        ]
+    for v in survivors(s):
+        before, after = changed_lines(v["diff"])
+        rows.append(f"- {s['module']}:{v['line']} `{before}` -> `{after}`")
     return "\n".join(rows) + "\n"
+
+
+def equivalents() -> dict[tuple[str, str, str], str]:
+    """The survivors mutation.toml classes as equivalent: (module path, original, mutant) -> reason."""
+    config = tomllib.loads((REPO / "mutation.toml").read_text())
+    paths = {name: mod["path"] for name, mod in config["modules"].items()}
+    return {
+        (paths[e["module"]], " ".join(e["original"].split()), " ".join(e["mutant"].split())): e["reason"]
+        for e in config.get("equivalent", [])
+    }
+
+
+def key(v: dict) -> tuple[int, str, int]:
+    return v["line"], v["operator"], v["occurrence"]
+
+
+def load(folder: Path) -> list[tuple[dict, dict | None]]:
+    """Each module's summary in a results folder, with its first pass's when it was re-run."""
+    out = []
+    for path in sorted(folder.glob("*.json")):
+        if path.stem.endswith(".first"):
+            continue
+        first = path.with_name(f"{path.stem}.first.json")
+        out.append((json.loads(path.read_text()), json.loads(first.read_text()) if first.exists() else None))
+    if not out:
+        raise SystemExit(f"{folder}: no summaries (run the driver with --out {folder} first)")
+    return out
+
+
+TABLE_HEAD = [
+    "| module | mutants after the filter | run | killed | timed out | survived | of which equivalent | "
+    "score | of the non-equivalent | time |",
+    "|---|---|---|---|---|---|---|---|---|---|",
+]
+
+
+def row(name: str, pool: object, counts: dict, seconds: float, bold: bool = False) -> str:
+    killed = counts["killed"] + counts["timeout"]
+    cells = [
+        name,
+        str(pool),
+        str(counts["run"]),
+        str(counts["killed"]),
+        str(counts["timeout"]),
+        str(counts["survived"]),
+        str(counts["equivalent"]),
+        percent(killed, counts["run"]),
+        percent(killed, counts["run"] - counts["equivalent"]),
+        f"{seconds / 60:.1f} min",
+    ]
+    if bold:
+        cells = [f"**{c}**" if c else c for c in cells]
+    return "| " + " | ".join(cells) + " |"
+
+
+def render(result_dirs: list[Path]) -> str:
+    """The tables of docs/mutation.md, from the JSON summaries of each results folder."""
+    equivalent = equivalents()
+    fields = ("run", "killed", "timeout", "survived", "equivalent")
+    lines: list[str] = []
+    grand = dict.fromkeys(fields, 0)
+    grand_seconds = 0.0
+    for folder in result_dirs:
+        summaries = load(folder)
+        seeds = sorted({s["seed"] for s, _ in summaries})
+        sizes = sorted({s["sample"] for s, _ in summaries})
+        lines += [f"### Seed {', '.join(map(str, seeds))}, a sample of {'/'.join(map(str, sizes))} a module", ""]
+        lines += TABLE_HEAD
+        total = dict.fromkeys(fields, 0)
+        seconds_all = 0.0
+        listed: list[str] = []
+        since: list[str] = []
+        for s, first in summaries:
+            counts = {k: s[k] for k in fields if k != "equivalent"}
+            counts["equivalent"] = 0
+            for v in survivors(s):
+                before, after = changed_lines(v["diff"])
+                reason = equivalent.get((s["module"], before, after))
+                counts["equivalent"] += reason is not None
+                verdict = f"equivalent: {reason}" if reason else "**needs a test**"
+                listed.append(f"- {s['module']}:{v['line']} `{before}` to `{after}`: {verdict}")
+            seconds = s["seconds"] + (first["seconds"] if first else 0.0)
+            if first:
+                now = {key(v): v for v in s["mutants"]}
+                for v in survivors(first):
+                    after_rerun = now.get(key(v), {})
+                    if after_rerun.get("outcome") in ("killed", "timeout"):
+                        before, after = changed_lines(v["diff"])
+                        by = after_rerun.get("killed_by") or after_rerun["outcome"]
+                        since.append(f"- {s['module']}:{v['line']} `{before}` to `{after}`: `{by}`")
+            lines.append(row(s["module"], s["pool"], counts, seconds))
+            for k in fields:
+                total[k] += counts[k]
+            seconds_all += seconds
+        lines.append(row("all", "", total, seconds_all, bold=True))
+        first_survivors = sum(len(survivors(first)) for _, first in summaries if first)
+        if first_survivors:
+            lines += [
+                "",
+                f"The first pass left {first_survivors} survivors; after the tests written for them, "
+                f"{len(since)} are killed (the test that fails first on each):",
+                "",
+                *since,
+            ]
+        lines += ["", "Survivors now:", "", *(listed or ["- none"]), ""]
+        for k in fields:
+            grand[k] += total[k]
+        grand_seconds += seconds_all
+    if len(result_dirs) > 1:
+        lines += ["### All samples", "", *TABLE_HEAD, row("all", "", grand, grand_seconds, bold=True), ""]
+    return "\n".join(lines).rstrip()
+
+
+def percent(part: int, whole: int) -> str:
+    return f"{100.0 * part / whole:.1f} %" if whole else "-"
+
+
+def bring_up_to_head(clone: Path, module_path: str) -> None:
+    """Fast-forward a clone to the repository's HEAD, refusing if the mutated module changed since."""
+    old = subprocess.run(["git", "-C", str(clone), "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
+    head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
+    changed = subprocess.run(
+        ["git", "-C", str(REPO), "diff", "--quiet", old.stdout.strip(), head.stdout.strip(), "--", module_path]
+    )
+    if changed.returncode != 0:
+        raise SystemExit(f"{module_path} changed since the first pass: its mutants no longer apply; run afresh")
+    subprocess.run(["git", "-C", str(clone), "pull", "-q", "--ff-only", str(REPO), "HEAD"], check=True)
+
+
+def rerun_survivors(session: Path, out: Path, name: str) -> None:
+    """Keep the first pass's summary and mark its survivors pending again."""
+    first = out / f"{name}.first.json"
+    if not first.exists():
+        shutil.copy(out / f"{name}.json", first)
+    done = json.loads((out / f"{name}.json").read_text())
+    with sqlite3.connect(session) as db:
+        rows = db.execute(
+            "SELECT r.job_id, s.start_pos_row, s.operator_name, s.occurrence FROM work_results r "
+            "JOIN mutation_specs s ON r.job_id = s.job_id WHERE r.test_outcome = 'SURVIVED'"
+        ).fetchall()
+        wanted = {(v["line"], v["operator"], v["occurrence"]) for v in survivors(done)}
+        ids = [r[0] for r in rows if (r[1], r[2], r[3]) in wanted]
+        db.executemany("DELETE FROM work_results WHERE job_id = ?", [(i,) for i in ids])
+    print(f"{name}: {len(ids)} survivors of the first pass to run again", flush=True)
 
 
 def main() -> None:
@@ -151,10 +337,21 @@ def main() -> None:
     ap.add_argument(
         "--out", type=Path, default=None, help="folder for the JSON and Markdown summaries (default: WORKDIR/results)"
     )
+    ap.add_argument("--rerun-survivors", action="store_true", help="run an earlier pass's survivors again (--workdir)")
+    ap.add_argument("--write-doc", action="store_true", help="write docs/mutation.md's tables from --results, and stop")
+    ap.add_argument("--results", type=Path, action="append", help="a results folder for --write-doc (default: --out)")
     args = ap.parse_args()
 
+    if args.write_doc:
+        folders = args.results or ([args.out] if args.out else None)
+        if not folders:
+            raise SystemExit("--write-doc needs --results DIR (or --out DIR)")
+        write_between_markers(DOC, BEGIN, END, render(folders))
+        return
     config = tomllib.loads((REPO / "mutation.toml").read_text())
     names = args.module or list(config["modules"])
+    if args.rerun_survivors and args.workdir is None:
+        raise SystemExit("--rerun-survivors needs the --workdir of the earlier run")
     work = args.workdir or Path(tempfile.mkdtemp(prefix="heapflow-mutation-"))
     args.out = args.out or work / "results"
     args.out.mkdir(parents=True, exist_ok=True)
@@ -165,23 +362,31 @@ def main() -> None:
         mod = config["modules"][name]
         # a clone a module: two sessions may run side by side (each mutates its own copy)
         clone = work / f"clone-{name}"
+        cfg, session = work / f"{name}.toml", work / f"{name}.sqlite"
+        if args.rerun_survivors:
+            if not (session.exists() and (args.out / f"{name}.json").exists()):
+                print(f"{name}: no earlier pass in {work}; skipped", flush=True)
+                continue
+            bring_up_to_head(clone, mod["path"])
+            rerun_survivors(session, args.out, name)
         if not clone.exists():
             subprocess.run(["git", "clone", "-q", str(REPO), str(clone)], check=True)
         if clone.resolve() == REPO:
             raise SystemExit("refusing to mutate the working tree")
         shutil.copy(REPO / "mutation.toml", clone / "mutation.toml")
-        cfg, session = work / f"{name}.toml", work / f"{name}.sqlite"
+        missing = [t for t in mod["tests"] if not (clone / t).exists()]
+        if missing:  # pytest would fail on every mutant, and each would count as killed
+            raise SystemExit(f"{name}: test files {missing} are not in the clone (commit them first)")
         write_config(cfg, config["cosmic-ray"], mod["path"], mod["tests"], args.python)
         # the clone's heapflow, not an installed (editable) one, and a compiled-kernel cache of its own
         env = dict(os.environ, HEAPFLOW_CACHE_DIR=str(work / f"cache-{name}"), PYTHONPATH=str(clone))
         if not session.exists() or session.stat().st_size == 0:  # a new session (or an empty file)
             subprocess.run([cr, "init", str(cfg), str(session)], cwd=clone, check=True, env=env)
             subprocess.run([crf, str(session), str(cfg)], cwd=clone, check=True, env=env)
-            if args.sample:
-                sample(session, args.sample, args.seed)
+            sample(session, args.sample, args.seed)
         t0 = time.monotonic()
         subprocess.run([cr, "exec", str(cfg), str(session)], cwd=clone, check=True, env=env)
-        summary = summarise(session, mod["path"], time.monotonic() - t0)
+        summary = summarise(session, mod["path"], time.monotonic() - t0, args.seed, args.sample)
         (args.out / f"{name}.json").write_text(json.dumps(summary, indent=1))
         (args.out / f"{name}.md").write_text(markdown(summary))
         print(markdown(summary), flush=True)

@@ -7,19 +7,32 @@ computed here, independently of the code it checks.
   step of ``y' = lambda y`` from exact past values;
 * the fit's standard errors (analysis/fitting.py): two-sided, against the observed spread of the
   estimates over noise draws of a hand-written profile.
+
+And the survivors of the sampled cosmic-ray run that docs/mutation.md marks "needs a test", each test
+named there beside its mutation: the process dataclasses' immutability; the open cell's volume balance
+at every snapshot and Newton's iteration count (numerics/bdf2.py); the oscillating fit's linear-prediction
+guess on a hand-written damped cosine (analysis/fitting.py); the translation fit on exact series
+(analysis/translation.py); the automaton's generator against a hand-written xorshift64*, its noise
+amplitude against a hand-written pour, and its written grid (engines/automaton.py).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import inspect
 import math
 
 import numpy as np
 import pytest
 import xarray as xr
 
-from heapflow import fit_profile, load_scene
-from heapflow.model import HeapModel
+from heapflow import fit_profile, load_scene, run
+from heapflow.analysis.fitting import _prony
+from heapflow.analysis.translation import fit_translation
+from heapflow.engines.automaton import NOISE, AutomatonEngine, _next_random, pour
+from heapflow.model import HeapModel, processes
 from heapflow.numerics import bdf2
+from heapflow.numerics.jacobian import HALF_BAND, band_limits
 
 
 def test_open_edge_face_has_the_slope_of_a_surface_meeting_the_floor_at_the_edge() -> None:
@@ -155,3 +168,328 @@ def test_fit_standard_errors_match_the_observed_spread_two_sided() -> None:
         # the mean estimate is within 4 of its standard errors, spread / sqrt(N), of the truth
         # (measured |z| <= 0.84 for this seed, at most 2.84 over those 20 seeds)
         assert abs(float(np.mean(estimates)) - value) < 4 * spread / math.sqrt(draws), name
+
+
+# --------------------------------------------------------------------------
+# heapflow/model/processes.py
+# --------------------------------------------------------------------------
+
+
+def test_every_process_dataclass_is_immutable() -> None:
+    """The processes are values, frozen dataclasses: setting a field raises FrozenInstanceError, for every
+    dataclass of the module, and on the processes of a model built from a scene."""
+    classes = [
+        cls
+        for _, cls in inspect.getmembers(processes, inspect.isclass)
+        if cls.__module__ == processes.__name__ and dataclasses.is_dataclass(cls)
+    ]
+    assert len(classes) >= 12  # EnergyRelaxation ... OpenEdge: all twelve that processes.py defines
+    for cls in classes:
+        blank = object.__new__(cls)  # no __init__ needed: a frozen class refuses every setattr
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(blank, dataclasses.fields(cls)[0].name if dataclasses.fields(cls) else "extra", 1.0)
+    model = HeapModel.from_scene(load_scene("lead-beads", {"cell.boundary": "open"}))
+    assert isinstance(model.energy, processes.EnergyRelaxation)
+    for process in model.processes:
+        fields = dataclasses.fields(process)
+        if fields:
+            with pytest.raises(dataclasses.FrozenInstanceError):
+                setattr(process, fields[0].name, getattr(process, fields[0].name))
+
+
+# --------------------------------------------------------------------------
+# heapflow/numerics/bdf2.py: the open cell's outflow and Newton's stop
+# --------------------------------------------------------------------------
+
+SNAPSHOTS = np.arange(1, 21) * 0.05  # s: the outflow starts near 0.25 s; by 1 s 0.72 of the inflow has left
+
+
+@pytest.fixture(scope="module")
+def open_loop() -> dict:
+    """The compiled BDF2 loop itself on an open lead-beads cell of 20 cells, called once a snapshot
+    up to 1 s (as py-pde's tracker calls it): the heights and the drained volume at each t_end, and the
+    counters at the end.  0.2 s warm."""
+    model = HeapModel.from_scene(load_scene("lead-beads", {"cell.boundary": "open", "numerics.nx": 20}))
+    params = model.compiled_params()
+    state = model.initial_state()
+    nf, n = state.shape
+    kl, ku = band_limits(model)
+    ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
+    loop, counts = bdf2.new_loop_state(0.0, 1e-6), bdf2.new_counts()
+    w, dx = float(model.source_flux), float(model.domain.dx)
+    heights, drained = [state[0].copy()], [0.0]
+    for t_end in SNAPSHOTS:
+        status = bdf2.integrate(state, float(t_end), params, 1e-6, 1e-9, 10**6, False, kl, ku, ws, loop, counts, w, dx)
+        assert status == bdf2.OK
+        heights.append(state[0].copy())
+        drained.append(float(loop["drained_out"][0]))
+    return {
+        "w": w,
+        "dx": dx,
+        "heights": np.array(heights),
+        "drained": np.array(drained),
+        "counts": {name: int(counts[name][0]) for name in bdf2.COUNTERS},
+    }
+
+
+def test_open_cell_drained_volume_closes_the_balance_at_every_snapshot(open_loop: dict) -> None:
+    """Inflow = outflow + storage at each t_end the loop is stopped at: ``W t - Q(t) - (A(t) - A(0))`` with
+    the heap's area A summed here from the heights handed back and W t the source's known inflow; Q is the
+    loop's drained volume at t_end (the parabola through its last three values, as the state's).
+
+    Error estimate: BDF2 integrates W t exactly, the loop takes Newton's residual volume off the interior
+    (keep_volume) and both A and Q come from one interpolant, so the gap is round-off: measured at most
+    1.4e-15 of W t over the 20 snapshots; tolerance 5e-15.  Mutants: the removed volume with
+    ``+ step_factor f`` (keep_volume) gives 2.0 of W t; Q at t_end by the line instead of the parabola
+    (``loop.history < 2``) gives up to 5.8e-5 of W t where the outflow turns on (0.3 to 0.5 s): the
+    line's miss ``s (s + h) Q'' / 2``, of the size of the local error the tolerance rtol = 1e-6 admits
+    over a few steps, far above round-off."""
+    w, dx = open_loop["w"], open_loop["dx"]
+    t = np.concatenate(([0.0], SNAPSHOTS))
+    area = open_loop["heights"].sum(axis=1) * dx
+    gap = w * t - open_loop["drained"] - (area - area[0])
+    assert np.all(np.abs(gap[1:]) <= 5e-15 * w * t[1:]), np.max(np.abs(gap[1:]) / (w * t[1:]))
+    # the balance is not trivially met by an empty edge: a good part of the inflow has left by 1 s (0.72)
+    assert open_loop["drained"][-1] > 0.5 * w * t[-1]
+
+
+def test_newton_stops_by_its_convergence_rate(open_loop: dict) -> None:
+    """Newton stops once the remaining correction, estimated from the rate ``theta = |d_k| / |d_{k-1}|`` as
+    ``|d_k| theta / (1 - theta)``, is below NEWTON_TOL = 0.03 (in the error norm), not only once an update
+    is itself below it.  On this run the first update is the predictor's miss, ``err / C`` with C = 2/9 at
+    equal steps: up to 6.5, typically 3 to 5 (measured); the kept Jacobian contracts linearly, theta 0.135
+    (median; at most 0.59).  With d_1 = 4.5, theta = 0.135 the rate test passes at the first k with
+    ``4.5 theta^(k-1) theta / (1 - theta) <= 0.03``, k = 3 (2.6 rounded up), the plain test at the first k
+    with ``4.5 theta^(k-1) <= 0.03``, k = 4 (3.5).  So at most 3 iterations a Newton solve on average
+    (solves = accepted steps + rejected ones + Newton failures): measured 365 over 127 solves, 2.87.
+    Mutants that disable the rate stop (``dprev < 0.0``, ``alpha == 0.0``): 465, 3.66 a solve."""
+    counts = open_loop["counts"]
+    solves = counts["steps"] + counts["error_rejections"] + counts["newton_failures"]
+    assert counts["steps"] > 100  # the transient is stepped, not jumped over
+    assert counts["newton_iterations"] <= 3 * solves, (counts["newton_iterations"], solves)
+
+
+# --------------------------------------------------------------------------
+# heapflow/analysis/fitting.py: the oscillating fit's linear-prediction guess
+# --------------------------------------------------------------------------
+
+
+def damped_cosine(x: np.ndarray, xi: float, wavelength: float, phase: float) -> np.ndarray:
+    """``A - theta_c x + B exp(-x/xi) cos(2 pi x / wavelength + phase)``, written out here."""
+    return 0.03 - 0.5 * x + 2e-3 * np.exp(-x / xi) * np.cos(2 * np.pi * x / wavelength + phase)
+
+
+def test_prony_recovers_a_damped_cosine_from_six_points_and_none_below() -> None:
+    """On uniform points the second difference of a damped cosine plus a line is exactly ``Re(c z^k)``,
+    ``z = exp((-1/xi + 2 pi i / wavelength) dx)``, which obeys ``d_{k+2} = p d_{k+1} + q d_k``: from 6 points
+    (4 second differences, 2 equations for p, q) the guess is exact up to round-off.  Error estimate: the
+    heights' round-off, eps max|y|, in second differences of rms size |d2| (the line cancels, the decay
+    shrinks them): measured errors of 0.3 to 2.1 times eps max|y| / rms|d2| (1.3e-15 at 6 points to 4.8e-13
+    at 40, xi and wavelength alike); tolerance 5 times that estimate.
+    With 5 points (one equation) there is no guess; nor for a growing oscillation, |z| > 1.
+
+    Mutants: ``d2.size < 5`` gives None at 6 points; ``0 < -q >= 1`` None for every decaying one;
+    ``-dx + log`` and ``not dx / log`` a wrong xi (``dx + 2.3`` and False); ``d2.size < 3`` a guess from
+    5 points, where the profile below (phase chosen so that the middle second difference is 0) makes the
+    one equation's minimum-norm solution p = 0, q = -|z|^2 the exact one."""
+    xi, wavelength = 0.02, 0.05
+    for n in (6, 7, 12, 40):
+        x = np.linspace(0.0, 0.08, n)
+        y = damped_cosine(x, xi, wavelength, 0.4)
+        rel = 5 * np.finfo(float).eps * np.abs(y).max() / np.sqrt(np.mean(np.diff(y, 2) ** 2))
+        guess = _prony(x, y)
+        assert guess is not None, n
+        assert guess[0] == pytest.approx(xi, rel=rel, abs=0), n
+        assert guess[1] == pytest.approx(wavelength, rel=rel, abs=0), n
+    # growing (xi < 0: |z| > 1): not a heap's tail, no guess
+    x = np.linspace(0.0, 0.08, 12)
+    assert _prony(x, damped_cosine(x, -0.05, wavelength, 0.4)) is None
+    # 5 points, 3 second differences: too few; the phase makes d2[1] = 0 and the quarter wavelength
+    # 4 dx makes d2[2] = -|z|^2 d2[0], so a solver of the single equation would find z exactly
+    x = np.linspace(0.0, 0.08, 5)
+    dx = x[1] - x[0]
+    env = np.exp(-x / xi)
+    k = 2 * np.pi / (4 * dx)
+    dc, ds = np.diff(env * np.cos(k * x), 2), np.diff(env * np.sin(k * x), 2)
+    phase = math.atan2(dc[1], ds[1])  # cos(kx + phase) = cos(phase) cos(kx) - sin(phase) sin(kx)
+    y = damped_cosine(x, xi, 4 * dx, phase)
+    assert abs(np.diff(y, 2)[1]) < 1e-15  # the construction: the middle second difference vanishes
+    assert _prony(x, y) is None
+
+
+def test_oscillating_fit_on_seven_points_recovers_the_profile() -> None:
+    """7 points are enough for the oscillating form's 6 parameters: an exact damped cosine on 7 points is
+    fitted (the guess is exact, above) and its parameters come back.  Error estimate: from the exact start
+    curve_fit has only round-off to remove: measured 1.1e-16 (A, theta_c) to 4.0e-15 (phase) relative;
+    tolerance 2e-14.  The mutant ``x.size < 8`` refuses the 7-point profile (ValueError)."""
+    xi, wavelength, phase = 0.02, 0.05, 0.4
+    x = np.linspace(0.0, 0.06, 7)
+    profile = xr.DataArray(damped_cosine(x, xi, wavelength, phase), dims="x", coords={"x": x, "distance": ("x", x)})
+    fit = fit_profile(profile, form="oscillating")
+    assert fit.attrs["fit_form"] == "oscillating" and float(fit["fit_points"]) == 7
+    expected = {"amplitude": 0.03, "theta_c": 0.5, "xi": xi, "wavelength": wavelength}
+    for name, value in expected.items():
+        assert float(fit[name]) == pytest.approx(value, rel=2e-14, abs=0), name
+    assert float(fit["oscillation_amplitude"]) == pytest.approx(2e-3, rel=2e-14, abs=0)
+    assert float(fit["oscillation_phase"]) == pytest.approx(phase, rel=2e-14, abs=0)
+
+
+# --------------------------------------------------------------------------
+# heapflow/analysis/translation.py
+# --------------------------------------------------------------------------
+
+
+def translating(times: np.ndarray, shape: np.ndarray, speed: float) -> xr.DataArray:
+    """``h(t, x) = H(x) + c t`` exactly (H a hand-written shape)."""
+    x = np.linspace(0.0, 0.2, shape.size)
+    return xr.DataArray(shape[None, :] + speed * times[:, None], dims=("t", "x"), coords={"t": times, "x": x})
+
+
+def test_translation_fit_on_an_exact_translation() -> None:
+    """h = H(x) + c t, c known: the fitted speed is c and the residual (max |h - H - c t| over the relief) is
+    round-off, for a window of exactly two snapshots too.  Error estimate: heights of 0.05 m carry round-off
+    of 7e-18 m, 1.2e-15 of the relief 0.006 m: measured at most 2.3e-15 (residual), 1.2e-15 of the relief
+    (shape) and 3.1e-15 (speed, relative); tolerances 1e-14, 5e-15 and 1e-14.
+    Mutants: ``window.sizes["t"] < 3`` refuses the two snapshots; ``base + speed + window["t"]`` gives a
+    residual of about t / relief = 80 to 4000."""
+    speed = 5e-5  # m/s, the closed cell's W / width
+    x = np.linspace(0.0, 0.2, 41)
+    shape = 0.05 - 0.06 * np.abs(x - 0.1)  # a tent: relief 0.006 m
+    relief = float(shape.max() - shape.min())
+    for times in (np.array([1.0, 25.0]), np.linspace(10.0, 50.0, 10)):
+        fit = fit_translation(translating(times, shape, speed))
+        assert fit.snapshots == times.size
+        assert fit.speed == pytest.approx(speed, rel=1e-14, abs=0)
+        assert fit.residual <= 1e-14, fit.residual
+        np.testing.assert_allclose(fit.shape.values, shape - shape.mean(), rtol=0, atol=5e-15 * relief)
+    with pytest.raises(ValueError, match="at least two snapshots"):
+        fit_translation(translating(np.array([1.0]), shape, speed))
+
+
+def test_translation_fit_of_a_flat_layer_has_no_relief_to_divide_by() -> None:
+    """A level layer rising uniformly, h = c t, has a co-moving shape of relief 0: the residual is then the
+    misfit itself (m), round-off (measured 4.3e-19 m, one ulp of the heights of 2.5e-3 m; tolerance 2e-18 m,
+    under 5 ulps; speed: measured 2.2e-16 relative, tolerance 1e-15), not a division by zero.
+    The mutant ``relief >= 0`` divides by the zero relief (ZeroDivisionError)."""
+    speed = 5e-5
+    fit = fit_translation(translating(np.linspace(10.0, 50.0, 5), np.zeros(20), speed))
+    assert float(fit.shape.max() - fit.shape.min()) == 0.0
+    assert fit.speed == pytest.approx(speed, rel=1e-15, abs=0)
+    assert 0.0 <= fit.residual <= 2e-18
+
+
+# --------------------------------------------------------------------------
+# heapflow/engines/automaton.py
+# --------------------------------------------------------------------------
+
+MASK = 2**64 - 1
+
+
+def xorshift64star(state: int) -> tuple[int, float]:
+    """One draw of xorshift64* as the module documents it (shifts 12, 25, 27; multiplier
+    2685821657736338717; the top 53 bits of the product as a float in [0, 1)), in Python ints."""
+    x = state
+    x ^= x >> 12
+    x ^= (x << 25) & MASK
+    x ^= x >> 27
+    return x, (((x * 2685821657736338717) & MASK) >> 11) / 2.0**53
+
+
+def splitmix64(seed: int) -> int:
+    z = (seed + 0x9E3779B97F4A7C15) & MASK
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & MASK
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & MASK
+    return z ^ (z >> 31)
+
+
+def test_generator_is_xorshift64star_from_a_splitmix_seed() -> None:
+    """The first draws of a seeded stream, exactly: the state from_scene makes (splitmix64 of
+    automaton.seed) and 20 draws of the compiled generator against the hand-written ones (the same
+    integer operations; a float of 53 bits is exact).  The mutant ``x - 2685821657736338717`` changes
+    every draw."""
+    from heapflow.engines.automaton import Automaton
+
+    for seed in (1, 7, 2**40 + 3):
+        auto = Automaton.from_scene(load_scene("lead-beads", {"engine": "automaton", "automaton.seed": seed}))
+        state = splitmix64(seed)
+        assert int(auto.rng[0]) == state
+        rng = auto.rng.copy()
+        for _ in range(20):
+            state, expected = xorshift64star(state)
+            assert _next_random(rng) == expected
+            assert int(rng[0]) == state
+
+
+def hand_side_pour(columns: int, grains: int, state: int, amplitude: float) -> list[int]:
+    """The side pour with threshold noise, written out from the module's rules: each grain lands on column
+    0 with e0 = 4 and moves right; a jump to the next column arrives with ``r (e + h_c - h_next)`` (r = 1/2,
+    steps of 1) and is made only if that is at least ``u (1 + amplitude (2 U - 1))``, u = 1, U a fresh draw
+    of the generator; a grain against the wall stops."""
+    heights = [0] * columns
+    for _ in range(grains):
+        c, e = 0, 4.0
+        while True:
+            if c + 1 >= columns:
+                heights[c] += 1
+                break
+            arrival = 0.5 * (e + (heights[c] - heights[c + 1]) * 1.0)
+            state, u = xorshift64star(state)
+            if arrival < 1.0 * (1.0 + amplitude * (2.0 * u - 1.0)):
+                heights[c] += 1
+                break
+            e, c = arrival, c + 1
+    return heights
+
+
+def test_threshold_noise_amplitude_is_the_eighth_parameter() -> None:
+    """``params = (e0, r, u, step, centre, open_edge, noise, amplitude)``: the pour with threshold noise
+    against the hand-written one, grain for grain, with the amplitude in params[7].  A ninth entry, set to
+    the other amplitude, must not matter: with params[7] = 0.3 and params[8] = 0 the pour is the noisy
+    one, with params[7] = 0 and params[8] = 0.3 the noiseless one (which differs: checked).  The mutant
+    ``amplitude = params[8]`` swaps them."""
+    columns, grains, seed_state = 6, 300, 0x1234_5678_9ABC_DEF1
+    noisy = hand_side_pour(columns, grains, seed_state, 0.3)
+    quiet = hand_side_pour(columns, grains, seed_state, 0.0)
+    assert noisy != quiet and sum(noisy) == sum(quiet) == grains
+    for amplitude, other, expected in ((0.3, 0.0, noisy), (0.0, 0.3, quiet)):
+        params = np.array([4.0, 0.5, 1.0, 1.0, 0.0, 0.0, float(NOISE["threshold"]), amplitude, other])
+        heights = np.zeros(columns, dtype=np.int64)
+        counts = np.zeros(3, dtype=np.int64)
+        pour(heights, grains, np.array([seed_state], dtype=np.uint64), params, counts)
+        assert heights.tolist() == expected, (amplitude, other)
+
+
+def test_automaton_output_grid_is_the_columns_of_the_jump_length(tmp_path) -> None:
+    """The written x: column centres ``(i + 1/2) delta`` over ``columns = width / delta`` columns, so the
+    grid spans the cell (measured exact, 0 difference; tolerance 1e-16 m, 4 ulps of 0.2 m, for another
+    platform's rounding of (i + 1/2) width / columns).  The mutant
+    ``width = columns + delta`` puts the centres 1 m apart."""
+    scene = load_scene("lead-beads", {"engine": "automaton", "automaton.grains": 400, "automaton.snapshot_every": 200})
+    delta = scene.material.jump_length
+    columns = round(scene.cell.width / delta)
+    assert AutomatonEngine(scene).grid.width == pytest.approx(columns * delta, rel=1e-15, abs=0)
+    run(scene, tmp_path / "auto.nc")
+    with xr.open_dataset(tmp_path / "auto.nc") as ds:
+        x = ds["x"].values
+    assert x.size == columns
+    np.testing.assert_allclose(x, (np.arange(columns) + 0.5) * delta, rtol=0, atol=1e-16)
+    assert x[-1] + 0.5 * delta == pytest.approx(scene.cell.width, rel=0, abs=1e-16)
+
+
+@pytest.mark.parametrize("dx", [2.5e-3, 0.7, 3.0])
+def test_landing_zone_shares_are_the_overlap_of_each_interval_with_the_footprint(dx: float) -> None:
+    """A funnel's footprint [0, radius) split over the face intervals [j dx, (j + 1) dx]: each share is
+    the interval's overlap with it over dx, written here by hand interval by interval.  The numpy
+    ``shares`` and the scalar ``footprint_share`` (the kernels' twin) both give it.  dx = 0.7 and 3 m
+    cover cells wider than a metre, where ``(j + 1) / dx`` and ``(j + 1) * dx`` differ (below 1 m the
+    two agree once clipped by the radius).  Overlaps are sums and differences of a few multiples of
+    dx: exact to a few ulps of dx, so 1e-12 relative."""
+    radius = 4.3 * dx
+    zone = processes.LandingZoneRelaxation(
+        restitution=0.5, jump_length=1e-3, grain_speed=1.0, jump_growth=0.0, radius=radius
+    )
+    n = 8
+    by_hand = np.array([max(0.0, min((j + 1) * dx, radius) - max(j * dx, 0.0)) / dx for j in range(n)])
+    np.testing.assert_allclose(zone.shares(n, dx), by_hand, rtol=0, atol=1e-12)
+    np.testing.assert_allclose([processes.footprint_share(j, dx, radius) for j in range(n)], by_hand, atol=1e-12)
+    assert by_hand.sum() == pytest.approx(radius / dx, rel=1e-12)  # the whole footprint, once
