@@ -307,6 +307,7 @@ def bring_up_to_head(clone: Path, module_path: str) -> None:
     )
     if changed.returncode != 0:
         raise SystemExit(f"{module_path} changed since the first pass: its mutants no longer apply; run afresh")
+    (clone / "mutation.toml").unlink(missing_ok=True)  # the copy of an older run; the repository's now tracks it
     subprocess.run(["git", "-C", str(clone), "pull", "-q", "--ff-only", str(REPO), "HEAD"], check=True)
 
 

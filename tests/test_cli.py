@@ -3,6 +3,7 @@ with the installed console script run as a user would, in a subprocess, by two s
 
 from __future__ import annotations
 
+import math
 import pickle
 import shutil
 import subprocess
@@ -10,6 +11,7 @@ import sys
 from importlib.metadata import entry_points
 from pathlib import Path
 
+import numpy as np
 import pytest
 import xarray as xr
 
@@ -98,11 +100,28 @@ def test_run_quiet_writes_default_file(cli, tmp_path: Path) -> None:
 
 
 def test_scene_file_path(cli, tmp_path: Path) -> None:
+    """A scene file's own values reach the output: the glass scene with r = 0.6 instead of the built-in's 0.7 gives
+    the file's 400 cells, theta_c = (1-r) u / (r delta) = 0.7 and xi_+ = -delta / lambda_+ by hand, and the profile
+    of that scene from the Python API."""
+    from heapflow import load_scene, scene_of, steady_profile
+
     text = (Path(__file__).parents[1] / "heapflow" / "scene" / "builtin" / "glass-beads.toml").read_text()
+    assert text.count("restitution = 0.7\n") == 1
     scene = tmp_path / "mine.toml"
-    scene.write_text(text)
+    scene.write_text(text.replace("restitution = 0.7\n", "restitution = 0.6\n"))
     proc = cli("steady", str(scene), "-o", str(tmp_path / "m.nc"))
     assert proc.returncode == 0, proc.stderr
+    r, u, delta, gamma = 0.6, 2.625e-4, 2.5e-4, 0.01  # the file's material
+    m = (r - 1) / 2
+    theta_c, xi_plus = (1 - r) * u / (r * delta), -delta / (m + math.sqrt(m * m - r * gamma))
+    with xr.open_dataset(tmp_path / "m.nc") as ds:
+        assert ds.sizes["x"] == 400 and scene_of(ds).material.restitution == 0.6
+        assert float(ds["theta_c"]) == pytest.approx(theta_c, rel=1e-15)  # measured: equal
+        assert float(ds["xi_plus"]) == pytest.approx(xi_plus, rel=4e-15)  # measured 8.9e-16
+        # at the far wall, 12.5 xi_+ from the side pour, the slope is theta_c but for the slow mode's e^{-12.5}
+        # (measured 4.1e-5 below it; bound 1.5e-4, 3.7 x)
+        assert float(ds["slope"][-1]) == pytest.approx(theta_c, rel=1.5e-4)
+        np.testing.assert_array_equal(ds["height"].values, steady_profile(load_scene(scene))["height"].values)
 
 
 @pytest.mark.parametrize(

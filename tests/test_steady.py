@@ -100,8 +100,8 @@ def expm_reference(m: SteadyModel, s: np.ndarray) -> dict[str, np.ndarray]:
 def test_against_numerical_integration(case: str, z0: float) -> None:
     """Issue 2: analytic and numerically integrated profiles agree to 1e-8 relative.
 
-    DOP853 at rtol 1e-13 carries a global error of order 1e-11 over these
-    spans, so 1e-8 leaves three orders of margin for the reference itself.
+    DOP853 at rtol 1e-13 accumulates its local errors over these spans (up to 2000 jumps): measured 2.1e-9 of
+    the field's scale at worst over the 39 cases, so 1e-8 is 4.8 x that.
     """
     r, g = CASES[case]
     m = model(r, g, z0)
@@ -114,7 +114,8 @@ def test_against_numerical_integration(case: str, z0: float) -> None:
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_against_matrix_exponential(case: str) -> None:
-    """Tighter: expm is accurate to a few ulps times the matrix norm, so 1e-12 holds."""
+    """Tighter: expm is accurate to a few ulps times the matrix norm: measured 4e-13 of the state's scale at
+    worst over the 13 cases, so 1e-12 (2.5 x) holds."""
     r, g = CASES[case]
     m = model(r, g)
     s = np.linspace(0, span(m) / m.jump_length, 201)
@@ -182,7 +183,8 @@ def test_substitution_into_odes(case: str) -> None:
     """Fourth-order central differences of the formula satisfy the ODEs.
 
     With step k (in jumps) the truncation error is k^4/30 |Y^(5)| <= k^4 rho^5 |Y|
-    and rounding adds eps |Y| / k; k = 1e-2 keeps both below 1e-9 |Y| for rho <= 5.
+    and rounding adds eps |Y| / k; k = 1e-2 keeps both below 1e-9 |Y| for rho <= 5:
+    measured 6.0e-10 of the scale at worst over the 13 cases, bound 2e-9 (3.3 x).
     """
     r, g = CASES[case]
     m = model(r, g)
@@ -200,7 +202,7 @@ def test_substitution_into_odes(case: str) -> None:
     res_h = d * deriv("height") + sol["gamma"]
     scale = max(np.max(np.abs(sol["energy"])), np.max(np.abs(sol["gamma"])))
     for res in (res_e, res_g, res_h):
-        assert np.max(np.abs(res)) < 1e-8 * scale
+        assert np.max(np.abs(res)) < 2e-9 * scale
 
 
 @pytest.mark.parametrize("case", list(CASES))
@@ -228,9 +230,35 @@ def test_constants_of_the_lead_scene() -> None:
 
 
 def test_lead_scene_rim() -> None:
-    """Z0 > u makes the slope start negative: the lead heap's rim stands about 7.7 cm above the centre."""
-    ds = steady_profile(load_scene("lead-beads", {"numerics.nx": 4000}))
-    assert float(ds["height"].max()) == pytest.approx(0.0767, abs=5e-4)
+    """Z0 > u makes the slope start negative: the lead heap's rim, where gamma = 0 again, found by an event of an
+    independent solve_ivp (DOP853, rtol 1e-13) of the ODEs with the scene's numbers, 4.456 cm out and 7.673 cm above
+    the centre.  The highest of the cells (dx = 50 um at nx = 4000) is the one nearest the rim, at most dx/2 from it
+    (measured 1.8e-5 m), and stands below the rim by at most |h''| / 2 (dx/2)^2 = 1.2e-8 m, with
+    h'' = -gamma' / delta = -Gamma (u - e) / delta^2 there (measured 6.3e-9 m)."""
+    scene = load_scene("lead-beads", {"numerics.nx": 4000})
+    mat = scene.material
+    r, u, d, g = mat.restitution, mat.trap_energy, mat.jump_length, mat.gamma
+
+    def rhs(_x, y):
+        e, gam, _h = y
+        return [((r - 1) * e + r * gam) / d, g * (u - e) / d, -gam / d]
+
+    def rim(_x, y):
+        return y[1]
+
+    rim.direction = 1  # type: ignore[attr-defined]  # gamma from negative to positive: the surface's maximum
+    y0 = [scene.source.drop_height, 0.0, 0.0]
+    sol = solve_ivp(rhs, (0.0, 0.1), y0, method="DOP853", rtol=1e-13, atol=1e-16, events=rim)
+    assert sol.success and sol.t_events[0].size == 1
+    x_rim, (e_rim, _, h_rim) = sol.t_events[0][0], sol.y_events[0][0]
+    curvature = -g * (u - e_rim) / d**2
+    ds = steady_profile(scene)
+    dx = scene.cell.width / scene.numerics.nx
+    top = int(np.argmax(ds["height"].values))
+    assert abs(float(ds["distance"][top]) - x_rim) <= dx / 2
+    # the integration's own error: measured 6e-17 m in h and 7e-16 m in x_rim against the modal closed form written
+    # by hand (tests/test_fitting.py), far inside the 1e-11 m margin, which is 1e-3 of the grid's bound
+    assert h_rim - abs(curvature) / 2 * (dx / 2) ** 2 - 1e-11 <= float(ds["height"][top]) <= h_rim + 1e-11
     assert float(ds["slope"].isel(x=ds.sizes["x"] // 2)) < 0
 
 
@@ -344,34 +372,36 @@ def jump_count_reference(m: EnergyJumpModel, x_end: float) -> dict[str, np.ndarr
 
 def test_energy_jumps_with_zero_growth_are_the_closed_form() -> None:
     """beta = 0 is the paper's model: the numerical path must give the closed form (to its
-    tolerance, 1e-12 relative per step over ~100 steps: 1e-9 leaves a wide margin)."""
+    tolerance, 1e-12 relative per step over ~100 steps: measured 9.8e-12 at worst over the three
+    regimes and four fields; bound 4e-11, 4 x)."""
     x = np.linspace(0, 0.1, 201)
     for case in ("real-lead", "complex-lead", "degenerate-0.5"):
         r, g = CASES[case]
         exact = model(r, g).solve(x)
         numerical = energy_jump_model(0.0, r=r, gamma=g).solve(x)
         for name in ("energy", "gamma", "height", "slope"):
-            assert rel_err(numerical[name], exact[name]) < 1e-9, (case, name)
+            assert rel_err(numerical[name], exact[name]) < 4e-11, (case, name)
 
 
 @pytest.mark.parametrize("beta", [0.05, 0.3, 1.0])
 @pytest.mark.parametrize("z0", [U, 0.01, 0.05])
 def test_energy_jumps_against_jump_count_integration(beta: float, z0: float) -> None:
-    """Integrated in x (DOP853) and in the jump count (Radau) the same profile, to 1e-7 of each
+    """Integrated in x (DOP853) and in the jump count (Radau) the same profile, to 2e-10 of each
     field's scale (both run at rtol 1e-12; the kink of max(e, 0) where e crosses 0 costs each
-    solver local accuracy, measured 1e-9 at worst)."""
+    solver local accuracy: measured 4.3e-11 at worst over the nine cases, 4.6 x below)."""
     m = energy_jump_model(beta, z0)
     ref = jump_count_reference(m, 0.1)
     got = m.solve(ref["distance"])
     for name in ("energy", "gamma", "height"):
-        assert rel_err(got[name], ref[name]) < 1e-7, name
+        assert rel_err(got[name], ref[name]) < 2e-10, name
 
 
 def test_energy_jumps_substituted_into_their_odes() -> None:
     """Fourth-order central differences of the solution satisfy delta(e) e' = (r-1) e + r gamma and
     delta(e) gamma' = Gamma (u - e), with slope = gamma / delta(e), away from the kink at e = 0
     (the difference error there is first order).  Step 2e-5 m: truncation (h^4 f^(5) ~ 1e-9 of
-    the scale) and round-off (1e-16 / h ~ 1e-11) both far below the 1e-6 asked."""
+    the scale) and round-off (1e-16 / h ~ 1e-11); measured 2.2e-11 (e) and 8.5e-12 (gamma) of Z0,
+    1.4e-9 in the slope: bounds 1e-10, 4e-11 and 5e-9 (3.5 to 4.7 x)."""
     m = energy_jump_model(0.3)
     r, g, u = m.restitution, m.gamma, m.trap_energy
     h = 2e-5
@@ -389,8 +419,8 @@ def test_energy_jumps_substituted_into_their_odes() -> None:
     res_e = delta * deriv("energy") - ((r - 1) * e + r * gam)
     res_g = delta * deriv("gamma") - g * (u - e)
     scale = m.drop_height
-    assert np.max(np.abs(res_e[away])) < 1e-6 * scale and np.max(np.abs(res_g[away])) < 1e-6 * scale
-    np.testing.assert_allclose(deriv("height")[away], -mid["slope"][away], rtol=0, atol=1e-6)
+    assert np.max(np.abs(res_e[away])) < 1e-10 * scale and np.max(np.abs(res_g[away])) < 4e-11 * scale
+    np.testing.assert_allclose(deriv("height")[away], -mid["slope"][away], rtol=0, atol=5e-9)
     np.testing.assert_allclose(mid["slope"], gam / delta, rtol=1e-14)
 
 
@@ -398,19 +428,20 @@ def test_energy_jumps_far_field_and_linear_response_in_beta() -> None:
     """Far away e -> u and the slope -> theta_c = (1-r) u / (r delta(u)); for small beta the
     profile leaves the closed form linearly in beta.  The expansion parameter is beta Z0 / delta_0
     (the relative change of the jump at the source): at beta = 1e-4 it is 2.5e-3, so the
-    quadratic remainder d(2 beta) - 2 d(beta) is about that fraction of d(beta) (measured 1.5 %
-    at beta = 1e-3); 1 % of it still fails if the response were not linear."""
+    quadratic remainder d(2 beta) - 2 d(beta) is about that fraction of d(beta) (measured 1.5e-3;
+    1.5e-2 at beta = 1e-3): bound 5e-3, 3.2 x.  Far away (0.6 m, 40 xi_+): e and the slope at the
+    fixed point to the integration's error, measured 1.8e-13 and 3.2e-14 relative (bounds 8e-13, 1.5e-13)."""
     m = energy_jump_model(0.3)
     far = m.solve(np.array([0.6]))
-    assert far["energy"][0] == pytest.approx(U, rel=1e-6)
-    assert far["slope"][0] == pytest.approx(m.theta_c, rel=1e-6)
+    assert far["energy"][0] == pytest.approx(U, rel=8e-13)
+    assert far["slope"][0] == pytest.approx(m.theta_c, rel=1.5e-13)
     assert m.theta_c == pytest.approx((1 - 0.5) * U / (0.5 * (DELTA + 0.3 * U)))
     assert m.xi_plus == pytest.approx(-(DELTA + 0.3 * U) / m.eigenvalues[0].real)
     x = np.linspace(0, 0.1, 101)
     base = model(0.5, 0.1).solve(x)["height"]
     d1 = energy_jump_model(1e-4).solve(x)["height"] - base
     d2 = energy_jump_model(2e-4).solve(x)["height"] - base
-    assert np.max(np.abs(d2 - 2 * d1)) < 0.01 * np.max(np.abs(d1))
+    assert np.max(np.abs(d2 - 2 * d1)) < 5e-3 * np.max(np.abs(d1))
 
 
 def test_steady_profile_picks_the_solution_of_its_jump_law() -> None:
@@ -434,7 +465,8 @@ def test_steady_profile_picks_the_solution_of_its_jump_law() -> None:
 def test_the_far_field_continues_the_integrated_profile(monkeypatch: pytest.MonkeyPatch, overrides) -> None:
     """Past 60 decay lengths, at its fixed point, a numerical profile is its far field (e, gamma constant, h
     linear): the same as integrating on, to the integration's own error (rtol 1e-12 over some 200 decay
-    lengths: measured 2e-12 of the relief; bound 1e-10), and a cell of 1e6 m needs a bounded number of
+    lengths: measured 2.4e-12 of the relief, bound 1e-11; the energy 3.5e-11 of Z0, bound 1e-10; the far slope
+    2.2e-12 relative, bound 1e-11: 2.8 to 4.6 x), and a cell of 1e6 m needs a bounded number of
     right-hand-side evaluations (it integrated for minutes, about one step per decay length)."""
     from heapflow.model import steady as steady_module
     from heapflow.model import steady_model
@@ -446,7 +478,7 @@ def test_the_far_field_continues_the_integrated_profile(monkeypatch: pytest.Monk
     integrated = model.solve(x)
     monkeypatch.undo()
     relief = float(np.abs(integrated["height"]).max())
-    assert float(np.abs(continued["height"] - integrated["height"]).max()) < 1e-10 * relief
+    assert float(np.abs(continued["height"] - integrated["height"]).max()) < 1e-11 * relief
     assert float(np.abs(continued["energy"] - integrated["energy"]).max()) < 1e-10 * model.drop_height
     calls = []
     rhs = type(model).rhs
@@ -455,4 +487,4 @@ def test_the_far_field_continues_the_integrated_profile(monkeypatch: pytest.Monk
     assert len(calls) < 20_000
     # the far field's slope is the fixed point's, gamma_inf / delta(u)
     slope = (far["height"][1] - continued["height"][-1]) / (1e6 - 3.0)
-    assert slope == pytest.approx(-model.gamma_inf / model.far_jump_length, rel=1e-9)
+    assert slope == pytest.approx(-model.gamma_inf / model.far_jump_length, rel=1e-11)
