@@ -80,17 +80,49 @@ def test_pde_backends_agree() -> None:
     np.testing.assert_allclose(numba_rhs(state.data, 3.0), pde.evolution_rate(state, 3.0).data, rtol=1e-13, atol=0)
 
 
+def hand_edge_flux(case: str, state: np.ndarray) -> float:
+    """The flux out over the far edge face, from the scene by hand: 0 at a wall; at an open edge the flow
+    law D F(s - g / delta(e)) phi(h) on the last face, with the surface meeting the floor half a cell beyond
+    the last centre (s = h_{N-1} / (dx/2)), F the C1 ramp of width numerics.flux_smoothing, phi the C1 step
+    over one jump length (docs/model.md), delta(e) = delta_0 + beta max(e, 0) for energy-dependent jumps."""
+    name, overrides = VARIANTS[case]
+    scene = load_scene(name, overrides)
+    if scene.cell.boundary == "walls":
+        return 0.0
+    m = scene.material
+    n = scene.numerics.nx // 2 if scene.source.position == "center" else scene.numerics.nx
+    dx = (scene.cell.width / 2 if scene.source.position == "center" else scene.cell.width) / n
+    h, e, g = state[0][-1], state[1][-1], state[2][-1]
+    beta = m.jump_growth if m.jump_law == "energy" else 0.0
+    excess = 2 * h / dx - g / (m.jump_length + beta * max(e, 0.0))
+    eps = scene.numerics.flux_smoothing
+    ramp = 0.0 if excess <= 0 else excess if excess >= eps else excess**2 * (2 * eps - excess) / eps**2
+    y = min(max(h / m.jump_length, 0.0), 1.0)
+    return scene.dynamics.mobility * ramp * y * y * (3 - 2 * y)
+
+
 @pytest.mark.parametrize("case", list(VARIANTS))
 def test_discrete_conservation(case: str) -> None:
-    """sum(dh) dx = W_side - q_edge exactly: the flux form loses nothing inside the domain."""
+    """sum(dh) dx = W_side - q_edge: the flux form loses nothing inside the domain.  W_side (the poured
+    flux of the computed half or cell) and the edge flux are taken from the scene by hand, not from the
+    model; the last cell is raised to a full floor layer with a supercritical edge face, so an open edge
+    really drains (9e2 to 1e5 W_side for these rough states).  Round-off: the interior fluxes cancel in the
+    sum, so its error is eps times the sum of |dh/dt| dx (the fluxes the sum cancels; up to 1e5 W_side
+    here, hence 1e-11 of W_side); measured 0.02 to 0.19 of that, bound 1 times.  (The former
+    approx(rel=1e-12) kept pytest's default abs=1e-12, 2e-7 of W_side.)"""
+    name, overrides = VARIANTS[case]
+    scene = load_scene(name, overrides)
     model = model_of(case)
     state = random_state(model, 1)
-    rate = model.evolution_rate(state, 0.0)
-    _, q_edge = model.face_slopes(state[0], model.closure.referred(state[1], state[2]))
-    total = rate[0].sum() * model.domain.dx
-    assert total == pytest.approx(model.source_flux - q_edge, rel=1e-12)
-    if model.edge.name == "wall":
-        assert q_edge == 0.0
+    state[0][-1] = max(state[0][-1], 2 * scene.material.jump_length)
+    w_side = scene.source.flux / (2 if scene.source.position == "center" else 1)
+    q_edge = hand_edge_flux(case, state)
+    rate = model.evolution_rate(state, 0.0)[0]
+    total = rate.sum() * model.domain.dx
+    roundoff = np.finfo(float).eps * np.abs(rate).sum() * model.domain.dx
+    assert abs(total - (w_side - q_edge)) <= roundoff
+    if scene.cell.boundary == "open":
+        assert q_edge > 1e-3 * w_side  # the edge drains: the balance is tested with an outflow
 
 
 @pytest.mark.parametrize("case", list(VARIANTS))

@@ -16,6 +16,83 @@ from heapflow import OutputFileError, load_scene, open_output, scene_of, steady_
 from heapflow.io import annotate
 from heapflow.io.variables import VARIABLES
 
+#: Units by physical meaning, written here from the model (docs/model.md), not copied from
+#: heapflow.io.variables: base-unit exponents, {} for a pure number.  Heights, lengths and the energy per
+#: unit weight e / (m g) are m; times s; the rise speed m s-1; slopes, relative errors and the eigenvalues
+#: (per jump length) 1; area fluxes m2 s-1; areas m2; rates s-1.
+LENGTH: dict[str, int] = {"m": 1}
+TIME: dict[str, int] = {"s": 1}
+NUMBER: dict[str, int] = {}
+EXPECTED_UNITS: dict[str, dict[str, int]] = {
+    "x": LENGTH,
+    "distance": LENGTH,
+    "t": TIME,
+    "height": LENGTH,
+    "energy": LENGTH,
+    "slope": NUMBER,
+    "critical_slope": NUMBER,
+    "drop_height": LENGTH,
+    "outflow": {"m": 2, "s": -1},
+    "cumulative_outflow": {"m": 2},
+    "translation_speed": {"m": 1, "s": -1},
+    "steady_shape": LENGTH,
+    "steady_time": TIME,
+    "translation_residual": NUMBER,
+    "mass_balance_error": NUMBER,
+    "analytic_theta_c": NUMBER,
+    "analytic_xi_plus": LENGTH,
+    "deviation_from_analytic": NUMBER,
+    "deviation_from_finite_mobility": NUMBER,
+    "theta_c": NUMBER,
+    "xi_plus": LENGTH,
+    "xi_minus": LENGTH,
+    "wavelength": LENGTH,
+    **{f"eigenvalue_{sign}_{part}": NUMBER for sign in ("plus", "minus") for part in ("real", "imag")},
+}
+#: Canonical units of the CF standard names a heapflow variable could carry (CF standard name table).  heapflow
+#: writes none today; the check below holds any it adds to them.
+CANONICAL_UNITS: dict[str, dict[str, int]] = {
+    "time": TIME,
+    "projection_x_coordinate": LENGTH,
+    "height": LENGTH,
+    "surface_altitude": LENGTH,
+}
+
+
+def dimensions(units: str) -> dict[str, int]:
+    """Base-unit exponents of a UDUNITS product such as ``m2 s-1`` (``1`` and ``rad`` are pure numbers)."""
+    import re
+
+    out: dict[str, int] = {}
+    for token in units.split():
+        if token in ("1", "rad"):
+            continue
+        match = re.fullmatch(r"(m|s)(-?[0-9]+)?", token)
+        assert match, f"unexpected unit {token!r} in {units!r}"
+        out[match[1]] = out.get(match[1], 0) + int(match[2] or 1)
+    return {k: v for k, v in out.items() if v}
+
+
+def assert_units_by_meaning(ds: xr.Dataset) -> None:
+    """Every variable of ``ds`` is in the hand list and has the units of its meaning; one with a CF
+    standard_name has units convertible to that name's canonical units."""
+    for var in ds.variables:
+        name = str(var)
+        assert name in EXPECTED_UNITS, f"{name}: add its expected units to tests/test_output.py"
+        units = ds[var].attrs["units"]
+        assert dimensions(units) == EXPECTED_UNITS[name], (name, units)
+        if "standard_name" in ds[var].attrs:
+            standard = ds[var].attrs["standard_name"]
+            assert standard in CANONICAL_UNITS, f"{name}: add the canonical units of {standard!r}"
+            assert dimensions(units) == CANONICAL_UNITS[standard], (name, units, standard)
+
+
+def test_the_unit_parser() -> None:
+    assert dimensions("m2 s-1") == {"m": 2, "s": -1} and dimensions("1") == {} and dimensions("m s-1 s") == {"m": 1}
+    with pytest.raises(AssertionError, match="unexpected unit"):
+        dimensions("meters")
+
+
 SCENE_CASES = {
     "lead": ("lead-beads", {}),
     "glass": ("glass-beads", {}),
@@ -41,9 +118,9 @@ def test_undeclared_variable_is_refused() -> None:
 def test_written_variables_are_declared_and_annotated(case: str) -> None:
     name, overrides = SCENE_CASES[case]
     ds = steady_profile(load_scene(name, overrides))
+    assert_units_by_meaning(ds)
     for var in ds.variables:
         assert var in VARIABLES
-        assert ds[var].attrs["units"] == VARIABLES[str(var)].units
         assert ds[var].attrs["long_name"]
     for key in ("Conventions", "title", "history", "source", "scene"):
         assert ds.attrs[key]

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
+from test_output import assert_units_by_meaning
 
 from heapflow import RunError, load_scene, run
-from heapflow.io.variables import VARIABLES
 
 
 @pytest.fixture(scope="module")
@@ -35,19 +35,23 @@ def test_default_run_file(lead_run: Path) -> None:
         assert ds["height"].dims == ("t", "x") and ds["energy"].dims == ("t", "x")
         assert ds.sizes["x"] == 200 and ds["x"].values[0] > 0 and ds["x"].values[-1] < 0.2  # the whole cell
         assert ds.attrs["stop_reason"].startswith("steady")
-        for var in ds.variables:
-            assert ds[var].attrs["units"] == VARIABLES[str(var)].units
+        assert_units_by_meaning(ds)  # every variable, against units by physical meaning (tests/test_output.py)
 
 
 def test_translation_speed_and_mass(lead_run: Path) -> None:
-    """Issue 3: speed = W / width to 1e-6, and the mass balances to 1e-9 (it is exact to round-off)."""
+    """Issue 3: speed = W / width to 1e-6, and the mass balances to round-off.
+
+    Round-off: each step rounds the heap's volume by about eps of it, at random, so over the run's 5.6e4
+    right-hand-side evaluations about eps sqrt(5.6e4) = 5.3e-14 of W t_end; measured 1.3e-14 (in the file's
+    mass_balance_error and in the area summed here by hand); bound 5e-14."""
     with xr.open_dataset(lead_run) as ds:
         scene = load_scene("lead-beads")
         c = scene.source.flux / scene.cell.width
         assert abs(float(ds["translation_speed"]) / c - 1) < 1e-6
-        assert float(ds["mass_balance_error"]) < 1e-9
+        assert float(ds["mass_balance_error"]) < 5e-14
         area = ds["height"].sum("x").values * scene.cell.width / ds.sizes["x"]
-        np.testing.assert_allclose(area, scene.source.flux * ds["t"].values, rtol=1e-9, atol=1e-15)
+        poured = scene.source.flux * ds["t"].values
+        assert np.max(np.abs(area - poured)) < 5e-14 * poured[-1]
         # and the profile really translates: pointwise rates in the steady window all equal c
         window = ds["height"].sel(t=slice(float(ds["steady_time"]), None))
         rates = window.diff("t") / window["t"].diff("t")
@@ -55,15 +59,20 @@ def test_translation_speed_and_mass(lead_run: Path) -> None:
 
 
 def test_quasi_static_limit_at_default_resolution(lead_run: Path) -> None:
-    """Within 1 % of the analytic relief at nx = 200 (measured 0.19 %, second order in dx)."""
+    """The file's deviation_from_analytic is max |shape - profile| / relief with both means removed
+    (docs/output.md), computed here by hand from the file's steady_shape and the closed form; and it is the
+    grid's second-order error: 7.4e-3 of the relief at nx = 100 (docs/model.md), so 7.4e-3 / 4 = 1.85e-3 at
+    nx = 200 (measured 1.86e-3); bound 4e-3, about twice the estimate.  The hand value and the file's are
+    the same arithmetic on the same numbers: equal to a few eps of the O(1) ratio (rel 1e-13)."""
     from heapflow import steady_profile
-    from heapflow.analysis import shape_deviation
 
     with xr.open_dataset(lead_run) as ds:
-        analytic = steady_profile(load_scene("lead-beads"))["height"]
-        deviation = shape_deviation(ds["steady_shape"], analytic)
-        assert deviation < 0.01
-        assert deviation == pytest.approx(float(ds["deviation_from_analytic"]), rel=1e-9)
+        shape = ds["steady_shape"].values
+        analytic = steady_profile(load_scene("lead-beads"))["height"].values
+        a, b = shape - shape.mean(), analytic - analytic.mean()
+        deviation = np.max(np.abs(a - b)) / (b.max() - b.min())
+        assert deviation < 4e-3
+        assert float(ds["deviation_from_analytic"]) == pytest.approx(deviation, rel=1e-13)
 
 
 def test_show_summarises_a_run(lead_run: Path) -> None:
@@ -109,16 +118,17 @@ def test_quasi_static_convergence_is_second_order() -> None:
 def test_energy_jump_run_reaches_the_numerical_steady_profile() -> None:
     """jump_law = energy: the run's co-moving shape converges to EnergyJumpModel's profile (what
     deviation_from_analytic then compares with) at second order, as for constant jumps.  Measured
-    7.1e-3 at nx = 50 and 2.0e-3 at nx = 100 (order 1.83); the bound 4e-3 at nx = 100 is twice the
-    measurement and below the constant-jump grid error there (7.4e-3)."""
+    7.1e-3 at nx = 50 and 2.0e-3 at nx = 100 (order 1.83).  The bound at nx = 100 is the second-order
+    estimate from the coarse run, C dx^2 = 7.1e-3 / 4 = 1.8e-3, times 2."""
     base = {"dynamics.mobility": 1.0, "material.jump_law": "energy", "material.jump_growth": 0.3}
     runs = [run(load_scene("lead-beads", {**base, "numerics.nx": nx})) for nx in (50, 100)]
     deviations = [float(ds["deviation_from_analytic"]) for ds in runs]
-    assert deviations[1] < 4e-3
+    assert deviations[1] < 2 * deviations[0] / 4
     assert 1.6 < np.log2(deviations[0] / deviations[1]) < 2.2
     fine = runs[1]
     assert "energy_relaxation_energy_jumps" in fine.attrs["model_processes"]
-    c = 1e-5 / 0.2
+    scene = load_scene("lead-beads", {**base, "numerics.nx": 100})
+    c = scene.source.flux / scene.cell.width
     assert abs(float(fine["translation_speed"]) / c - 1) < 1e-6
 
 
@@ -206,10 +216,14 @@ def test_side_pour_runs_on_the_full_cell() -> None:
     np.testing.assert_allclose(ds["distance"].values, ds["x"].values)
     assert ds["x"].values[-1] == pytest.approx(0.2 - 0.001)
     assert abs(float(ds["translation_speed"]) / (scene.source.flux / scene.cell.width) - 1) < 1e-6
-    assert float(ds["mass_balance_error"]) < 1e-9
-    # 100 cells for a 1 cm decay length, against the 5 mm funnel's landing-zone profile (FunnelModel):
-    # measured 5.2e-2, the grid error of its steeper crater (1.55e-2 at nx = 200; tests/test_funnel.py)
-    assert float(ds["deviation_from_analytic"]) < 0.06
+    # round-off, as in test_translation_speed_and_mass: eps sqrt(2.1e5 right-hand sides) = 1e-13 estimated,
+    # 7.8e-15 measured; bound 3e-14
+    assert float(ds["mass_balance_error"]) < 3e-14
+    # 100 cells for a 1 cm decay length, against the 5 mm funnel's landing-zone profile (FunnelModel): the
+    # grid error of its steeper crater, 1.55e-2 at nx = 200 (tests/test_funnel.py), so 4 x 1.55e-2 = 6.2e-2
+    # at nx = 100 at second order (measured 5.2e-2, order 1.75); it must be that grid error: between half
+    # and twice the estimate
+    assert 0.031 < float(ds["deviation_from_analytic"]) < 0.124
 
 
 def test_open_edges_reach_a_standing_steady_state() -> None:
@@ -314,14 +328,23 @@ STEPPER_CASE = {"numerics.nx": 20, "numerics.t_end": 10.0, "output.interval": 5.
 @pytest.mark.parametrize("solver", STEPPERS)
 def test_every_time_stepper(solver: str, stepper_reference: xr.Dataset) -> None:
     """Every stepper conserves mass to round-off (a linear invariant of the flux form) and agrees
-    with a BDF reference at rtol 1e-10.  The steppers run at rtol 1e-6 or, fixed-step, at half their
-    stability limit, which gave errors up to 3e-7 of the relief here; 1e-5 leaves a factor 30."""
-    ds = run(load_scene("lead-beads", {**STEPPER_CASE, "numerics.solver": solver}))
-    # mass: each step's rounding moves the volume by a few eps of it, and these runs take 100 to
-    # 300 steps: ~1e-13 (measured 7.7e-14 with py-pde's scipy stepper); 1e-12 leaves a factor 10
-    assert float(ds["mass_balance_error"]) < 1e-12
+    with a BDF reference at rtol 1e-10.  The adaptive steppers keep each step's error below atol + rtol |h|;
+    the relief here is 3.6e-3 m and the heights below it, so the error scale is atol / relief + rtol =
+    2.8e-7 + 1e-6 = 1.3e-6 of the relief: measured 4.7e-8 (scipy), 4.2e-7 (persistent-bdf), 6.2e-7 (bdf2,
+    auto), 2.7e-9 (runge-kutta), all below it (bdf2 2x below); bound that scale.  The fixed-step
+    ones run at half their stability limit, first order in dt for euler and implicit: measured 6.6e-9
+    (euler), 5.8e-9 (implicit), 4.9e-10 (adams-bashforth), 4.5e-10 (crank-nicolson); bound 3e-8."""
+    scene = load_scene("lead-beads", {**STEPPER_CASE, "numerics.solver": solver})
+    ds = run(scene)
+    # mass: each step's rounding moves the volume by up to about eps of it, and these runs take 100 to
+    # 400 steps: eps x 400 = 8.9e-14 (measured 7.7e-14 with py-pde's scipy stepper, 401 right-hand sides;
+    # 1e-15 to 2e-14 for the others); bound 3e-13
+    assert float(ds["mass_balance_error"]) < 3e-13
     h, ref = ds["height"].isel(t=-1).values, stepper_reference["height"].isel(t=-1).values
-    assert np.max(np.abs(h - ref)) < 1e-5 * np.ptp(ref)
+    fixed_step = solver in ("euler", "adams-bashforth", "implicit", "crank-nicolson")
+    relief = np.ptp(ref)
+    bound = 3e-8 if fixed_step else scene.numerics.atol / relief + scene.numerics.rtol
+    assert np.max(np.abs(h - ref)) < bound * relief
 
 
 @pytest.mark.slow
@@ -338,6 +361,39 @@ def test_a_run_cut_short_while_steadying_claims_no_steady_state() -> None:
     ds = run(scene)
     assert ds.attrs["stop_reason"] == "Reached final time"
     assert ds.attrs["steady_state_reached"] == "no" and "steady_shape" not in ds
+
+
+def steadiness(ds: xr.Dataset, scene) -> np.ndarray:
+    """The steadiness measure of docs/model.md, from the stored snapshots by hand: between snapshots k and
+    k + 1, max over x of |dh/dt - mean_x dh/dt| over W / width (the spread of the rise rate)."""
+    h, t = ds["height"].values, ds["t"].values
+    rate = np.diff(h, axis=0) / np.diff(t)[:, None]
+    return np.max(np.abs(rate - rate.mean(axis=1, keepdims=True)), axis=1) / (scene.source.flux / scene.cell.width)
+
+
+def test_a_run_honours_steady_tol() -> None:
+    """numerics.steady_tol: two runs 100x apart.  Each stops at the third check in a row whose spread, as
+    computed here from its snapshots, is below its own tol, and not before; steady_time is the snapshot
+    before the first of them; the looser one stops earlier.  (30 cells, 0.2 s each.)  The spreads at the stops
+    are far from the tols (measured 3e-3, 6e-4 then 3.8e-5 for 1e-2), so the hand measure, which differs from
+    the tracker's only by round-off (eps x 0.06 m / 10 s = 1.3e-18 m/s, 3e-14 of W / width), decides the same."""
+    stops = {}
+    for tol in (1e-2, 1e-4):
+        scene = load_scene("lead-beads", {"numerics.nx": 30, "numerics.steady_tol": tol})
+        ds = run(scene)
+        spread = steadiness(ds, scene)
+        below = spread < tol
+        # the first check ending three below the tol in a row: interval k ends at snapshot k + 1
+        first = next(k for k in range(2, below.size) if below[k - 2 : k + 1].all())
+        assert ds.sizes["t"] == first + 2, "the run stops at the first confirmed steady check"
+        assert float(ds["steady_time"]) == ds["t"].values[first - 2]
+        reason = ds.attrs["stop_reason"]
+        assert f"tolerance {tol:g}" in reason
+        # the spread the run reports at its stop (printed to 2 digits: 5 % rounding) is the hand one
+        said = float(reason.split("uniform to ")[1].split()[0])
+        assert said == pytest.approx(spread[first], rel=0.05)
+        stops[tol] = float(ds["t"].values[-1])
+    assert stops[1e-2] < stops[1e-4]
 
 
 def test_persistent_bdf_does_not_restart_at_interrupts() -> None:

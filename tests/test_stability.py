@@ -8,6 +8,7 @@ invariants, or as a clear refusal, never a NaN or a hang.
 from __future__ import annotations
 
 import importlib.util
+import math
 from pathlib import Path
 
 import numpy as np
@@ -45,12 +46,21 @@ def test_fast_stability_cases_finish_or_are_refused(name, overrides, tmp_path):
         assert key in SCHEMA[section], "the refusal starts with the key it is about"
     else:
         assert row["outcome"] in {"steady", "finished"}, row
-        # a closed cell keeps its mass to round-off accumulated over the run (1e-12 measured; 1e-9 is the
-        # transient issue's requirement), and the rigid translation runs at W / width (the issue's 1e-6)
-        assert abs(row["mass"]) < 1e-9
+        # a closed cell keeps its mass to round-off accumulated over the run: about eps per step at random,
+        # eps sqrt(N) = 2.7e-14 for these runs' 3e3 to 1.5e4 right-hand sides; measured 2.7e-15 to 1.2e-14,
+        # bound 5e-14 (4x the largest)
+        assert abs(row["mass"]) < 5e-14
         if row["outcome"] == "steady":
-            assert abs(row["speed"]) < 1e-6
-            assert np.isfinite(row["shape"])
+            # the fitted speed is the rise of the mean height, W t / width to that round-off (5e-14 of W t),
+            # over a window of 3 output intervals: 5e-14 t / (3 interval), 2e-12 at t = 1300 s, interval 10 s
+            # (measured at most 2.6e-14)
+            interval = overrides.get("output.interval", 10.0)
+            assert abs(row["speed"]) < 5e-14 * row["t"] / (3 * interval)
+            # the shape is the closed form's to the grid's second-order error: 7.4e-3 of the relief at
+            # nx = 100 (docs/model.md), 7.4e-3 (100 / nx)^2; measured 0.042 at nx = 40 (estimate 0.046),
+            # 0.024 for r = 0.01, 1.4e-3 for Z0 = 0 (no crater), 1.05 at nx = 8 (estimate 1.16); bound twice
+            nx = overrides.get("numerics.nx", 200)
+            assert 0 <= row["shape"] < 2 * 7.4e-3 * (100 / nx) ** 2
 
 
 def test_explicit_step_above_the_limit_is_refused_and_names_it(tmp_path):
@@ -77,6 +87,13 @@ def test_explicit_step_within_the_limit_is_used():
     limit = explicit_step_limit(HeapModel.from_scene(scene))
     ds = run(scene.with_overrides({"numerics.dt": 0.9 * limit, "output.interval": 0.01}), progress=False)
     assert np.all(np.isfinite(ds["height"].values))
+    # the run poured W t: the area under the height, summed here, is W t at every snapshot to the round-off
+    # of its 11 steps (eps per step, 11 eps = 2.4e-15 of W t_end; measured 2.1e-16), bound 1e-15
+    area = ds["height"].sum("x").values * scene.cell.width / ds.sizes["x"]
+    poured = scene.source.flux * ds["t"].values
+    assert np.max(np.abs(area - poured)) < 1e-15 * poured[-1]
+    # and it took the steps it was given: euler evaluates the rate once a step, t_end / dt of them
+    assert int(ds.attrs["rhs_evaluations"]) == math.ceil(scene.numerics.t_end / (0.9 * limit))
 
 
 def test_step_budget_stops_the_run_and_keeps_the_snapshots(tmp_path):

@@ -152,7 +152,49 @@ def test_four_member_sweep_gives_the_numbers_of_four_single_runs(four_members: P
                 np.testing.assert_allclose(member["steady_shape"], single["steady_shape"], rtol=1e-12, atol=1e-15)
                 np.testing.assert_array_equal(ds["x"], single["x"])
                 assert str(member["stop_reason"].item()) == single.attrs["stop_reason"]
+                scene = load_scene("lead-beads", {**FAST, "source.drop_height": z0, "material.restitution": r})
+                coarse = check_against_independent_values(member, scene)
+        # and that deviation is the grid's: halving dx divides it by 2^p, p the observed order, 1.78 to 1.91
+        # between 20 and 40 cells for these members (1.85 for this one); a wrong model would leave an
+        # offset that does not shrink with dx.  One run at 40 cells (0.5 s)
+        fine_scene = scene.with_overrides({"numerics.nx": 40})
+        fine = deviation_from_the_steady_odes(run(fine_scene), fine_scene)
+        assert 1.6 < np.log2(coarse / fine) < 2.2
     assert not store_path(four_members).exists()  # every member done: the store is gone
+
+
+def check_against_independent_values(member: xr.Dataset, scene) -> float:
+    """A sweep member against what does not come from heapflow: the rise speed W / width, the mass W t, and
+    the steady shape against the steady ODEs integrated by scipy (tests/test_run.py's solve_ivp profile).
+
+    * speed: the fitted speed is the rise of the mean height, W t / width to the mass round-off (a few
+      1e-15 of W t) over a 30 s window at t ~ 1300 s: ~1e-13 estimated (measured at most 3.4e-14); bound 5e-13;
+    * mass: round-off, eps sqrt(N) for the ~1e4 right-hand sides of a 20-cell run, 2e-14 (measured at most
+      1.2e-14 in the stability runs); bound 5e-14;
+    * shape: at 20 cells the grid's second-order error, 7.4e-3 (100 / 20)^2 = 0.185 of the relief (from
+      7.4e-3 at nx = 100, docs/model.md); measured 0.15 to 0.19 for these four members; bound 1.5 times the
+      estimate, and above a fifth of it (the difference is the grid's, not zero by a shared mistake).
+
+    Returns the shape's deviation.
+    """
+    c = scene.source.flux / scene.cell.width
+    assert abs(float(member["translation_speed"]) / c - 1) < 5e-13
+    assert float(member["mass_balance_error"]) < 5e-14
+    deviation = deviation_from_the_steady_odes(member, scene)
+    estimate = 7.4e-3 * (100 / scene.numerics.nx) ** 2
+    assert 0.2 * estimate < deviation < 1.5 * estimate
+    return deviation
+
+
+def deviation_from_the_steady_odes(ds: xr.Dataset, scene) -> float:
+    """max |steady_shape - profile| / relief, both means removed, against tests/test_run.py's solve_ivp
+    integration of the steady ODEs at the scene's mobility (centre pour: distance |x - width / 2|)."""
+    from test_run import finite_mobility_profile
+
+    shape = ds["steady_shape"].values
+    predicted = finite_mobility_profile(scene, np.abs(ds["x"].values - scene.cell.width / 2))
+    a, b = shape - shape.mean(), predicted - predicted.mean()
+    return float(np.max(np.abs(a - b)) / (b.max() - b.min()))
 
 
 def test_sweep_file_schema(four_members: Path) -> None:
@@ -198,7 +240,8 @@ def test_a_failing_member_is_recorded_and_a_rerun_skips_what_is_done(cluster: st
     ds = sweep(scene, FAILING_VARY, path, scheduler=cluster, progress=False)
     good, bad = ds.isel(source_drop_height=0), ds.isel(source_drop_height=1)
     assert int(good["status"]) == STATUS["done"] and good["message"].item() == ""
-    assert good["stop_reason"].item() == "Reached final time" and float(good["mass_balance_error"]) < 1e-9
+    # round-off of its 1256 right-hand sides: eps sqrt(1256) = 7.9e-15 estimated, 4.4e-15 measured; bound 2e-14
+    assert good["stop_reason"].item() == "Reached final time" and float(good["mass_balance_error"]) < 2e-14
     assert int(bad["status"]) == STATUS["failed"] and bad["stop_reason"].item() == ""
     assert bad["message"].item().startswith("RunError: failed at t = 0 s: Factor is exactly singular")
     assert "RuntimeWarning: overflow" in bad["message"].item()  # what its worker warned, kept with it
