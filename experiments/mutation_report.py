@@ -14,7 +14,9 @@ heapflow/model or heapflow/numerics anyway: the cache key is a fingerprint of th
 
 ``--rerun-survivors`` (with the ``--workdir`` of an earlier run) brings each clone up to HEAD, keeps
 the first pass's summary as ``NAME.first.json`` and runs the survivors again against the tests of
-today (valid while the mutated module itself is unchanged: the driver checks that).  ``--write-doc``
+today, in a new session on today's module: each survivor is found again by its operator and the
+text of its source line (edits elsewhere that move the line do not lose it), and its outcome in
+the summary is the re-run's.  ``--write-doc``
 writes the tables of docs/mutation.md from the JSON summaries of one or more ``--results`` folders,
 with the survivors that ``[[equivalent]]`` entries of mutation.toml class as equivalent taken out of
 the second score.
@@ -27,7 +29,6 @@ import json
 import os
 import random
 import shutil
-import sqlite3
 import subprocess
 import sys
 import tempfile
@@ -39,6 +40,7 @@ from _docs import write_between_markers
 
 REPO = Path(__file__).resolve().parent.parent
 DOC = REPO / "docs" / "mutation.md"
+RESULTS = REPO / "experiments" / "mutation_results"  # the summaries the report is written from, a folder a sample
 NOT_SAMPLED = "not sampled"
 BEGIN, END = (
     "<!-- mutation_report: begin (written by experiments/mutation_report.py --write-doc) -->",
@@ -102,8 +104,10 @@ def changed_lines(diff: str) -> tuple[str, str]:
     return before, after
 
 
-def summarise(session: Path, module_path: str, seconds: float, seed: int, sample_size: int) -> dict:
-    """Counts and every run mutant of one session (a survivor with its diff)."""
+def summarise(
+    session: Path, module_path: str, seconds: float, seed: int, sample_size: int, diffs: bool = False
+) -> dict:
+    """Counts and every run mutant of one session (a survivor with its diff; with ``diffs``, every one)."""
     from cosmic_ray.work_db import WorkDB, use_db
     from cosmic_ray.work_item import TestOutcome, WorkerOutcome
 
@@ -143,7 +147,7 @@ def summarise(session: Path, module_path: str, seconds: float, seed: int, sample
             out[outcome] += 1
             entry = {"line": m.start_pos[0], "operator": m.operator_name, "occurrence": m.occurrence}
             entry["outcome"] = outcome
-            if outcome == "survived":
+            if outcome == "survived" or diffs:
                 entry["diff"] = r.diff
             elif outcome == "killed":
                 entry["killed_by"] = failing_test(r.output or "")
@@ -298,34 +302,47 @@ def percent(part: int, whole: int) -> str:
     return f"{100.0 * part / whole:.1f} %" if whole else "-"
 
 
-def bring_up_to_head(clone: Path, module_path: str) -> None:
-    """Fast-forward a clone to the repository's HEAD, refusing if the mutated module changed since."""
-    old = subprocess.run(["git", "-C", str(clone), "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
-    head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
-    changed = subprocess.run(
-        ["git", "-C", str(REPO), "diff", "--quiet", old.stdout.strip(), head.stdout.strip(), "--", module_path]
-    )
-    if changed.returncode != 0:
-        raise SystemExit(f"{module_path} changed since the first pass: its mutants no longer apply; run afresh")
+def bring_up_to_head(clone: Path) -> None:
+    """Fast-forward a clone to the repository's HEAD."""
     (clone / "mutation.toml").unlink(missing_ok=True)  # the copy of an older run; the repository's now tracks it
     subprocess.run(["git", "-C", str(clone), "pull", "-q", "--ff-only", str(REPO), "HEAD"], check=True)
 
 
-def rerun_survivors(session: Path, out: Path, name: str) -> None:
-    """Keep the first pass's summary and mark its survivors pending again."""
-    first = out / f"{name}.first.json"
-    if not first.exists():
-        shutil.copy(out / f"{name}.json", first)
-    done = json.loads((out / f"{name}.json").read_text())
-    with sqlite3.connect(session) as db:
-        rows = db.execute(
-            "SELECT r.job_id, s.start_pos_row, s.operator_name, s.occurrence FROM work_results r "
-            "JOIN mutation_specs s ON r.job_id = s.job_id WHERE r.test_outcome = 'SURVIVED'"
-        ).fetchall()
-        wanted = {(v["line"], v["operator"], v["occurrence"]) for v in survivors(done)}
-        ids = [r[0] for r in rows if (r[1], r[2], r[3]) in wanted]
-        db.executemany("DELETE FROM work_results WHERE job_id = ?", [(i,) for i in ids])
-    print(f"{name}: {len(ids)} survivors of the first pass to run again", flush=True)
+def keep_only_lines_of(session: Path, clone: Path, module_path: str, wanted: set[tuple[str, str]]) -> int:
+    """Mark skipped every pending mutant except those of an operator on a source line (stripped) in
+    ``wanted``: the first pass's survivors found again by their line's text, which survives edits
+    elsewhere in the module that move it.  Returns how many are kept."""
+    from cosmic_ray.work_db import WorkDB, use_db
+    from cosmic_ray.work_item import WorkerOutcome, WorkResult
+
+    lines = (clone / module_path).read_text().splitlines()
+    with use_db(str(session), WorkDB.Mode.open) as db:
+        pending = list(db.pending_work_items)
+        drop = [
+            w.job_id
+            for w in pending
+            if (w.mutations[0].operator_name, lines[w.mutations[0].start_pos[0] - 1].strip()) not in wanted
+        ]
+        db.set_multiple_results(drop, WorkResult(worker_outcome=WorkerOutcome.SKIPPED, output=NOT_SAMPLED))
+        return len(pending) - len(drop)
+
+
+def merge_rerun(first: dict, rerun: dict) -> dict:
+    """The first pass's summary with each survivor's outcome as the re-run found it (matched by
+    operator and the diff's original and mutated line); a survivor not found again stays one."""
+    found = {(v["operator"], changed_lines(v["diff"])): v for v in rerun["mutants"] if v.get("diff")}
+    merged = json.loads(json.dumps(first))
+    for v in survivors(merged):
+        again = found.get((v["operator"], changed_lines(v["diff"])))
+        if again is not None:
+            v["outcome"] = again["outcome"]
+            if "killed_by" in again:
+                v["killed_by"] = again["killed_by"]
+    for k in ("killed", "survived", "timeout"):
+        merged[k] = sum(v["outcome"] == k for v in merged["mutants"])
+    merged["score"] = round(100.0 * (merged["killed"] + merged["timeout"]) / merged["run"], 1)
+    merged["seconds"] = rerun["seconds"]
+    return merged
 
 
 def main() -> None:
@@ -340,13 +357,13 @@ def main() -> None:
     )
     ap.add_argument("--rerun-survivors", action="store_true", help="run an earlier pass's survivors again (--workdir)")
     ap.add_argument("--write-doc", action="store_true", help="write docs/mutation.md's tables from --results, and stop")
-    ap.add_argument("--results", type=Path, action="append", help="a results folder for --write-doc (default: --out)")
+    ap.add_argument(
+        "--results", type=Path, action="append", help="a results folder for --write-doc (default: each of RESULTS)"
+    )
     args = ap.parse_args()
 
     if args.write_doc:
-        folders = args.results or ([args.out] if args.out else None)
-        if not folders:
-            raise SystemExit("--write-doc needs --results DIR (or --out DIR)")
+        folders = args.results or sorted(p for p in RESULTS.iterdir() if p.is_dir())
         write_between_markers(DOC, BEGIN, END, render(folders))
         return
     config = tomllib.loads((REPO / "mutation.toml").read_text())
@@ -364,12 +381,15 @@ def main() -> None:
         # a clone a module: two sessions may run side by side (each mutates its own copy)
         clone = work / f"clone-{name}"
         cfg, session = work / f"{name}.toml", work / f"{name}.sqlite"
+        first = args.out / f"{name}.first.json"
         if args.rerun_survivors:
             if not (session.exists() and (args.out / f"{name}.json").exists()):
                 print(f"{name}: no earlier pass in {work}; skipped", flush=True)
                 continue
-            bring_up_to_head(clone, mod["path"])
-            rerun_survivors(session, args.out, name)
+            if not first.exists():
+                shutil.copy(args.out / f"{name}.json", first)
+            bring_up_to_head(clone)
+            session = work / f"{name}.rerun.sqlite"
         if not clone.exists():
             subprocess.run(["git", "clone", "-q", str(REPO), str(clone)], check=True)
         if clone.resolve() == REPO:
@@ -384,10 +404,18 @@ def main() -> None:
         if not session.exists() or session.stat().st_size == 0:  # a new session (or an empty file)
             subprocess.run([cr, "init", str(cfg), str(session)], cwd=clone, check=True, env=env)
             subprocess.run([crf, str(session), str(cfg)], cwd=clone, check=True, env=env)
-            sample(session, args.sample, args.seed)
+            if args.rerun_survivors:
+                before = json.loads(first.read_text())
+                wanted = {(v["operator"], changed_lines(v["diff"])[0]) for v in survivors(before)}
+                kept = keep_only_lines_of(session, clone, mod["path"], wanted)
+                print(f"{name}: {len(wanted)} survivors of the first pass; {kept} mutants on their lines", flush=True)
+            else:
+                sample(session, args.sample, args.seed)
         t0 = time.monotonic()
         subprocess.run([cr, "exec", str(cfg), str(session)], cwd=clone, check=True, env=env)
-        summary = summarise(session, mod["path"], time.monotonic() - t0, args.seed, args.sample)
+        summary = summarise(session, mod["path"], time.monotonic() - t0, args.seed, args.sample, args.rerun_survivors)
+        if args.rerun_survivors:
+            summary = merge_rerun(json.loads(first.read_text()), summary)
         (args.out / f"{name}.json").write_text(json.dumps(summary, indent=1))
         (args.out / f"{name}.md").write_text(markdown(summary))
         print(markdown(summary), flush=True)

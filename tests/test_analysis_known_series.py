@@ -216,3 +216,13 @@ def test_an_open_balance_with_a_known_outflow() -> None:
     assert mass_balance_error(T, area, W, outflow=np.zeros_like(T)) == pytest.approx(
         drained[-1] / (W * tau[-1]), rel=1e-14
     )
+
+
+def test_an_open_balance_of_one_snapshot_or_none_poured_is_absolute() -> None:
+    """An open cell's balance with nothing poured yet has no scale: the largest imbalance itself (m2).
+    One snapshot (a run stopped at its first record) balances trivially, 0; a cell fed nothing for
+    three snapshots while 2e-7 m2 drains out of a constant heap shows that 2e-7 m2 (exact sums)."""
+    assert mass_balance_error([10.0], [4e-4], W, drained=[3e-6]) == 0.0
+    assert mass_balance_error([10.0], [4e-4], W, outflow=[1e-6]) == 0.0
+    times = [0.0, 10.0, 20.0]
+    assert mass_balance_error(times, [4e-4] * 3, 0.0, drained=[0.0, 1e-7, 2e-7]) == pytest.approx(2e-7, rel=1e-15)
