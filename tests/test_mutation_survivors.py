@@ -493,3 +493,289 @@ def test_landing_zone_shares_are_the_overlap_of_each_interval_with_the_footprint
     np.testing.assert_allclose(zone.shares(n, dx), by_hand, rtol=0, atol=1e-12)
     np.testing.assert_allclose([processes.footprint_share(j, dx, radius) for j in range(n)], by_hand, atol=1e-12)
     assert by_hand.sum() == pytest.approx(radius / dx, rel=1e-12)  # the whole footprint, once
+
+
+# --------------------------------------------------------------------------
+# heapflow/io/sink.py: the checksummed partial file's refusals, checkpoint schedule and counter
+# --------------------------------------------------------------------------
+
+SINK_SCENE = {"numerics.nx": 20, "numerics.t_end": 300.0}
+
+
+def sink_parts(overrides: dict | None = None) -> tuple:
+    """A small scene's sink arguments: ``(scene, attrs, grid, names, state_shape)``."""
+    from heapflow.engines import make_engine
+    from heapflow.io import global_attributes
+
+    scene = load_scene("lead-beads", {**SINK_SCENE, **(overrides or {})})
+    engine = make_engine(scene)
+    return scene, global_attributes(scene, "t", "run"), engine.grid, engine.names, engine.state_shape
+
+
+def test_a_sink_on_an_existing_output_is_refused_unless_overwrite_is_given(tmp_path) -> None:
+    """``SnapshotFile``'s ``overwrite`` is False by default (the driver always passes it; nothing else did):
+    a sink on an output that exists is refused in one line naming ``overwrite=True``, and neither the file
+    nor its folder is touched (no partial file made).  The mutant ``overwrite: bool = True`` makes the sink."""
+    from heapflow.io import OutputFileError, SnapshotFile
+
+    _, attrs, grid, names, shape = sink_parts()
+    path = tmp_path / "run.nc"
+    path.write_bytes(b"someone else's result")
+    with pytest.raises(OutputFileError) as refused:
+        SnapshotFile(path, attrs, grid, names, shape)
+    message = str(refused.value)
+    assert len(message.splitlines()) == 1 and "exists; pass overwrite=True to replace it" in message, message
+    assert path.read_bytes() == b"someone else's result"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.nc"]  # no .part, no lock, no checkpoint
+
+
+def finished_with_leftover(tmp_path, monkeypatch: pytest.MonkeyPatch):
+    """A run killed between the rename of its final file and the removal of its partial file (the
+    ``renamed`` fault point, raised here instead of SIGKILL): FILE finished, ``FILE.part`` and the
+    checkpoint beside it.  Returns ``(path, scene_toml, state_shape)``."""
+    from heapflow.io import sink as sink_module
+    from heapflow.io.sink import checkpoint_path
+
+    scene, attrs, _, _, shape = sink_parts()
+    path = tmp_path / "run.nc"
+
+    def killed(name: str, index: int | None = None) -> None:
+        if name == "renamed":
+            raise SystemExit("killed after the rename")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(sink_module, "fault_point", killed)
+        with pytest.raises(SystemExit):
+            run(scene, path)
+    assert path.is_file() and (tmp_path / "run.nc.part").is_file() and checkpoint_path(path).is_file()
+    with xr.open_dataset(path) as ds:  # the finished file: the run product, no model state
+        assert ds.attrs["product"] == "run" and "model_state" not in ds.variables
+    return path, attrs["scene"], shape
+
+
+def test_reopen_of_a_finished_run_with_a_leftover_part_refuses_and_removes_it(
+    tmp_path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``SnapshotFile.reopen`` (the public reopen; ``resume`` checks the finished file before it) on a finished
+    run of this scene whose partial file was left beside it: refused, saying the run is finished, and the
+    leftover partial file and checkpoint removed; the finished file is kept as it was.  The mutant
+    ``not self.path.is_file() and ...`` reopens the leftover partial file for appending instead."""
+    from heapflow.io import OutputFileError, SnapshotFile
+    from heapflow.io.sink import checkpoint_path
+
+    path, scene_toml, shape = finished_with_leftover(tmp_path, monkeypatch)
+    finished = path.read_bytes()
+    with pytest.raises(OutputFileError) as refused:
+        SnapshotFile.reopen(path, scene_toml, shape)
+    message = str(refused.value)
+    assert len(message.splitlines()) == 1, message
+    assert "resume=True: " in message and "'run.nc' is a finished run; there is nothing to resume" in message.replace(
+        str(tmp_path) + "/", ""
+    )
+    assert "removed the leftover" in message
+    assert not (tmp_path / "run.nc.part").exists() and not checkpoint_path(path).exists()
+    assert path.read_bytes() == finished
+
+
+def recorded_checkpoint_points(monkeypatch: pytest.MonkeyPatch) -> list[int | None]:
+    """The indices the sink passes to its ``checkpoint-written`` fault point from now on, in order."""
+    from heapflow.io import sink as sink_module
+
+    calls: list[int | None] = []
+
+    def record(name: str, index: int | None = None) -> None:
+        if name == "checkpoint-written":
+            calls.append(index)
+
+    monkeypatch.setattr(sink_module, "fault_point", record)
+    return calls
+
+
+def recording_sink(tmp_path, monkeypatch: pytest.MonkeyPatch, clock: list[float]):
+    """A sink whose clock is ``clock[0]`` and whose ``checkpoint-written`` fault points are recorded."""
+    from heapflow.io import SnapshotFile
+    from heapflow.io import sink as sink_module
+
+    _, attrs, grid, names, shape = sink_parts()
+    calls = recorded_checkpoint_points(monkeypatch)
+    monkeypatch.setattr(sink_module, "time", type("Clock", (), {"monotonic": staticmethod(lambda: clock[0])}))
+    sink = SnapshotFile(tmp_path / "run.nc", attrs, grid, names, shape)
+    fields = {name: (0.0 if name in sink_module.TIME_SERIES else np.zeros(grid.nx)) for name in names}
+    return sink, fields, np.zeros(shape), calls
+
+
+def test_a_checkpoint_is_written_once_checkpoint_seconds_have_passed_not_later(
+    tmp_path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The documented schedule, "written at once if none was written for CHECKPOINT_SECONDS": with the sink's
+    clock set by hand (whole seconds, so the differences are exact), a record exactly CHECKPOINT_SECONDS
+    after the last checkpoint writes one, a record half of it later does not (it stays pending), and the
+    checkpoint file holds the record it was written at.  The mutant ``> CHECKPOINT_SECONDS`` skips the
+    record at exactly 1 s (in a real run a monotonic difference of exactly 1.0 s is all but impossible,
+    so only this clock shows the boundary)."""
+    from heapflow.io import sink as sink_module
+    from heapflow.io.sink import CHECKPOINT_SECONDS, checkpoint_path
+
+    assert CHECKPOINT_SECONDS == 1.0
+    clock = [100.0]
+    sink, fields, state, calls = recording_sink(tmp_path, monkeypatch, clock)
+
+    def stored_record() -> int:
+        with np.load(checkpoint_path(tmp_path / "run.nc")) as stored:
+            return int(stored["record"])
+
+    try:
+        schedule = [(100.0, [0], 0), (101.0, [0, 1], 1), (101.5, [0, 1], 1), (102.0, [0, 1, 2], 3)]
+        for k, (now, written, record) in enumerate(schedule):
+            clock[0] = now
+            sink.append(float(k), fields, state, lambda k=k: {"step": np.array([float(k)])})
+            assert calls == written, (now, calls)
+            assert stored_record() == record, now
+    finally:
+        sink.abandon("test over")
+    assert sink_module.CHECKPOINT_SECONDS == 1.0
+
+
+def test_checkpoint_written_fault_points_count_the_checkpoints_from_zero(
+    tmp_path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The ``checkpoint-written@k`` fault point is at the process's k-th checkpoint, counted from 0
+    (heapflow/io/faults.py): with CHECKPOINT_SECONDS = 0 every snapshot of a run writes one, so the indices
+    passed are 0, 1, 2, ... one per checkpoint renamed into place (counted by wrapping ``os.replace``)
+    and one per snapshot of the finished file.  The mutant ``_checkpoints_written += 0`` passes 0 each time."""
+    import os
+
+    from heapflow.io import sink as sink_module
+    from heapflow.io.sink import checkpoint_path
+
+    scene, *_ = sink_parts()
+    path = tmp_path / "run.nc"
+    calls = recorded_checkpoint_points(monkeypatch)
+    renamed: list[str] = []
+    replace = os.replace
+
+    def counting(src, dst, **kwargs) -> None:
+        if str(dst) == str(checkpoint_path(path)):
+            renamed.append(str(src))
+        replace(src, dst, **kwargs)
+
+    monkeypatch.setattr(sink_module, "CHECKPOINT_SECONDS", 0.0)
+    monkeypatch.setattr(os, "replace", counting)
+    ds = run(scene, path)
+    assert ds.sizes["t"] >= 3
+    assert len(renamed) == ds.sizes["t"]
+    assert calls == list(range(len(renamed)))
+
+
+def test_resume_starts_over_only_a_part_of_this_scene_with_no_snapshot(tmp_path) -> None:
+    """``--resume`` on a partial file that holds no snapshot (created, killed before its first record: the
+    ``part-created`` phase) starts the run afresh when it is this scene's (a new partial file, renamed into
+    place: another inode), and refuses it, untouched, when it was written for another scene, whether that
+    scene's TOML sorts before this one's or after it.  The mutant ``getncattr("scene") >= scene_toml``
+    takes this scene's for another's (reopened in place, not started afresh) and starts over another
+    scene's whose TOML sorts before."""
+    from heapflow.io import OutputFileError, SnapshotFile
+
+    _, attrs, grid, names, shape = sink_parts()
+    this = attrs["scene"]
+    before, after = (sink_parts({"numerics.nx": nx})[1] for nx in (10, 30))
+    assert before["scene"] < this < after["scene"]  # "nx = 10" < "nx = 20" < "nx = 30", the rest equal
+    path, part = tmp_path / "run.nc", tmp_path / "run.nc.part"
+    for other in (before, after):
+        SnapshotFile(path, {**attrs, "scene": other["scene"]}, grid, names, shape, overwrite=True).close()
+        written = part.read_bytes()
+        with pytest.raises(OutputFileError, match="was written for another scene; give that scene"):
+            SnapshotFile.resume(path, attrs, grid, names, shape)
+        assert part.read_bytes() == written and not path.exists()
+    SnapshotFile(path, attrs, grid, names, shape, overwrite=True).close()
+    inode = part.stat().st_ino
+    sink = SnapshotFile.resume(path, attrs, grid, names, shape)
+    assert sink is not None
+    try:
+        assert sink.count == 0 and part.stat().st_ino != inode  # made anew, not the old file reopened
+    finally:
+        sink.abandon("test over")
+
+
+# --------------------------------------------------------------------------
+# heapflow/analysis/fitting.py: the exponential fit's start, the oscillating fit's point count and sign
+# --------------------------------------------------------------------------
+
+
+def test_exponential_start_is_the_outer_halfs_straight_line() -> None:
+    """On ``y = A - theta x + B exp(-x/xi)`` (the paper's form, B = -theta xi) with xi a twentieth of the range,
+    the start of the exponential fit is the least-squares line of the outer half of the points (x beyond
+    the middle of the range: the last 20 of 40, written out here by the normal equations), and xi a tenth
+    of the range.  On the outer half the exponential is at most eps = |B| exp(-x_mid/xi) (4.5e-5 |B|), so
+    that line is the tail's to within (triangle inequality on the normal equations, r_i the exponential at
+    x_i, |r_i| <= eps): |d theta| <= eps sum|x_i - xbar| / sum (x_i - xbar)^2 and |dA| <= eps + xbar |d theta|.
+    Measured: 1.0e-6 and 8.9e-8 against those bounds 6.7e-6 and 6.2e-7 (a bound, not an estimate: the
+    exponential is near eps only at the first outer points).  Against the hand line: 7.8e-16 (slope) and
+    2.0e-15 (intercept) relative, the round-off of two different least-squares solutions of 20 points;
+    tolerance 5e-15.  The mutant ``(x.min() / x.max()) / 2`` fits the line to every point (x.min() = 0),
+    the exponential's 0.0025 at x = 0 included: theta off by 8.2e-3, a thousand times the bound."""
+    from heapflow.analysis.fitting import _exponential_start
+
+    amplitude, theta, xi = 0.03, 0.5, 0.005
+    x = np.linspace(0.0, 0.1, 40)
+    b = -theta * xi
+    y = amplitude - theta * x + b * np.exp(-x / xi)
+    xo, yo = x[20:], y[20:]  # the outer half: x_19 < 0.05 < x_20
+    xbar = xo.mean()
+    slope = np.sum((xo - xbar) * (yo - yo.mean())) / np.sum((xo - xbar) ** 2)
+    intercept = yo.mean() - slope * xbar
+    amp0, theta0, xi0 = _exponential_start(x, y)
+    assert theta0 == pytest.approx(-slope, rel=5e-15, abs=0)
+    assert amp0 == pytest.approx(intercept, rel=5e-15, abs=0)
+    assert xi0 == pytest.approx(0.1 / 10, rel=1e-15, abs=0)
+    eps = abs(b) * math.exp(-0.05 / xi)
+    d_theta = eps * np.sum(np.abs(xo - xbar)) / np.sum((xo - xbar) ** 2)
+    assert abs(theta0 - theta) <= d_theta
+    assert abs(amp0 - amplitude) <= eps + xbar * d_theta
+
+
+def test_oscillating_fit_refuses_six_points() -> None:
+    """The oscillating form has 6 parameters: 6 points (an exact damped cosine, decreasing, so no dip moves the
+    origin) are refused in one line, as documented; 7 are fitted (above).  The mutant ``x.size < 6`` fits them."""
+    x = np.linspace(0.0, 0.05, 6)
+    profile = xr.DataArray(damped_cosine(x, 0.02, 0.05, 0.4), dims="x", coords={"x": x, "distance": ("x", x)})
+    assert np.all(np.diff(profile.values) < 0)
+    with pytest.raises(ValueError) as refused:
+        fit_profile(profile, form="oscillating")
+    assert str(refused.value) == "fit_profile: only 6 points for the oscillating form's 6 parameters; need at least 7"
+
+
+def test_oscillating_fit_reports_a_negative_fitted_wavelength_as_the_positive_one(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """``c cos(k x) + s sin(k x)`` with ``k = 2 pi / wavelength`` is the same curve for (-wavelength, -s):
+    the optimiser may end at a negative wavelength.  Here it is made to (curve_fit started from the mirror
+    image of the fit's own start: the same curve, exact on a hand-written damped cosine, so it stays
+    there, 9 points over 0.08 m), and the fit must still report the positive wavelength, the hand profile's
+    phase and amplitude, and the same curve.  Error estimate: from an exact start only round-off moves:
+    measured 0 (A, theta_c) to 6.7e-16 (B) relative, as without the mirror; tolerance 2e-15.  On the curve:
+    the parameters' round-off times their terms (B 2e-3 m x 6.7e-16) plus half an ulp of the 0.03 m heights,
+    about 3e-18 m (measured 0 at 8 points, 8.6e-20 m at one); tolerance 1e-17 m.  The mutant
+    ``wavelength = ~wavelength`` is a TypeError on a float."""
+    from heapflow.analysis import fitting
+
+    real = fitting._curve_fit
+    ended: list[float] = []
+
+    def mirrored(f, x, y, p0):
+        a, theta_c, xi, wavelength, c, s = p0
+        popt, pcov, err = real(f, x, y, (a, theta_c, xi, -wavelength, c, -s))
+        ended.append(float(popt[3]))
+        return popt, pcov, err
+
+    monkeypatch.setattr(fitting, "_curve_fit", mirrored)
+    xi, wavelength, phase = 0.02, 0.05, 0.4
+    x = np.linspace(0.0, 0.08, 9)
+    y = damped_cosine(x, xi, wavelength, phase)
+    fit = fit_profile(xr.DataArray(y, dims="x", coords={"x": x, "distance": ("x", x)}), form="oscillating")
+    assert ended and ended[0] == pytest.approx(-wavelength, rel=2e-15, abs=0)  # the optimiser ended negative
+    expected = {"amplitude": 0.03, "theta_c": 0.5, "xi": xi, "wavelength": wavelength, "oscillation_amplitude": 2e-3}
+    for name, value in expected.items():
+        assert float(fit[name]) == pytest.approx(value, rel=2e-15, abs=0), name
+    assert float(fit["oscillation_phase"]) == pytest.approx(phase, rel=2e-15, abs=0)
+    np.testing.assert_allclose(fitting.fitted_curve(fit, x), y, rtol=0, atol=1e-17)

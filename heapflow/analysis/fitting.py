@@ -163,13 +163,19 @@ def _goodness(x: np.ndarray, y: np.ndarray, model: np.ndarray) -> dict[str, floa
     return {"fit_rms": rms, "fit_misfit": misfit}
 
 
-def _fit_exponential(x: np.ndarray, y: np.ndarray) -> dict[str, float]:
+def _exponential_start(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    """The exponential fit's start ``(amplitude, theta_c, xi)``: the straight line of the outer half of the
+    points (where ``exp(-x/xi)`` has died out) gives theta_c and A; xi a tenth of the range."""
     # start values: the outer half's straight line gives theta_c; xi a tenth of the range
     outer = x >= (x.min() + x.max()) / 2
     theta0 = max(-np.polyfit(x[outer], y[outer], 1)[0], 1e-6)
     xi0 = max((x.max() - x.min()) / 10, 1e-6)
     amp0 = float(np.polyfit(x[outer], y[outer], 1)[1])  # the tail's straight line meets x = 0 at A
-    popt, _, err = _curve_fit(paper_form, x, y, (amp0, theta0, xi0))
+    return amp0, theta0, xi0
+
+
+def _fit_exponential(x: np.ndarray, y: np.ndarray) -> dict[str, float]:
+    popt, _, err = _curve_fit(paper_form, x, y, _exponential_start(x, y))
     amplitude, theta_c, xi = popt
     return {
         "theta_c": theta_c,
