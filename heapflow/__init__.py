@@ -52,14 +52,17 @@ from typing import TYPE_CHECKING, Any  # noqa: E402
 
 if TYPE_CHECKING:
     from .analysis import detect_dip, fit_profile, steady_profile, translating_state
+    from .analysis.calibration import calibrate
     from .driver import RunError, run
     from .io import OutputFileError, __version__, open_output, scene_of, write_netcdf
+    from .io.profiles import read_profiles
     from .model import EnergyJumpModel, SteadyModel, steady_model
     from .scene import Scene, SceneError, builtin_scenes, load_scene
     from .sweep import sweep
 
 #: Where each public name lives: imported from there on first access.
 _LAZY: dict[str, str] = {
+    "calibrate": ".analysis.calibration",
     "detect_dip": ".analysis",
     "fit_profile": ".analysis",
     "steady_profile": ".analysis",
@@ -69,6 +72,7 @@ _LAZY: dict[str, str] = {
     "OutputFileError": ".io",
     "__version__": ".io",
     "open_output": ".io",
+    "read_profiles": ".io.profiles",
     "scene_of": ".io",
     "write_netcdf": ".io",
     "EnergyJumpModel": ".model",
@@ -90,10 +94,12 @@ __all__ = [
     "SteadyModel",
     "__version__",
     "builtin_scenes",
+    "calibrate",
     "detect_dip",
     "fit_profile",
     "load_scene",
     "open_output",
+    "read_profiles",
     "run",
     "scene_of",
     "steady_model",

@@ -1,6 +1,7 @@
 """The ``heapflow`` command line.
 
-``heapflow scenes`` | ``steady SCENE`` | ``run SCENE`` | ``sweep SCENE --vary ...`` | ``show FILE.nc``.
+``heapflow scenes`` | ``steady SCENE`` | ``run SCENE`` | ``sweep SCENE --vary ...`` | ``show FILE.nc`` |
+``calibrate DATA... --scene SCENE --free KEYS`` | ``profile IMAGE... --cell-width M``.
 Bad input, or an output that cannot be written (no permission, a full disk),
 is refused with one line on stderr and exit status 2, never a traceback; a
 failed run (or a sweep with a failed member) exits with 1, an interrupted one
@@ -137,7 +138,88 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-o", "--output", metavar="FIT.nc", help="write the fit (of every member, for a sweep) as netCDF")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    p = sub.add_parser(
+        "profile",
+        help="extract a heap's profile from photographs of the cell (averaged over several), as CSV or netCDF",
+    )
+    p.add_argument(
+        "images", nargs="+", metavar="IMAGE", help="photographs of the cell (PNG, JPEG, TIFF), the same view"
+    )
+    p.add_argument("--cell-width", type=float, required=True, metavar="M", help="inner width of the cell (m)")
+    p.add_argument("--floor", type=float, metavar="ROW", help="the floor's pixel row (found when not given)")
+    p.add_argument("--edges", metavar="LEFT,RIGHT", help="the walls' pixel columns (found when not given)")
+    p.add_argument("--tilt", type=float, metavar="DEG", help="the camera's tilt in degrees (found from the floor)")
+    p.add_argument("--invert", action="store_true", help="the heap is brighter than the air (lit from the front)")
+    p.add_argument(
+        "--key",
+        dest="keys",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a scene key of the profile, written with it for calibrate (e.g. source.drop_height=0.05)",
+    )
+    p.add_argument("-o", "--output", default="profile.csv", metavar="FILE", help="profile.csv (default) or a .nc")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    _calibrate_args(
+        sub.add_parser(
+            "calibrate",
+            help="fit scene keys (material parameters) to measured profiles, with standard errors and what the data "
+            "determine",
+        )
+    )
     return parser
+
+
+def _calibrate_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "data",
+        nargs="+",
+        metavar="DATA",
+        help="measured profiles: CSV files (columns x, h, optionally sigma, units in the header: 'h [mm]'; "
+        "'# source.drop_height = 0.05' comments set scene keys) or netCDF files (x or distance, height, any "
+        "extra dimension such as drop_height)",
+    )
+    p.add_argument("--scene", default="lead-beads", metavar="SCENE", help="scene the other keys come from")
+    p.add_argument(
+        "--free",
+        required=True,
+        metavar="KEY,KEY,...",
+        help="scene keys to fit, shared by all profiles, e.g. material.restitution,material.trap_energy",
+    )
+    p.add_argument("--model", default="steady", metavar="MODEL", help="forward model: steady (the only one built)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scene key before the fit (repeatable)",
+    )
+    p.add_argument(
+        "--key",
+        dest="keys",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a scene key of every profile given (e.g. source.drop_height=0.05), replacing the files' own",
+    )
+    p.add_argument("--start", action="append", default=[], metavar="KEY=VALUE", help="starting value of a free key")
+    for column in ("x", "h", "sigma"):
+        p.add_argument(
+            f"--{column}-units", metavar="UNITS", help=f"units of column {column} when the header has none (m, cm, mm)"
+        )
+    p.add_argument("--source-at", type=float, default=0.0, metavar="M", help="the source's x in the files (m)")
+    p.add_argument("--sigma", type=float, metavar="M", help="uncertainty (m) of points that have none")
+    p.add_argument(
+        "--exclude", type=float, default=0.0, metavar="M", help="leave out points closer than M to the source"
+    )
+    p.add_argument(
+        "--no-offsets",
+        action="store_true",
+        help="heights are from the source's height (h = 0 there): fit no vertical offset per profile",
+    )
+    p.add_argument("-o", "--output", metavar="OUT.nc", help="write the calibration as netCDF")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
 
 
 def _positive_int(text: str) -> int:
@@ -606,6 +688,145 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from .analysis.calibration import CalibrationError, calibrate
+    from .io import output_folder, write_netcdf
+    from .io.netcdf import output_exists
+    from .io.profiles import ProfileError, read_profiles
+    from .scene import parse_override
+
+    path = Path(args.output) if args.output else None
+    try:
+        if path is not None:
+            if path.suffix.lower() != ".nc":
+                raise CalibrationError(f"-o {args.output!r}: the calibration is written as netCDF; give a .nc file")
+            output_folder(path)
+            if path.exists() and not args.overwrite:
+                raise output_exists(path)
+        overrides = dict(parse_override(text) for text in args.overrides)
+        keys = dict(parse_override(text) for text in args.keys)
+        start = {}
+        for key, value in (parse_override(text) for text in args.start):
+            if not isinstance(value, (int, float)) or isinstance(value, bool):
+                raise CalibrationError(f"--start {key}={value!r}: not a number")
+            start[key] = float(value)
+        profiles = read_profiles(
+            args.data,
+            x_units=args.x_units,
+            h_units=args.h_units,
+            sigma_units=args.sigma_units,
+            keys=keys,
+            source_position=args.source_at,
+        )
+        with _fit_warnings_in_one_line():
+            ds = calibrate(
+                profiles,
+                args.scene,
+                args.free,
+                args.model,
+                overrides=overrides,
+                start=start,
+                offsets=not args.no_offsets,
+                sigma=args.sigma,
+                exclude=args.exclude,
+            )
+    except (ProfileError, CalibrationError) as exc:
+        print(f"heapflow: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if path is not None:
+        write_netcdf(_stamp(ds, args), path)
+    print(calibration_summary(ds))
+    if path is not None:
+        print(f"wrote {path}")
+    return 0
+
+
+def _cmd_profile(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from .io import output_folder
+    from .io.netcdf import output_exists
+    from .io.photo import PhotoError, extract_profiles, write_profile
+    from .scene import key_spec, parse_override
+
+    path = Path(args.output)
+    try:
+        if path.suffix.lower() not in (".csv", ".nc"):
+            raise PhotoError(f"-o {args.output!r}: a profile is written as .csv or .nc")
+        if not args.cell_width > 0:
+            raise PhotoError(f"--cell-width {args.cell_width!r}: must be a positive width in m")
+        edges = None
+        if args.edges is not None:
+            try:
+                left, right = (float(v) for v in args.edges.split(","))
+            except ValueError:
+                raise PhotoError(f"--edges {args.edges!r}: give two pixel columns, LEFT,RIGHT") from None
+            edges = (left, right)
+        keys = {}
+        for text in args.keys:
+            key, value = parse_override(text)
+            key_spec(key)  # an unknown key: one line naming it (SceneError)
+            keys[key] = value
+        output_folder(path)
+        if path.exists() and not args.overwrite:
+            raise output_exists(path)
+        for image in args.images:
+            if not Path(image).is_file():
+                raise PhotoError(f"image {image!r}: no such file")
+        ds = extract_profiles(
+            args.images, args.cell_width, floor=args.floor, edges=edges, tilt=args.tilt, invert=args.invert
+        )
+    except (PhotoError, ModuleNotFoundError) as exc:
+        print(f"heapflow: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    written = write_profile(ds, path, keys)
+    trusted = ds["trusted"].values.astype(bool)
+    height, sigma = ds["height"].values[trusted], ds["sigma"].values[trusted]
+    print(
+        f"profile of {len(args.images)} image(s): {int(trusted.sum())} of {trusted.size} columns trusted, "
+        f"height {height.min():.4g} .. {height.max():.4g} m, median sigma {np.median(sigma):.2g} m"
+    )
+    print(f"wrote {written}")
+    return 0
+
+
+def calibration_summary(ds: Any) -> str:
+    """The calibration's report: estimates +- stderr, correlations, what the data determine, the misfit."""
+    keys = [str(k) for k in ds["parameter"].values]
+    lines = [
+        f"calibration of {ds.attrs['scene_name']} ({ds.attrs['calibration_model']} model) to "
+        f"{ds.sizes['profile']} profiles, {ds.sizes['point']} points; {ds.attrs['weighting']}"
+    ]
+    for key in keys:
+        name = key.rsplit(".", 1)[-1]
+        value, err, units = float(ds[name]), float(ds[f"{name}_stderr"]), ds[name].attrs.get("units", "1")
+        rel = f" ({100 * err / abs(value):.2g} %)" if value and err == err and err < float("inf") else ""
+        lines.append(f"  {key:<22} {value:.6g} +- {err:.2g} [{units}]{rel}")
+    for name in ("theta_c", "xi_plus", "xi_minus"):
+        value, err, units = float(ds[name]), float(ds[f"{name}_stderr"]), ds[name].attrs.get("units", "1")
+        lines.append(f"  {name:<22} {value:.6g} +- {err:.2g} [{units}]  (derived)")
+    if len(keys) > 1:
+        corr = ds["correlation"].values
+        pairs = [
+            f"{keys[i].rsplit('.', 1)[-1]}/{keys[j].rsplit('.', 1)[-1]} {corr[i, j]:+.3f}"
+            for i in range(len(keys))
+            for j in range(i + 1, len(keys))
+        ]
+        lines.append("  correlations   " + ", ".join(pairs))
+    lines.append("  identifiability (Fisher matrix of log p):")
+    lines.extend(f"    {line}" for line in str(ds.attrs["report"]).splitlines())
+    chi2, dof = float(ds["chi2"]), int(ds["dof"])
+    if ds.attrs["weighting"].startswith("sigma"):
+        lines.append(f"  misfit         chi2/dof = {chi2 / dof:.3g} ({dof} dof): about 1 when the model and sigmas fit")
+    else:
+        lines.append(f"  misfit         rms residual {(chi2 / dof) ** 0.5:.3g} m ({dof} dof)")
+    lines.append(
+        f"  fitted in      {ds.attrs['wall_time']}, {int(ds['model_evaluations'])} model evaluations"
+        + ("" if ds.attrs["converged"] == "true" else f"; NOT CONVERGED: {ds.attrs['optimizer']}")
+    )
+    return "\n".join(lines)
+
+
 def _file_scene(ds: Any) -> Any:
     """The scene a heapflow file was made from, or None when it has no readable one."""
     from .io import scene_of
@@ -900,6 +1121,8 @@ def _main(argv: Sequence[str] | None) -> int:
         "show": _cmd_show,
         "fit": _cmd_fit,
         "plot": _cmd_plot,
+        "calibrate": _cmd_calibrate,
+        "profile": _cmd_profile,
     }
     try:
         with _heapflow_warnings_in_one_line():

@@ -1,0 +1,365 @@
+"""Calibration (heapflow.calibrate, heapflow.read_profiles, ``heapflow calibrate``) against what is known
+independently: profiles made by the closed form at known parameters (evaluated one profile at a time,
+not through the calibration's shared evaluation), their noise drawn here, the Fisher matrix formed by
+hand with the offsets as explicit columns, and the far field's straight line fitted by numpy's lstsq.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from heapflow import calibrate, read_profiles
+from heapflow.analysis.calibration import CalibrationError
+from heapflow.cli import main
+from heapflow.io.profiles import ProfileError
+from heapflow.model.steady import SteadyModel
+from heapflow.scene import SceneError, load_scene
+
+#: lead-beads' material (heapflow/scene/builtin/lead-beads.toml): r, u (m), delta (m), Gamma
+TRUTH = {"restitution": 0.5, "trap_energy": 1.08e-3, "jump_length": 2.0e-3, "gamma": 0.1}
+Z0 = np.arange(1, 15) * 0.01  # the paper's drop heights, 1 ... 14 cm
+X = np.linspace(0.0, 0.1, 41)  # source to wall of the 20 cm cell
+FREE3 = ["material.restitution", "material.trap_energy", "material.gamma"]
+
+
+def clean_height(z0: float, x: np.ndarray = X, **changes: float) -> np.ndarray:
+    """The closed form of one profile, by itself (h = 0 at the source)."""
+    return SteadyModel(**{**TRUTH, **changes}, drop_height=z0).solve(x)["height"]
+
+
+def profile(x: np.ndarray, h: np.ndarray, z0: float, sigma: np.ndarray | None = None) -> xr.Dataset:
+    """A profile Dataset as read_profiles makes them (through read_profiles itself)."""
+    ds = xr.Dataset({"height": ("x", h, {"units": "m"})}, coords={"x": ("x", x, {"units": "m"})})
+    if sigma is not None:
+        ds["sigma"] = ("x", sigma, {"units": "m"})
+    ds.attrs["source.drop_height"] = z0
+    return read_profiles(ds)[0]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return load_scene("lead-beads")
+
+
+@pytest.fixture(scope="module")
+def clean():
+    return [clean_height(z0) for z0 in Z0]
+
+
+def test_noise_free_recovery_from_a_wrong_start(scene, clean) -> None:
+    """Noise-free profiles at arbitrary offsets, started 20-50 % off: the fit returns the truth and the offsets."""
+    offsets = 0.05 + 0.01 * np.arange(Z0.size)  # heights from the floor: the heap's top at 5-18 cm
+    profiles = [profile(X, h + b, z0) for h, b, z0 in zip(clean, offsets, Z0, strict=True)]
+    start = {"material.restitution": 0.6, "material.trap_energy": 1.5e-3, "material.gamma": 0.15}
+    ds = calibrate(profiles, scene, FREE3, start=start)
+    # measured: 2e-16 relative (the optimiser ran on to round-off); what it guarantees is its xtol, 1e-10
+    # in log p, so the bound is 5e-10; a wrong shared evaluation (one Z0 for all) misses by 1e-1
+    for key in FREE3:
+        name = key.split(".")[1]
+        assert float(ds[name]) == pytest.approx(TRUTH[name], rel=5e-10)
+    # the offsets: measured 8e-17 m; at xtol, |dh/dlog p| <= 0.1 m times 1e-10 gives 1e-11 m: bound 5e-11 m
+    np.testing.assert_allclose(ds["offset"].values, offsets, rtol=0, atol=5e-11)
+    assert ds.attrs["converged"] == "true"
+
+
+def test_standard_errors_are_the_hand_fisher_matrix_with_offset_columns(scene, clean) -> None:
+    """With sigma given: cov = (J^T J)^-1 of all 3 + 14 numbers; the free keys' block is the calibration's."""
+    rng = np.random.default_rng(7)
+    sig = [0.01 * np.ptp(h) for h in clean]
+    profiles = [
+        profile(X, h + s * rng.standard_normal(X.size), z0, np.full(X.size, s))
+        for h, s, z0 in zip(clean, sig, Z0, strict=True)
+    ]
+    ds = calibrate(profiles, scene, FREE3)
+    est = {key.split(".")[1]: float(ds[key.split(".")[1]]) for key in FREE3}
+    # J by hand: columns d h / d log p_j (central differences, step 1e-5) and one offset column a profile
+    n, k = X.size * Z0.size, Z0.size
+    jac = np.zeros((n, 3 + k))
+    for j, name in enumerate(est):
+        for i, z0 in enumerate(Z0):
+            up = clean_height(z0, **{**est, name: est[name] * np.exp(1e-5)})
+            down = clean_height(z0, **{**est, name: est[name] * np.exp(-1e-5)})
+            jac[i * X.size : (i + 1) * X.size, j] = (up - down) / 2e-5 / sig[i]
+    for i in range(k):
+        jac[i * X.size : (i + 1) * X.size, 3 + i] = 1.0 / sig[i]
+    cov = np.linalg.inv(jac.T @ jac)[:3, :3]
+    expected = np.array(list(est.values())) * np.sqrt(np.diag(cov))
+    reported = np.array([float(ds[f"{name}_stderr"]) for name in est])
+    # measured: 4.9e-10 relative (the two finite differences' truncation and round-off, steps 1e-5 and
+    # 1e-6); bound 2e-9.  Not projecting the offsets out of the Jacobian changes them by 10-60 %
+    np.testing.assert_allclose(reported, expected, rtol=2e-9)
+    corr = cov / np.sqrt(np.outer(np.diag(cov), np.diag(cov)))
+    np.testing.assert_allclose(ds["correlation"].values, corr, atol=1e-9)  # measured 2.6e-10
+    assert int(ds["dof"]) == n - 3 - k
+
+
+@pytest.fixture(scope="module")
+def draws(scene, clean):
+    """50 noise draws of 1 % of each profile's relief, each fitted with r, u, Gamma free (started at the truth)."""
+    rng = np.random.default_rng(2026)
+    sig = [0.01 * np.ptp(h) for h in clean]
+    templates = [profile(X, h, z0, np.full(X.size, s)) for h, s, z0 in zip(clean, sig, Z0, strict=True)]
+    out = []
+    for _ in range(50):
+        profiles = [
+            t.copy(data={"height": h + s * rng.standard_normal(X.size) + 0.1, "height_sigma": t["height_sigma"].values})
+            for t, h, s in zip(templates, clean, sig, strict=True)
+        ]
+        out.append(calibrate(profiles, scene, FREE3))
+    return out
+
+
+@pytest.mark.parametrize("name", ["restitution", "trap_energy", "gamma"])
+def test_coverage_over_50_noise_draws(draws, name) -> None:
+    """Every free key within 2 stderr of the truth in >= 90 % of the draws, and stderr the estimates' spread."""
+    est = np.array([float(ds[name]) for ds in draws])
+    err = np.array([float(ds[f"{name}_stderr"]) for ds in draws])
+    inside = np.abs(est - TRUTH[name]) <= 2 * err
+    # a Gaussian estimate is within 2 sigma with probability 0.954; over 50 draws the count's sd is 1.5,
+    # so >= 45 of 50 fails a correct stderr with probability ~5 %; measured here (seed 2026): 47, 49, 47 of 50
+    assert inside.sum() >= 45, inside.sum()
+    # two-sided: mean reported stderr over the spread of the estimates.  The spread of 50 draws is
+    # known to 10 % (1/sqrt(2 * 49)); measured 0.95, 1.04, 0.95; a stderr off by a factor sqrt(2) or in
+    # log p instead of p (a factor 1/p) falls outside 0.8 ... 1.25
+    ratio = err.mean() / est.std(ddof=1)
+    assert 0.8 <= ratio <= 1.25, ratio
+
+
+def test_misfit_is_one_with_the_true_sigma(draws) -> None:
+    """chi2/dof averaged over the draws: 1 within 3 of its standard errors sqrt(2/dof)/sqrt(50)."""
+    misfit = np.array([float(ds["misfit"]) for ds in draws])
+    dof = int(draws[0]["dof"])
+    # measured: mean 1.0076 with dof = 557 (0.9 of its standard error 0.0085): bound 3 of them, 0.025
+    assert abs(misfit.mean() - 1) < 3 * np.sqrt(2 / dof) / np.sqrt(50), misfit.mean()
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_far_field_fixes_theta_c_and_not_r_and_u(scene, weighted) -> None:
+    """Profiles 30-50 cm from the source (20-35 decay lengths xi_+ = 1.45 cm: the relaxation is down to
+    e^-20 = 2e-9 of its amplitude) are the straight lines h = b_k - theta_c x: they fix theta_c = (1-r)u/(r delta),
+    not r and u.  theta_c and its stderr are those of the common slope of 14 lines fitted by lstsq."""
+    rng = np.random.default_rng(3)
+    x = np.linspace(0.3, 0.5, 21)
+    sig = 1e-3
+    heights = [clean_height(z0, x) + sig * rng.standard_normal(x.size) for z0 in Z0]
+    profiles = [
+        profile(x, h, z0, np.full(x.size, sig) if weighted else None) for h, z0 in zip(heights, Z0, strict=True)
+    ]
+    ds = calibrate(profiles, scene, ["material.restitution", "material.trap_energy"])
+    # the independent fit: unknowns (theta_c, b_1..b_14), h_ki = b_k - theta_c x_ki
+    a = np.zeros((x.size * Z0.size, 1 + Z0.size))
+    a[:, 0] = -np.tile(x, Z0.size)
+    for k in range(Z0.size):
+        a[k * x.size : (k + 1) * x.size, 1 + k] = 1.0
+    coef, rss, *_ = np.linalg.lstsq(a, np.concatenate(heights), rcond=None)
+    dof = a.shape[0] - a.shape[1]
+    s2 = sig**2 if weighted else float(rss[0]) / dof
+    slope_err = np.sqrt(s2 / np.sum((x - x.mean()) ** 2) / Z0.size)
+    # measured: theta_c agrees to 3.0e-8 relative (the relaxation's e^-20 left in the data, which the
+    # straight lines leave out), bound 1e-7; its stderr to 5e-10 and 7e-10 (finite differences), bound 3e-9
+    # (a dof counting the undetermined direction is off by 1.8e-3, unweighted)
+    assert float(ds["theta_c"]) == pytest.approx(coef[0], rel=1e-7)
+    assert float(ds["theta_c_stderr"]) == pytest.approx(slope_err, rel=3e-9)
+    assert int(ds["dof"]) == dof
+    assert list(ds["direction_verdict"].values).count("not determined") == 1
+    assert not np.isfinite(float(ds["restitution_stderr"])) and not np.isfinite(float(ds["trap_energy_stderr"]))
+    report = ds.attrs["report"]
+    assert "do not determine restitution, trap_energy separately" in report and "theta_c" in report
+    # the determined direction is theta_c's: d log theta_c / d (log r, log u) = (-1/(1-r), 1), normalised
+    r = float(ds["restitution"])
+    determined = ds["fisher_eigenvector"].values[list(ds["direction_verdict"].values).index("determined")]
+    expected = np.array([-1 / (1 - r), 1.0]) / np.hypot(1 / (1 - r), 1.0)
+    # measured: 1 - |cos| = 1e-16, round-off of the eigenvectors; bound 1e-12.  The exponent -1/r for
+    # -1/(1-r) (a slip identical at r = 0.5 only, hence the fit's r = 0.52) gives 0.0005, u alone 0.57
+    assert abs(float(determined @ expected)) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_whole_profiles_determine_r_and_u(scene, clean) -> None:
+    """Near the source the relaxation (xi_+- depend on r, not u) separates them: both determined."""
+    rng = np.random.default_rng(5)
+    profiles = [
+        profile(X, h + 0.01 * np.ptp(h) * rng.standard_normal(X.size), z0) for h, z0 in zip(clean, Z0, strict=True)
+    ]
+    ds = calibrate(profiles, scene, ["material.restitution", "material.trap_energy"])
+    assert list(ds["direction_verdict"].values) == ["determined", "determined"]
+    assert "do not determine" not in ds.attrs["report"]
+
+
+def test_verdicts_by_the_directions_relative_stderr() -> None:
+    """1/sqrt(lambda) >= 1 (an e-fold): not determined; < 0.1: determined; between: weakly; theta_c named
+    where its gradient lies along a direction, and listed as fixed when its own stderr is below 10 %."""
+    from heapflow.analysis.calibration import _identifiability
+
+    keys = ["material.restitution", "material.trap_energy"]
+    vectors = np.array([[1.0, 2.0], [-2.0, 1.0]]).T / np.sqrt(5)  # columns: r^0.5 u, and r^-1 u^0.5 (theta_c's)
+    grads = {"theta_c": np.array([-2.0, 1.0])}  # d log theta_c / d (log r, log u) at r = 0.5
+    for errors, verdicts in (
+        ([1.0, 0.0999], ["not determined", "determined"]),
+        ([0.999, 0.1], ["weakly determined", "weakly determined"]),
+    ):
+        got, lines = _identifiability(keys, vectors, np.array(errors), grads, {"theta_c": 0.001}, {"theta_c": 0.54})
+        assert got == verdicts
+        assert "(along theta_c)" in lines[1] and "(along" not in lines[0]
+        assert ("do not determine restitution, trap_energy separately; they fix theta_c = 0.54" in lines[-1]) == (
+            "not determined" in verdicts
+        )
+
+
+# -- reading profiles ----------------------------------------------------------------------------------
+
+
+def write(path, text: str):
+    path.write_text(text)
+    return path
+
+
+def test_csv_units_comments_and_folding(tmp_path) -> None:
+    f = write(
+        tmp_path / "a.csv",
+        "# poured from 5 cm\n# source.drop_height = 0.05\nx [cm],h [mm],sigma [mm]\n-2,1.5,0.1\n0,3,0.1\n4,2.5,0.2\n",
+    )
+    (p,) = read_profiles(f, source_position=0.01)
+    # sorted by x, in metres: x = -2, 0, 4 cm; h = 1.5, 3, 2.5 mm; distance |x - 1 cm| = 3, 1, 3 cm
+    np.testing.assert_allclose(p["x"].values, [-0.02, 0.0, 0.04], rtol=1e-15)
+    np.testing.assert_allclose(p["height"].values, [1.5e-3, 3e-3, 2.5e-3], rtol=1e-15)
+    np.testing.assert_allclose(p["height_sigma"].values, [1e-4, 1e-4, 2e-4], rtol=1e-15)
+    np.testing.assert_allclose(p["distance"].values, [0.03, 0.01, 0.03], rtol=1e-14)
+    assert p.attrs["source.drop_height"] == 0.05 and p["height"].attrs["units"] == "m"
+    g = write(tmp_path / "b.csv", "x,h\n0,0\n1,2\n2,3\n")
+    (q,) = read_profiles(g, x_units="cm", h_units="mm", keys={"source.drop_height": 0.03})
+    np.testing.assert_allclose(q["height"].values, [0, 2e-3, 3e-3])
+    assert q.attrs["source.drop_height"] == 0.03
+
+
+@pytest.mark.parametrize(
+    ("text", "options", "named"),
+    [
+        ("x,h\n0,0\n1,1\n2,2\n", {}, "column 'x' has no units"),
+        ("x [m],h [m]\n0,0\n1,1\n2,2\n", {"h_units": "mm"}, "'h' is in 'm' by its header but h_units='mm'"),
+        ("x [m],h [furlong]\n0,0\n1,1\n2,2\n", {}, "units 'furlong' unknown; allowed: m, cm, mm"),
+        ("x [m],z [m]\n0,0\n1,1\n2,2\n", {}, "no column 'h'"),
+        ("x [m],h [m],t [s]\n0,0,1\n1,1,1\n2,2,1\n", {}, "unknown column 't'"),
+        ("x [m],h [m]\n0,0\n1,one\n2,2\n", {}, "column 'h': 'one' is not a number"),
+        ("x [m],h [m],sigma [m]\n0,0,1\n1,1,0\n2,2,1\n", {}, "column 'sigma' = 0.0"),
+        ("x [m],h [m]\n0,0\n0,1\n2,2\n", {}, "repeats a position"),
+        ("# source.drop_hight = 0.05\nx [m],h [m]\n0,0\n1,1\n2,2\n", {}, "source.drop_hight: unknown key"),
+        ("x [m],h [m]\n0,0\n1,1\n", {}, "2 points with a height; a profile needs 3"),
+    ],
+)
+def test_bad_csv_is_refused_in_one_line(tmp_path, text, options, named) -> None:
+    f = write(tmp_path / "bad.csv", text)
+    with pytest.raises(ProfileError) as info:
+        read_profiles(f, **options)
+    assert named in str(info.value) and "\n" not in str(info.value) and "bad.csv" in str(info.value)
+
+
+def test_netcdf_with_a_drop_height_dimension(tmp_path) -> None:
+    """height(drop_height, x) in cm on x in mm: one profile a drop height, each with its source.drop_height."""
+    z0 = np.array([0.02, 0.05, 0.08])
+    h = np.arange(3 * 4, dtype=float).reshape(3, 4)
+    ds = xr.Dataset(
+        {"height": (("drop_height", "x"), h, {"units": "cm"})},
+        coords={"x": ("x", [0.0, 5.0, 10.0, 20.0], {"units": "mm"}), "drop_height": ("drop_height", z0)},
+    )
+    path = tmp_path / "set.nc"
+    ds.to_netcdf(path)
+    profiles = read_profiles(path)
+    assert [p.attrs["source.drop_height"] for p in profiles] == list(z0)
+    np.testing.assert_allclose(profiles[1]["height"].values, h[1] * 1e-2)
+    np.testing.assert_allclose(profiles[1]["distance"].values, [0, 5e-3, 1e-2, 2e-2])
+    bad = ds.rename(drop_height="colour")
+    with pytest.raises(ProfileError, match="'colour' is not a scene key"):
+        read_profiles(bad)
+    with pytest.raises(ProfileError, match="no variable for 'h'"):
+        read_profiles(ds.rename(height="depth"))
+
+
+def test_calibration_refusals(scene, clean) -> None:
+    profiles = [profile(X, h, z0) for h, z0 in zip(clean[:3], Z0[:3], strict=True)]
+    with pytest.raises(SceneError, match=r"material\.restitutoin: unknown key"):
+        calibrate(profiles, scene, ["material.restitutoin"])
+    with pytest.raises(CalibrationError, match=r"cell\.width: cannot be fitted with the steady model; allowed"):
+        calibrate(profiles, scene, ["cell.width"])
+    with pytest.raises(CalibrationError, match="model 'automaton': not built yet; allowed now: steady"):
+        calibrate(profiles, scene, ["material.restitution"], model="automaton")
+    with pytest.raises(CalibrationError, match=r"source\.drop_height: cannot be fitted"):
+        calibrate(profiles, scene, ["source.drop_height"])
+
+
+# -- the command line ------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def csv_set(tmp_path_factory, clean):
+    """14 CSV files in cm and mm with their sigma and drop height, noise 1 % of the relief."""
+    folder = tmp_path_factory.mktemp("profiles")
+    rng = np.random.default_rng(11)
+    paths = []
+    for z0, h in zip(Z0, clean, strict=True):
+        s = 0.01 * np.ptp(h)
+        noisy = h + s * rng.standard_normal(X.size) + 0.2
+        rows = "".join(f"{xi * 100:.6f},{hi * 1000:.6f},{s * 1000:.6f}\n" for xi, hi in zip(X, noisy, strict=True))
+        path = folder / f"z{round(z0 * 100):02d}.csv"
+        path.write_text(f"# source.drop_height = {z0:.2f}\nx [cm],h [mm],sigma [mm]\n" + rows)
+        paths.append(str(path))
+    return paths
+
+
+def test_cli_calibrate_writes_the_report_and_a_netcdf(csv_set, tmp_path, capsys) -> None:
+    out = tmp_path / "cal.nc"
+    code = main(
+        [
+            "calibrate",
+            *csv_set,
+            "--scene",
+            "lead-beads",
+            "--free",
+            "material.restitution,material.trap_energy",
+            "-o",
+            str(out),
+        ]
+    )
+    text = capsys.readouterr().out
+    assert code == 0
+    with xr.open_dataset(out) as ds:
+        r, r_err = float(ds["restitution"]), float(ds["restitution_stderr"])
+        assert f"material.restitution   {r:.6g} +- {r_err:.2g} [1]" in text
+        assert abs(r - 0.5) < 4 * r_err  # the truth within 4 standard errors (one draw)
+        assert "identifiability" in text and "chi2/dof" in text and "correlations" in text
+        units = {name: ds[name].attrs.get("units") for name in ds.data_vars}
+        assert units["restitution"] == "1" and units["trap_energy"] == "m" and units["theta_c"] == "1"
+        assert units["model_height"] == "m" and units["residual"] == "m" and units["offset"] == "m"
+        assert units["drop_height"] == "m" and units["correlation"] == "1"
+        np.testing.assert_allclose(ds["drop_height"].values, Z0)
+        assert ds.sizes["point"] == 14 * X.size and int(ds["profile_points"].sum()) == 14 * X.size
+        np.testing.assert_allclose(ds["residual"].values, ds["height"].values - ds["model_height"].values, atol=1e-15)
+        assert "heapflow calibrate" in ds.attrs["history"] and ds.attrs["Conventions"].startswith("CF")
+    # an existing output is not replaced unasked
+    assert main(["calibrate", *csv_set, "--free", "material.restitution", "-o", str(out)]) == 2
+    assert "exists; pass --overwrite" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("args", "named"),
+    [
+        (["--free", "material.foo"], "material.foo: unknown key"),
+        (["--free", "cell.width"], "cell.width: cannot be fitted"),
+        (["--free", "material.restitution", "--model", "transient"], "model 'transient': not built yet"),
+        (["--free", "material.restitution", "--start", "material.gamma=0.2"], "start: 'material.gamma' is not a free"),
+    ],
+)
+def test_cli_refusals_are_one_line_status_2(csv_set, capsys, args, named) -> None:
+    assert main(["calibrate", *csv_set[:2], *args]) == 2
+    err = capsys.readouterr().err
+    assert named in err and err.count("\n") == 1
+
+
+def test_cli_bad_file_is_one_line(tmp_path, capsys) -> None:
+    f = write(tmp_path / "x.csv", "x [m],h [m]\n0,0\n1,nan\n")
+    assert main(["calibrate", str(f), "--free", "material.restitution"]) == 2
+    err = capsys.readouterr().err
+    assert "x.csv" in err and err.count("\n") == 1
+    assert main(["calibrate", str(tmp_path / "none.nc"), "--free", "material.restitution"]) == 2
+    assert "none.nc: not found" in capsys.readouterr().err
