@@ -779,3 +779,185 @@ def test_oscillating_fit_reports_a_negative_fitted_wavelength_as_the_positive_on
         assert float(fit[name]) == pytest.approx(value, rel=2e-15, abs=0), name
     assert float(fit["oscillation_phase"]) == pytest.approx(phase, rel=2e-15, abs=0)
     np.testing.assert_allclose(fitting.fitted_curve(fit, x), y, rtol=0, atol=1e-17)
+
+
+# --------------------------------------------------------------------------
+# heapflow/numerics/bdf2.py: the line search, the loop's counters, keep_volume's uniform fallback
+# --------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def watched_loop() -> dict:
+    """A walled lead-beads run of 10 cells (nx = 20) to 10 s at rtol = 1e-3, atol = 1e-6: steps long enough
+    (up to seconds) for full Newton updates across the flow law's ramp to overshoot.  The loop and Newton run
+    as their Python functions (``py_func``; every kernel they call stays compiled, so the numbers are the
+    compiled loop's), with the functions they call watched: each ``copy(zt, z)`` (an accepted update: the
+    scaled residual before and after it, computed here with the numpy model's rates, and its ``alpha``), and
+    the calls of ``evolution_rate``, ``band`` (with the evaluations it reports) and ``factor_shifted``.  The
+    same run by the compiled loop gives its counters.  0.1 s warm."""
+    model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 20}))
+    params = model.compiled_params()
+    nf, n = model.initial_state().shape
+    kl, ku = band_limits(model)
+    w, dx = float(model.source_flux), float(model.domain.dx)
+    rtol, atol, t_end = 1e-3, 1e-6, 10.0
+    ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
+    context: dict = {}
+    updates = []  # (|R| before, |R| after, alpha) of each accepted update
+    calls = {"evolution_rate": 0, "band": 0, "band_evaluations": 0, "factor_shifted": 0}
+    compiled = {name: getattr(bdf2, name) for name in ("newton", "copy", "evolution_rate", "band", "factor_shifted")}
+
+    def scaled_residual(z: np.ndarray) -> float:
+        rates = model.evolution_rate(z.reshape(n, nf).T.copy(), context["t"]).T.reshape(-1)
+        residual = z - ws.base - context["step_factor"] * rates
+        return math.sqrt(np.mean((residual / (atol + rtol * np.maximum(np.abs(ws.y), np.abs(z)))) ** 2))
+
+    def newton(params_, t, step_factor, *args):
+        context.update(t=t, step_factor=step_factor)
+        return getattr(compiled["newton"], "py_func", compiled["newton"])(params_, t, step_factor, *args)
+
+    def copy(source, target):
+        if source is ws.zt and target is ws.z:
+            i = int(np.argmax(np.abs(ws.d)))
+            updates.append((scaled_residual(ws.z), scaled_residual(ws.zt), (ws.zt[i] - ws.z[i]) / ws.d[i]))
+        compiled["copy"](source, target)
+
+    def evolution_rate(*args):
+        calls["evolution_rate"] += 1
+        return compiled["evolution_rate"](*args)
+
+    def band(*args):
+        calls["band"] += 1
+        evaluations = compiled["band"](*args)
+        calls["band_evaluations"] += evaluations
+        return evaluations
+
+    def factor_shifted(*args):
+        calls["factor_shifted"] += 1
+        return compiled["factor_shifted"](*args)
+
+    state = model.initial_state()
+    loop, counts = bdf2.new_loop_state(0.0, 1e-6), bdf2.new_counts()
+    with pytest.MonkeyPatch.context() as patch:
+        for name, spy in (
+            ("newton", newton),
+            ("copy", copy),
+            ("evolution_rate", evolution_rate),
+            ("band", band),
+            ("factor_shifted", factor_shifted),
+        ):
+            patch.setattr(bdf2, name, spy)
+        integrate = getattr(bdf2.integrate, "py_func", bdf2.integrate)
+        assert integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx) == bdf2.OK
+    watched = {name: int(counts[name][0]) for name in bdf2.COUNTERS}
+    state = model.initial_state()
+    ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
+    loop, counts = bdf2.new_loop_state(0.0, 1e-6), bdf2.new_counts()
+    assert bdf2.integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx) == bdf2.OK
+    return {
+        "kl": kl,
+        "ku": ku,
+        "updates": np.array(updates),
+        "calls": calls,
+        "watched": watched,
+        "counts": {name: int(counts[name][0]) for name in bdf2.COUNTERS},
+    }
+
+
+def test_every_accepted_newton_update_decreases_the_scaled_residual_by_armijos_factor(watched_loop: dict) -> None:
+    """The line search's guarantee (Armijo): an update of Newton's iterate is taken, at ``z + alpha d`` with
+    ``alpha`` the first of 1, 1/2, 1/4, ... that passes, only if the scaled residual falls by the factor
+    ``1 - 1e-4 alpha``: ``|R(z + alpha d)| <= (1 - 1e-4 alpha) |R(z)|``, ``R(z) = z - base - step_factor f(z)``
+    and ``|.|`` the error norm (RMS of ``R / (atol + rtol max(|y|, |z|))``), here with the numpy model's rates.
+
+    Measured: 44 accepted updates, 2 of them backtracked (alpha = 1/2, both at t = 0.066 s, where the full
+    update would raise the residual), the largest ratio 0.9969, at least 0.003 inside Armijo's bound.  Error
+    estimate: these residual norms and the loop's own (``scaled_rms`` of ``ws.res`` and ``ws.rest``) differ by
+    at most 2.3e-16 relative (measured), so the ratio is the loop's to 5e-16; tolerance 2e-15.  The mutants
+    ``math.isfinite(rtn) or ...`` and ``(1.0 / 1e-4 * alpha) * rnorm`` take every full update: 13 of 76
+    accepted updates raise the residual, up to 2.8 times (and Newton then fails once: 24 Jacobians for 10)."""
+    before, after, alpha = watched_loop["updates"].T
+    bound = (1.0 - 1e-4 * alpha) * before * (1.0 + 2e-15)
+    assert np.all(after <= bound), np.max(after / before)
+    assert before.size > 20 and np.any(alpha < 0.75)  # the line search was needed: some update backtracked
+
+
+def test_loop_counters_count_the_calls_they_name(watched_loop: dict) -> None:
+    """Each counter against the calls counted from outside the loop: ``jacobians`` the calls of ``band``
+    (the start's, Newton's refreshes and those after a Newton failure), ``factorisations`` those of
+    ``factor_shifted``, ``rhs_evaluations`` the direct calls of ``evolution_rate`` plus the evaluations ``band``
+    reports, each ``kl + ku + 2`` (the coloured differences' ``kl + ku + 1`` perturbed states and the base
+    point, numerics/jacobian.py); and the compiled loop's counters on the same run equal these.  Also the
+    counters' own bookkeeping: every rate evaluation outside ``band`` is one of Newton's (one at the
+    predictor, one a line-search trial or taken update), so in a walled cell (no keep_volume)
+    ``rhs_evaluations >= 1 + (kl + ku + 2) jacobians + solves + newton_iterations - newton_not_finite``, the
+    excess being the line search's extra trials.  All exact integers (measured: 30 steps, 10 Jacobians,
+    31 factorisations, 66 iterations, 219 evaluations, an excess of 2: the two updates backtracked once, above).
+    The mutant that counts the start's Jacobian twice (``counts.jacobians += 2``) gives 11 for 10 calls."""
+    kl, ku, calls, counts = watched_loop["kl"], watched_loop["ku"], watched_loop["calls"], watched_loop["counts"]
+    assert watched_loop["watched"] == counts  # the watched Python loop is the compiled one
+    assert calls["band"] > 1 and calls["band_evaluations"] == (kl + ku + 2) * calls["band"]
+    assert counts["jacobians"] == calls["band"]
+    assert counts["factorisations"] == calls["factor_shifted"]
+    assert counts["rhs_evaluations"] == calls["evolution_rate"] + calls["band_evaluations"]
+    solves = counts["steps"] + counts["error_rejections"] + counts["newton_failures"]
+    excess = counts["rhs_evaluations"] - (
+        1 + (kl + ku + 2) * counts["jacobians"] + solves + counts["newton_iterations"] - counts["newton_not_finite"]
+    )
+    # alpha = 2^-k (k extra trials), measured as (zt - z) / d: to round-off, so k is rounded
+    extra_trials = int(np.sum(np.rint(-np.log2(watched_loop["updates"][:, 2]))))
+    assert excess >= extra_trials > 0, (excess, extra_trials)
+
+
+def test_keep_volume_spreads_the_volume_evenly_when_the_interior_residual_is_zero() -> None:
+    """keep_volume (called directly: the compiled function, on a workspace built here) takes the residual's
+    height volume ``V = sum_c R_h``, ``R = z - base - step_factor f``, off the heights three cells in from
+    each edge, in proportion to the residual there; where that residual is exactly zero in every interior
+    cell (and not in the edge cells), uniformly: each of the ``n - 6`` interior heights falls by
+    ``V / (n - 6)``.  Checked against the definition on an open cell of n = 10 cells (4 interior): the heights'
+    sum falls by V (the sum over cells before minus after), each interior height by V / 4, the edge cells and
+    the other fields are untouched, and ``fz`` is the numpy model's rates at the new state (the other kernel).
+
+    Error estimate: heights of 1e-3 m have an ulp of 2.2e-19 m, 6e-13 of the shift V / 4 = 3.5e-7 m, and
+    their sum (1e-2 m) one of 1.7e-18 m, 1.2e-12 of V = 1.4e-6 m: measured 3.1e-13 (each cell) and 9.3e-13
+    (the sum); tolerances 1e-12 and 3e-12.  The rates: both kernels do the same arithmetic, measured
+    identical; tolerance 5e-15 of the largest rate (a few ulps).  The mutants ``cells = n - 2 / margin`` and
+    ``n - 2 + margin`` divide V by 9.33 and 11 instead of 4: shifts of 0.43 and 0.36 of V / 4, and a sum
+    that falls by that fraction of V."""
+    model = HeapModel.from_scene(load_scene("lead-beads", {"cell.boundary": "open", "numerics.nx": 20}))
+    params = model.compiled_params()
+    state = model.initial_state()
+    nf, n = state.shape
+    margin = 3
+    kl, ku = band_limits(model)
+    ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
+    state[0] = 1e-3 * (1.0 + 0.01 * np.arange(n))  # a gentle heap, far below the critical slope
+    y = np.ascontiguousarray(state.T).reshape(-1)  # interleaved: y[nf c + k] = state[k, c]
+    edge_residual = np.zeros(n)
+    edge_residual[:margin] = [1e-7, 2e-7, 3e-7]
+    edge_residual[n - margin :] = [4e-7, 2.5e-7, 1.5e-7]
+    step_factor = 0.0125
+    ws.z[:] = y
+    ws.fz[:] = 0.0
+    ws.base[:] = y
+    ws.base[0::nf] = y[0::nf] - edge_residual  # R_h = edge_residual up to the subtraction's round-off
+    residual = ws.z - ws.base - step_factor * ws.fz
+    assert np.all(residual[0::nf][margin : n - margin] == 0.0) and np.all(residual[0::nf][:margin] != 0.0)
+    volume = float(np.sum(residual[0::nf]))
+    before = ws.z.copy()
+    assert bdf2.keep_volume(params, 0.5, step_factor, ws) == 1
+    after = ws.z.copy()
+    heights_before, heights_after = before[0::nf], after[0::nf]
+    assert np.sum(heights_before) - np.sum(heights_after) == pytest.approx(volume, rel=3e-12, abs=0)
+    np.testing.assert_allclose(
+        heights_before[margin : n - margin] - heights_after[margin : n - margin],
+        volume / (n - 2 * margin),
+        rtol=1e-12,
+        atol=0,
+    )
+    np.testing.assert_array_equal(heights_after[:margin], heights_before[:margin])
+    np.testing.assert_array_equal(heights_after[n - margin :], heights_before[n - margin :])
+    for k in range(1, nf):
+        np.testing.assert_array_equal(after[k::nf], before[k::nf])
+    rates = model.evolution_rate(after.reshape(n, nf).T.copy(), 0.5)
+    np.testing.assert_allclose(ws.fz.reshape(n, nf).T, rates, rtol=0, atol=5e-15 * np.max(np.abs(rates)))
