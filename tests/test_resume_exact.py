@@ -87,3 +87,43 @@ def test_a_checkpoint_of_another_record_is_not_used(tmp_path: Path, monkeypatch:
     gap = float(np.abs(done["height"].sel(t=common) - reference["height"].sel(t=common)).max())
     # afresh: other steps, the same solution to the tolerances (rtol 1e-6: the kill test measured 1e-8)
     assert 0.0 < gap < 1e-5 * scale
+
+
+def test_a_checkpoint_is_used_only_when_its_record_index_time_and_checksum_all_match(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The checkpoint names the record it was taken at by its index, time and checksum; each alone not
+    matching the partial file's record makes it another run's (or a stale one) and it is not used.
+    The checkpoint is rewritten by hand with one of the three changed: time the same and checksum
+    off by one ulp, checksum the same and time later, index beyond the intact records."""
+    import netCDF4
+
+    from heapflow.io.netcdf import intact_records
+    from heapflow.io.sink import _read_checkpoint
+
+    scene = load_scene("lead-beads", {"numerics.nx": 40})
+    monkeypatch.setattr(sink_module, "CHECKPOINT_SECONDS", 1e9)
+    with monkeypatch.context() as patch:
+        interrupted_after(patch, 3)
+        run(scene, tmp_path / "r.nc")
+    where = checkpoint_path(tmp_path / "r.nc")
+    with np.load(where) as stored:
+        original = {name: np.array(stored[name]) for name in stored.files}
+    part = tmp_path / "r.nc.part"
+    with netCDF4.Dataset(part) as nc:
+        nc.set_auto_mask(False)
+        good, _ = intact_records(nc)
+        found = _read_checkpoint(tmp_path / "r.nc", nc, good)
+        assert found is not None and found[0] == int(original["record"]) + 1 == good
+        changes = {
+            "record_checksum": np.nextafter(original["record_checksum"], np.inf),
+            "t": original["t"] * (1 + 1e-12),
+            "record": np.array(good),
+        }
+        for name, value in changes.items():
+            np.savez(where.with_suffix(".npz"), **{**original, name: value})
+            where.with_suffix(".npz").replace(where)
+            assert _read_checkpoint(tmp_path / "r.nc", nc, good) is None, name
+        np.savez(where.with_suffix(".npz"), **original)  # and the original again: used
+        where.with_suffix(".npz").replace(where)
+        assert _read_checkpoint(tmp_path / "r.nc", nc, good) is not None
