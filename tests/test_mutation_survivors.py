@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -961,3 +962,30 @@ def test_keep_volume_spreads_the_volume_evenly_when_the_interior_residual_is_zer
         np.testing.assert_array_equal(after[k::nf], before[k::nf])
     rates = model.evolution_rate(after.reshape(n, nf).T.copy(), 0.5)
     np.testing.assert_allclose(ws.fz.reshape(n, nf).T, rates, rtol=0, atol=5e-15 * np.max(np.abs(rates)))
+
+
+def test_a_profile_with_one_nan_is_refused_naming_one_height() -> None:
+    """One non-finite height: "1 non-finite height", singular; two: "2 non-finite heights"."""
+    x = np.linspace(0.0, 0.1, 21)
+    for bad, word in ((1, "height "), (2, "heights ")):
+        h = 0.03 - 0.5 * x
+        h[3 : 3 + bad] = np.nan
+        with pytest.raises(ValueError, match=f"holds {bad} non-finite {word}"):
+            fit_profile(xr.DataArray(h, dims="x", coords={"x": x, "distance": ("x", x)}))
+
+
+def test_auto_keeps_the_papers_form_when_the_oscillating_one_only_fits_the_noise() -> None:
+    """The paper's form written by hand plus noise of 2 % of the relief, no regime given: the exponential
+    fit's misfit is about 2 % (measured 1.65-2.06 %, above MAX_MISFIT = 1 %), so auto tries the damped
+    oscillation; with two more parameters it fits the noise a little better but cannot halve the misfit,
+    and auto keeps the paper's form in every draw (8 of 8; a rule that took any better fit switches in 7
+    of them)."""
+    x = np.linspace(0.0, 0.1, 81)
+    clean = 0.03 - 0.5 * x - 0.5 * 0.008 * np.exp(-x / 0.008)
+    for seed in range(8):
+        noisy = clean + 0.02 * np.ptp(clean) * np.random.default_rng(seed).standard_normal(x.size)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the misfit above 1 %: a FitWarning, expected here
+            fit = fit_profile(xr.DataArray(noisy, dims="x", coords={"x": x, "distance": ("x", x)}))
+        assert float(fit["fit_misfit"]) > 0.01, seed  # so the oscillating form was tried
+        assert fit.attrs["fit_form"] == "exponential", seed
