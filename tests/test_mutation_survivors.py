@@ -989,3 +989,46 @@ def test_auto_keeps_the_papers_form_when_the_oscillating_one_only_fits_the_noise
             fit = fit_profile(xr.DataArray(noisy, dims="x", coords={"x": x, "distance": ("x", x)}))
         assert float(fit["fit_misfit"]) > 0.01, seed  # so the oscillating form was tried
         assert fit.attrs["fit_form"] == "exponential", seed
+
+
+@pytest.mark.parametrize("restitution", [0.2, 0.5, 0.9])
+def test_the_degenerate_regime_is_a_discriminant_within_rounding_of_m_squared(restitution: float) -> None:
+    """``regime`` is degenerate when ``|q^2| <= 8 eps m^2`` (m = (r - 1) / 2, the eigenvalues' mean):
+    the discriminant ``m^2 - r Gamma`` is a difference of numbers of size m^2, so its rounding is a few
+    eps m^2.  Gamma is chosen here to put q^2 at 2 eps m^2 (degenerate) and at 32 eps m^2 (real), and
+    the same on the complex side; with m^2 = 0.16, 0.0625 and 0.0025 the bound is tied to m^2, not 1 /
+    m^2 (which would be 50 to 160 000 times larger)."""
+    from heapflow import SteadyModel
+
+    eps = np.finfo(float).eps
+    m2 = ((restitution - 1) / 2) ** 2
+    for k, expected in ((2, "degenerate"), (-2, "degenerate"), (32, "real"), (-32, "complex")):
+        gamma = (m2 - k * eps * m2) / restitution  # q^2 = m^2 - r Gamma = k eps m^2, to rounding
+        model = SteadyModel(restitution, 1.08e-3, 2.0e-3, gamma, 0.05)
+        q2 = model.discriminant
+        assert abs(q2 - k * eps * m2) <= 1.5 * eps * m2, (k, q2 / (eps * m2))  # Gamma's rounding, a few ulp
+        assert model.regime == expected, (restitution, k, q2 / (eps * m2))
+
+
+def test_a_funnel_whose_landing_zone_reaches_the_fixed_point_continues_it_beyond() -> None:
+    """A funnel 1 m wide with grains dropped from the trap energy (Z0 = u): they land at the fixed point's
+    energy, so the landing zone itself settles at (u, gamma_inf) within its first 60 decay lengths
+    (xi_+ = 1.4 cm) and is continued as its far field to the funnel's edge, where the rest of the profile
+    starts from the state the continuation hands over.  The whole profile against integrating on without
+    the continuation: the integration's own error (rtol 1e-12 over some 70 decay lengths of each part:
+    bounded by 1e-10 of the relief, as the point source's far-field test measures 2.4e-12 over 200)."""
+    from heapflow.model import steady as steady_module
+    from heapflow.model import steady_model
+
+    scene = load_scene(
+        "lead-beads", {"cell.width": 2.5, "source.radius": 1.0, "source.drop_height": 1.08e-3, "numerics.nx": 20}
+    )
+    model = steady_model(scene)
+    x = np.linspace(0.0, 1.2, 601)
+    continued = model.solve(x)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(steady_module, "FAR_FIELD_DECAYS", 1e9)
+        integrated = model.solve(x)
+    relief = float(np.ptp(integrated["height"]))
+    assert relief > 0.1  # a real heap over the 1.2 m, not a flat layer
+    assert float(np.abs(continued["height"] - integrated["height"]).max()) < 1e-10 * relief
