@@ -11,7 +11,12 @@ as a new process (imports included) and, in this process, ``heapflow.calibrate``
 (best of --repeat).  Prints the wall times and the number of model evaluations.
 
     python experiments/bench_calibrate.py [--points 101] [--repeat 5]
+    python experiments/bench_calibrate.py --mcmc [10000]                # the posterior too (issue 18: under 2 min)
     python experiments/bench_calibrate.py --identifiability --write   # docs/calibration.md's table
+
+``--mcmc N`` runs, instead, ``heapflow calibrate ... --mcmc N --seed 1`` (emcee, N samples kept after the
+burn-in) as a new process, and ``heapflow.calibrate(..., mcmc=N, seed=1)`` here (best of --repeat, 1 by
+default with --mcmc), and prints the wall times, the autocorrelation times and the acceptance.
 
 ``--identifiability`` prints, instead, the relative standard errors and verdicts of noise-free profiles
 with sigma = 1 % of each profile's relief on 0-10 cm (the errors a noisy set is expected to have), for
@@ -128,7 +133,10 @@ def identifiability() -> list[str]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=101, help="points a profile (default 101)")
-    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--repeat", type=int, help="in-process runs, the best is shown (default 5; 1 with --mcmc)")
+    parser.add_argument(
+        "--mcmc", type=int, nargs="?", const=10_000, default=0, metavar="N", help="time the MCMC of N samples too"
+    )
     parser.add_argument("--identifiability", action="store_true", help="print docs/calibration.md's table")
     parser.add_argument("--write", action="store_true", help="with --identifiability: write it into the doc")
     args = parser.parse_args()
@@ -139,11 +147,15 @@ def main() -> None:
             write_between_markers(DOC, BEGIN, END, "\n".join(rows))
             print(f"wrote {DOC}")
         return
+    repeat = args.repeat if args.repeat is not None else (1 if args.mcmc else 5)
+    sampling = {"mcmc": args.mcmc, "seed": 1} if args.mcmc else {}
     with tempfile.TemporaryDirectory(prefix="bench-calibrate-") as tmp:
         folder = Path(tmp)
         paths = write_set(folder, args.points)
         command = [sys.executable, "-m", "heapflow", "calibrate", *paths, "--scene", "lead-beads", "--free", FREE]
         command += ["--model", "steady", "-o", str(folder / "cal.nc")]
+        if args.mcmc:
+            command += ["--mcmc", str(args.mcmc), "--seed", "1"]
         t0 = time.perf_counter()
         proc = subprocess.run(command, capture_output=True, text=True, check=False)
         cli_wall = time.perf_counter() - t0
@@ -152,18 +164,26 @@ def main() -> None:
         print(proc.stdout.rstrip())
         scene = load_scene("lead-beads")
         times = []
-        for _ in range(args.repeat):
+        for _ in range(repeat):
             t0 = time.perf_counter()
-            ds = calibrate(read_profiles(paths), scene, FREE, model="steady")
+            ds = calibrate(read_profiles(paths), scene, FREE, model="steady", **sampling)
             times.append(time.perf_counter() - t0)
     print()
-    print(f"14 profiles x {args.points} points, free {FREE}")
+    print(f"14 profiles x {args.points} points, free {FREE}" + (f", MCMC of {args.mcmc} samples" if args.mcmc else ""))
     print(f"  heapflow calibrate (new process, imports and netCDF output included): {cli_wall:.2f} s wall")
     print(
-        f"  heapflow.calibrate (read + fit + report, best of {args.repeat}): {min(times) * 1e3:.1f} ms; "
-        f"{int(ds['model_evaluations'])} model evaluations, chi2/dof = {float(ds['misfit']):.3f}"
+        f"  heapflow.calibrate (read + fit + report{' + MCMC' if args.mcmc else ''}, best of {repeat}): "
+        f"{min(times) * 1e3:.1f} ms; {int(ds['model_evaluations'])} model evaluations in the fit, "
+        f"chi2/dof = {float(ds['misfit']):.3f}"
     )
-    print(f"  target: under 5 s -> {'met' if cli_wall < 5 else 'NOT met'}")
+    if args.mcmc:
+        print(f"  MCMC: {ds.attrs['mcmc']}")
+        print(
+            f"  autocorrelation times {ds.attrs['mcmc_autocorr_time']}, "
+            f"acceptance {float(ds['acceptance_fraction'].mean()):.3f}"
+        )
+    target = 120 if args.mcmc else 5
+    print(f"  target: under {target} s -> {'met' if cli_wall < target else 'NOT met'}")
 
 
 if __name__ == "__main__":

@@ -218,6 +218,17 @@ def _calibrate_args(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="heights are from the source's height (h = 0 there): fit no vertical offset per profile",
     )
+    p.add_argument(
+        "--mcmc",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also sample the posterior by MCMC (emcee: pip install 'heapflow[calibrate]'), N samples "
+        "(walkers x steps) kept after the burn-in; the chain is written with -o",
+    )
+    p.add_argument("--seed", type=int, metavar="S", help="seed of the MCMC (the same seed, the same chain)")
+    p.add_argument("--walkers", type=int, metavar="W", help="MCMC walkers (default max(16, 4 x free keys))")
+    p.add_argument("--burn", type=int, metavar="STEPS", help="MCMC steps discarded first (default 100)")
     p.add_argument("-o", "--output", metavar="OUT.nc", help="write the calibration as netCDF")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
 
@@ -729,6 +740,10 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                 offsets=not args.no_offsets,
                 sigma=args.sigma,
                 exclude=args.exclude,
+                mcmc=args.mcmc,
+                seed=args.seed,
+                walkers=args.walkers,
+                burn=args.burn,
             )
     except (ProfileError, CalibrationError) as exc:
         print(f"heapflow: error: {exc}", file=sys.stderr)
@@ -824,6 +839,24 @@ def calibration_summary(ds: Any) -> str:
         f"  fitted in      {ds.attrs['wall_time']}, {int(ds['model_evaluations'])} model evaluations"
         + ("" if ds.attrs["converged"] == "true" else f"; NOT CONVERGED: {ds.attrs['optimizer']}")
     )
+    if "chain" in ds:
+        lines.append(f"  posterior (MCMC): {ds.attrs['mcmc']}")
+        for key in keys:
+            name = key.rsplit(".", 1)[-1]
+            mean, sd = float(ds[f"{name}_posterior_mean"]), float(ds[f"{name}_posterior_sd"])
+            low, _, high = (float(v) for v in ds[f"{name}_posterior_percentile"].values)
+            units = ds[name].attrs.get("units", "1")
+            lines.append(f"  {key:<22} {mean:.6g} +- {sd:.2g} [{units}], 16-84 %: {low:.6g} .. {high:.6g}")
+        acc = ds["acceptance_fraction"].values
+        lines.append(
+            f"  acceptance     {acc.mean():.3f} (walkers {acc.min():.3f} .. {acc.max():.3f}); "
+            f"autocorrelation times {ds.attrs['mcmc_autocorr_time']}"
+        )
+        if ds.attrs["mcmc_chain_short"] == "true":
+            lines.append(
+                f"  warning: the chain ({ds.sizes['step']} steps) is shorter than 50 autocorrelation times; "
+                "its tau and intervals are rough: run a longer --mcmc"
+            )
     return "\n".join(lines)
 
 

@@ -363,3 +363,172 @@ def test_cli_bad_file_is_one_line(tmp_path, capsys) -> None:
     assert "x.csv" in err and err.count("\n") == 1
     assert main(["calibrate", str(tmp_path / "none.nc"), "--free", "material.restitution"]) == 2
     assert "none.nc: not found" in capsys.readouterr().err
+
+
+# -- the posterior by MCMC (emcee) ----------------------------------------------------------------------
+
+FREE2 = ["material.restitution", "material.trap_energy"]
+
+
+def noisy_set(clean, weighted: bool, seed: int = 19) -> list[xr.Dataset]:
+    """The 14 profiles with noise of 1 % of each relief, on a floor 0.1 m below; with that sigma or none."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for h, z0 in zip(clean, Z0, strict=True):
+        s = 0.01 * np.ptp(h)
+        out.append(profile(X, h + s * rng.standard_normal(X.size) + 0.1, z0, np.full(X.size, s) if weighted else None))
+    return out
+
+
+def short_chain(profiles, scene, seed: int = 3) -> xr.Dataset:
+    """8 walkers x 20 kept steps after 20 of burn-in (320 model evaluations, ~0.2 s)."""
+    return calibrate(profiles, scene, FREE2, mcmc=160, walkers=8, burn=20, seed=seed)
+
+
+@pytest.fixture(scope="module")
+def chains(scene, clean):
+    """A short chain with sigma in the data and one without: weighted -> (profiles, Dataset)."""
+    pytest.importorskip("emcee")
+    out = {}
+    for weighted in (True, False):
+        profiles = noisy_set(clean, weighted)
+        out[weighted] = (profiles, short_chain(profiles, scene))
+    return out
+
+
+def hand_chi2(profiles, r: float, u: float) -> tuple[float, int]:
+    """sum_k min_b sum_i w (h - h_model - b)^2, each profile's model by itself, its best offset by hand."""
+    total, n = 0.0, 0
+    for p in profiles:
+        w = p["height_sigma"].values ** -2 if "height_sigma" in p else np.ones(p.sizes["x"])
+        res = p["height"].values - clean_height(float(p.attrs["source.drop_height"]), X, restitution=r, trap_energy=u)
+        res = res - np.sum(w * res) / np.sum(w)
+        total += float(np.sum(w * res**2))
+        n += res.size
+    return total, n
+
+
+@pytest.mark.parametrize("weighted", [True, False])
+def test_log_probability_is_the_marginal_posterior_by_hand(chains, weighted) -> None:
+    """The stored log-probability at chain samples, up to one constant: -chi2/2 with sigma given (the flat-prior
+    offsets integrated out leave the projected chi2); -(N - K)/2 log(rss) without (sigma under a Jeffreys prior
+    integrated out too).  The chi2 here is made one profile at a time, each with its own best offset."""
+    profiles, ds = chains[weighted]
+    chain, logp = ds["chain"].values, ds["log_probability"].values
+    picks = [(0, 0), (5, 3), (12, 6), (19, 7), (9, 1)]
+    expected = []
+    for step, walker in picks:
+        r, u = np.exp(chain[step, walker])
+        q, n = hand_chi2(profiles, r, u)
+        expected.append(-0.5 * q if weighted else -0.5 * (n - len(profiles)) * np.log(q))
+    got = np.array([logp[s, w] for s, w in picks])
+    diffs, hand = got - got[0], np.array(expected) - expected[0]
+    # measured: 4.5e-13 (weighted) and 9.1e-13 (unweighted) absolute on differences of 0.15-1.2: the round-off
+    # of chi2 ~ 570 summed over 574 points (1e-13 ... 1e-12); bound 3e-12.  -chi2 for -chi2/2 is off by the
+    # differences themselves (up to 1.2), the offsets held at the optimum's instead of integrated out by 1.6
+    # and 2.3, -N/2 log Q for -(N - K)/2 log Q (unweighted) by 0.030
+    assert np.ptp(hand) > 0.2  # the picks differ enough for the checks to mean something
+    np.testing.assert_allclose(diffs, hand, rtol=0, atol=3e-12)
+
+
+def test_chain_is_stored_with_its_dims_units_and_summaries(chains) -> None:
+    _, ds = chains[True]
+    assert ds["chain"].dims == ("step", "walker", "parameter") and ds["chain"].shape == (20, 8, 2)
+    assert ds["log_probability"].dims == ("step", "walker")
+    assert list(ds["step"].values) == list(range(20, 40))  # the 20 burn-in steps are not kept
+    assert list(ds["parameter_units"].values) == ["1", "m"]
+    assert ds["acceptance_fraction"].dims == ("walker",) and ds["autocorr_time"].dims == ("parameter",)
+    assert np.all((ds["acceptance_fraction"].values > 0) & (ds["acceptance_fraction"].values < 1))
+    for name in ("chain", "log_probability", "acceptance_fraction", "autocorr_time"):
+        assert ds[name].attrs["units"] == "1" and ds[name].attrs["long_name"]
+    samples = np.exp(ds["chain"].values.reshape(-1, 2))
+    for j, (name, units) in enumerate((("restitution", "1"), ("trap_energy", "m"))):
+        for suffix in ("_posterior_mean", "_posterior_sd", "_posterior_percentile"):
+            assert ds[name + suffix].attrs["units"] == units and ds[name + suffix].attrs["long_name"]
+        assert float(ds[name + "_posterior_mean"]) == pytest.approx(samples[:, j].mean(), rel=1e-14)
+        assert float(ds[name + "_posterior_sd"]) == pytest.approx(samples[:, j].std(ddof=1), rel=1e-12)
+        np.testing.assert_allclose(
+            ds[name + "_posterior_percentile"].values, np.percentile(samples[:, j], [16, 50, 84])
+        )
+    assert list(ds["percentile"].values) == [16, 50, 84] and ds["percentile"].attrs["units"] == "percent"
+    # 20 steps are far fewer than 50 autocorrelation times: said so
+    assert ds.attrs["mcmc_chain_short"] == "true" and "Jeffreys" not in ds.attrs["mcmc_posterior"]
+    assert "Jeffreys" in chains[False][1].attrs["mcmc_posterior"]
+    assert int(ds["model_evaluations"]) < 200  # the fit's evaluations, not the chain's 320
+
+
+def test_same_seed_same_chain(chains, scene) -> None:
+    profiles, ds = chains[True]
+    np.random.seed(12345)  # noqa: NPY002 (numpy's global state, which emcee draws from unless given one)
+    again = short_chain(profiles, scene, seed=3)
+    np.testing.assert_array_equal(again["chain"].values, ds["chain"].values)
+    np.testing.assert_array_equal(again["log_probability"].values, ds["log_probability"].values)
+    other = short_chain(profiles, scene, seed=4)
+    assert not np.array_equal(other["chain"].values, ds["chain"].values)
+
+
+def test_mcmc_refusals(chains, scene, monkeypatch) -> None:
+    profiles, _ = chains[True]
+    with pytest.raises(CalibrationError, match=r"walkers: got 3; allowed: at least 2 x 2 free keys = 4"):
+        calibrate(profiles, scene, FREE2, mcmc=10, walkers=3)
+    with pytest.raises(CalibrationError, match="seed: given without mcmc"):
+        calibrate(profiles, scene, FREE2, seed=1)
+    with pytest.raises(CalibrationError, match="mcmc: got -5"):
+        calibrate(profiles, scene, FREE2, mcmc=-5)
+    monkeypatch.setitem(__import__("sys").modules, "emcee", None)  # emcee not installed
+    with pytest.raises(CalibrationError, match=r"^mcmc: needs emcee; pip install 'heapflow\[calibrate\]'$"):
+        calibrate(profiles, scene, FREE2, mcmc=10)
+
+
+def test_mcmc_refused_when_a_direction_is_not_determined(scene) -> None:
+    """Far-field profiles fix theta_c only: with a flat prior in log p the posterior is improper."""
+    x = np.linspace(0.3, 0.5, 21)
+    profiles = [profile(x, clean_height(z0, x), z0, np.full(x.size, 1e-3)) for z0 in Z0[:4]]
+    with pytest.raises(CalibrationError, match="the posterior is improper"):
+        calibrate(profiles, scene, FREE2, mcmc=100)
+
+
+def test_cli_mcmc_reports_the_posterior_and_writes_the_chain(csv_set, tmp_path, capsys) -> None:
+    pytest.importorskip("emcee")
+    out = tmp_path / "mcmc.nc"
+    args = ["calibrate", *csv_set, "--free", ",".join(FREE2), "-o", str(out)]
+    code = main([*args, "--mcmc", "160", "--walkers", "8", "--burn", "20", "--seed", "5"])
+    text = capsys.readouterr().out
+    assert code == 0
+    with xr.open_dataset(out) as ds:
+        assert ds["chain"].shape == (20, 8, 2) and ds["chain"].attrs["units"] == "1"
+        assert (
+            ds["restitution_posterior_sd"].attrs["units"] == "1"
+            and ds["trap_energy_posterior_mean"].attrs["units"] == "m"
+        )
+        mean, sd = float(ds["restitution_posterior_mean"]), float(ds["restitution_posterior_sd"])
+        low, _, high = ds["restitution_posterior_percentile"].values
+        assert f"material.restitution   {mean:.6g} +- {sd:.2g} [1], 16-84 %: {low:.6g} .. {high:.6g}" in text
+        assert f"autocorrelation times {ds.attrs['mcmc_autocorr_time']}" in text
+        assert f"acceptance     {ds['acceptance_fraction'].values.mean():.3f}" in text
+    assert "warning: the chain (20 steps) is shorter than 50 autocorrelation times" in text
+    assert sum("warning" in line for line in text.splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_posterior_agrees_with_least_squares_on_a_well_determined_set(scene, clean) -> None:
+    """r, u, Gamma on 14 profiles with 0.1-0.4 % standard errors: the posterior is near-Gaussian, its mean the
+    least-squares estimate and its sd the least-squares stderr, to the chain's Monte Carlo error (~14 s)."""
+    pytest.importorskip("emcee")
+    ds = calibrate(noisy_set(clean, True, seed=23), scene, FREE3, mcmc=24_000, walkers=16, seed=8)
+    steps, walkers, _ = ds["chain"].shape
+    tau = ds["autocorr_time"].values
+    # Monte Carlo error of the posterior mean: sd sqrt(tau / (walkers x steps)).  Measured with this set and
+    # seeds 8-11: tau 26-37 steps, so 0.035-0.039 sd; the 12 (mean - estimate)/sd were -0.081 ... +0.076,
+    # rms 0.042 (as the error says; the bias of the mean of p against exp(mean log p) is sd^2/2 ~ 1e-5 sd).
+    # The bound, 0.2 sd, is 5 of them.  Of the sd: 1/sqrt(2 N_eff) = 0.026; the ratio measured 0.988-1.030;
+    # the band 0.8-1.25 (the issue's) is 8 of them, and fails -chi2 for -chi2/2 (measured 0.70) and the
+    # offsets held at the optimum's instead of integrated out (0.52)
+    mc_error = np.sqrt(tau.max() / (walkers * steps))
+    assert 4 * mc_error < 0.2, mc_error  # the chain is long enough for the bound to be 4 of its errors
+    for key in FREE3:
+        name = key.split(".")[1]
+        mean, sd = float(ds[f"{name}_posterior_mean"]), float(ds[f"{name}_posterior_sd"])
+        estimate, stderr = float(ds[name]), float(ds[f"{name}_stderr"])
+        assert abs(mean - estimate) < 0.2 * sd, (name, (mean - estimate) / sd)
+        assert 0.8 <= sd / stderr <= 1.25, (name, sd / stderr)

@@ -36,6 +36,33 @@ determined*.  The paper's steady profile far from the source is ``h = A - theta_
 determined separately; near the source the relaxation (``xi_+-``) and its dependence on ``Z0`` carry
 the rest.  The report names the derived quantities (theta_c, xi_+, xi_-) each direction lies along.
 
+**The posterior by MCMC** (``mcmc=N``, emcee's affine-invariant ensemble sampler, an optional
+dependency).  What is sampled is ``theta = log p`` of the free keys, with a flat prior in ``theta``
+within the fit's bounds (``theta_j < log upper_j``: restitution < 1; improper below, so a direction the
+data do not determine is refused).  The offsets are marginalised analytically with a flat prior each:
+``chi2(theta, b)`` is quadratic in ``b_k``, ``chi2 = chi2_proj(theta) + sum_k W_k (b_k - bhat_k)^2`` with
+``W_k = sum_i w_ki`` and ``bhat_k`` the weighted mean above, so
+
+.. math::
+
+    \int e^{-\chi^2/2}\, \prod_k db_k = e^{-\chi^2_\mathrm{proj}(\theta)/2} \prod_k \sqrt{2\pi / W_k},
+
+the last factor independent of ``theta``: with every sigma given, ``log posterior(theta) =
+-chi2_proj(theta)/2 + const``, the fit's own projected residuals.  With no sigma in the data, the points
+share one unknown ``s``: the likelihood is ``s^-N exp(-Q/(2 s^2))`` (``Q`` the unweighted residuals'
+sum of squares), the offsets' integral gives ``(2 pi s^2 / n_k)^(1/2)`` each, leaving ``s^-(N-K)
+exp(-Q_proj/(2 s^2))``, and a Jeffreys prior ``1/s`` integrates ``s`` out:
+
+.. math::
+
+    \int_0^\infty s^{-(N-K)-1} e^{-Q_\mathrm{proj}/(2s^2)}\, ds \propto Q_\mathrm{proj}(\theta)^{-(N-K)/2},
+
+so ``log posterior = -(N-K)/2 log Q_proj(theta) + const``.  For a model linear in ``theta`` near the
+optimum (``Q_proj = Q_0 + delta^T J^T J delta``) that is a Student t with ``dof = N - K - n`` degrees
+of freedom and scale matrix ``s^2 (J^T J)^-1``, ``s^2 = Q_0/dof``: the least-squares covariance,
+times ``dof/(dof-2)``.  The walkers start at ``theta_hat + 0.1 L z`` (``L L^T = C``, ``z`` standard
+normal), run ``burn`` steps that are discarded, then ``N / walkers`` steps that are kept.
+
 Forward models are chosen by name (``model="steady"``); the others the command line lists
 (translating, transient, automaton) are planned and refused for now.
 """
@@ -266,6 +293,10 @@ def calibrate(
     offsets: bool = True,
     sigma: float | None = None,
     exclude: float = 0.0,
+    mcmc: int = 0,
+    seed: int | None = None,
+    walkers: int | None = None,
+    burn: int | None = None,
 ) -> xr.Dataset:
     r"""Fit the free scene keys, shared by all profiles, to all of them at once; report what the data determine.
 
@@ -296,6 +327,17 @@ def calibrate(
         fit is unweighted and the covariance scaled by the residual variance ``chi2 / dof``.
     exclude:
         Leave out points closer to the source than this (m): a funnel's landing zone.
+    mcmc:
+        When > 0: also sample the posterior of the free keys by MCMC (emcee, ``pip install
+        'heapflow[calibrate]'``), about this many samples kept (``walkers x steps``, steps rounded up);
+        the module docstring derives the likelihood and states the prior; the chain and its summaries are
+        added to the Dataset (:func:`_posterior_dataset`).
+    seed:
+        Seed of the MCMC's random numbers (its starting ball and its moves): the same seed, the same chain.
+    walkers:
+        Number of emcee walkers (default ``max(16, 4 n)`` for ``n`` free keys; at least ``2 n``).
+    burn:
+        Steps run and discarded before the ``mcmc`` samples are kept (default ``MCMC_BURN``).
 
     Returns
     -------
@@ -304,9 +346,11 @@ def calibrate(
         and correlation of ``log p``; the Fisher matrix's eigenvalues and eigenvectors and each
         direction's verdict; misfit (chi2, dof, chi2/dof); the fitted profiles and residuals on a
         ``point`` dimension (a CF contiguous ragged array, ``profile_points`` points a profile);
-        the report's lines in the attribute ``report``.
+        the report's lines in the attribute ``report``.  With ``mcmc``: the chain and the posterior's
+        summaries (:func:`_posterior_dataset`).
     """
     started = time.perf_counter()
+    sampling = _mcmc_options(mcmc, walkers, burn, seed)
     forward = _model(model)
     keys = _free_keys(free, forward)
     base = load_scene(scene, overrides=overrides) if not isinstance(scene, Scene) else scene
@@ -483,7 +527,42 @@ def calibrate(
 
     verdicts, lines = _identifiability(keys, eigvec, direction_err, grads, derived_err, q0)
     elapsed = time.perf_counter() - started
-    return _dataset(
+    fit_solves = heights.solves
+    posterior = None
+    if sampling is not None:
+        if not np.all(np.isfinite(cov)):
+            bad = [line for line in lines if line.startswith("not determined")]
+            raise CalibrationError(
+                f"mcmc: the data do not determine every free key ({bad[0] if bad else 'a singular Fisher matrix'}): "
+                "with a flat prior in log p the posterior is improper; fix a key (--set) or free fewer"
+            )
+
+        # the projected chi2 on all points at once (the fit's residuals() a profile at a time cost 2x more)
+        all_h = np.concatenate([p.height for p in data])
+        all_w = np.concatenate([p.sigma**-2 for p in data])
+        sizes = np.array([p.height.size for p in data])
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        total_w = np.add.reduceat(all_w, starts)
+
+        def log_posterior(t: NDArray[np.float64]) -> float:
+            if np.any(t >= upper) or not np.all(np.isfinite(t)):
+                return -math.inf  # outside the prior's support (restitution < 1)
+            try:
+                with np.errstate(all="ignore"):
+                    res = all_h - np.concatenate(heights(np.exp(t)))
+            except (ValueError, ArithmeticError):
+                return -math.inf  # the model cannot be evaluated there: no probability
+            if offsets:
+                res = res - np.repeat(np.add.reduceat(all_w * res, starts) / total_w, sizes)
+            q = float(all_w @ (res * res))
+            if not math.isfinite(q):
+                return -math.inf
+            # weighted: -chi2/2 (the offsets marginalised); unweighted: -(N - K)/2 log Q (sigma marginalised too)
+            return -0.5 * q if weighted else -0.5 * (n_points - n_offsets) * math.log(q)
+
+        posterior = _posterior(log_posterior, theta, cov, sampling)
+        posterior["solves"] = heights.solves - fit_solves
+    ds = _dataset(
         base=base,
         forward=forward,
         keys=keys,
@@ -506,13 +585,16 @@ def calibrate(
         chi2=chi2,
         dof=dof,
         weighted=weighted,
-        n_eval=heights.solves,
+        n_eval=fit_solves,
         n_fev=int(fit.nfev),
         success=bool(fit.success),
         message=str(fit.message),
         elapsed=elapsed,
         exclude=exclude,
     )
+    if posterior is not None:
+        ds = _posterior_dataset(ds, keys, posterior, weighted=weighted, offsets=offsets)
+    return ds
 
 
 def _least_squares(
@@ -708,3 +790,200 @@ def _dataset(**f: Any) -> xr.Dataset:
     out = xr.Dataset(ds, coords=coords)
     out.attrs.update(attrs)
     return out
+
+
+# -- the posterior by MCMC -------------------------------------------------------------------------
+
+#: The walkers start at ``theta_hat + MCMC_BALL * L z`` (``L L^T`` the least-squares covariance of log p,
+#: ``z`` standard normal): inside the posterior's bulk, where a nonlinear model is known to evaluate.
+MCMC_BALL = 0.1
+
+#: Default steps run and discarded before the kept ones (burn-in).  Measured (14 lead-beads profiles x 41
+#: points, sigma 1 % of the relief, 16 walkers, seed 1): the walkers' spread reaches 0.9 of the posterior
+#: sd by step 10-30 for 2-4 free keys; tau is estimated at 16-27 steps from 400-step chains and 26-44 from
+#: 1500-2500-step ones, so 100 steps are the expansion and 2-3 tau more.
+MCMC_BURN = 100
+
+#: A chain shorter than this many integrated autocorrelation times gives estimates of tau that emcee
+#: calls unreliable (its ``tol``); the report warns.
+MCMC_TAUS = 50
+
+
+@dataclass(frozen=True)
+class _Sampling:
+    samples: int
+    walkers: int | None
+    burn: int
+    seed: int | None
+
+
+def _mcmc_options(mcmc: Any, walkers: Any, burn: Any, seed: Any) -> _Sampling | None:
+    def count(value: Any, name: str, least: int) -> int:
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+            raise CalibrationError(f"{name}: got {value!r}; allowed: a whole number >= {least}")
+        return int(value)
+
+    if mcmc is None or (not isinstance(mcmc, bool) and isinstance(mcmc, (int, np.integer)) and mcmc == 0):
+        for value, name in ((walkers, "walkers"), (burn, "burn"), (seed, "seed")):
+            if value is not None:
+                raise CalibrationError(f"{name}: given without mcmc; give mcmc = the number of samples (--mcmc N)")
+        return None
+    samples = count(mcmc, "mcmc", 1)
+    return _Sampling(
+        samples=samples,
+        walkers=None if walkers is None else count(walkers, "walkers", 2),
+        burn=MCMC_BURN if burn is None else count(burn, "burn", 0),
+        seed=None if seed is None else count(seed, "seed", 0),
+    )
+
+
+def _posterior(
+    log_posterior: Callable[[NDArray[np.float64]], float],
+    theta: NDArray[np.float64],
+    cov: NDArray[np.float64],
+    sampling: _Sampling,
+) -> dict[str, Any]:
+    """Run emcee's ensemble sampler on ``log_posterior(theta)`` from a ball around the optimum ``theta``."""
+    try:
+        import emcee  # no stubs: ignore_missing_imports in pyproject.toml
+    except ModuleNotFoundError:
+        raise CalibrationError("mcmc: needs emcee; pip install 'heapflow[calibrate]'") from None
+    started = time.perf_counter()
+    n = theta.size
+    walkers = sampling.walkers if sampling.walkers is not None else max(16, 4 * n)
+    if walkers < 2 * n:
+        raise CalibrationError(f"walkers: got {walkers}; allowed: at least 2 x {n} free keys = {2 * n}")
+    steps = -(-sampling.samples // walkers)
+    rng = np.random.default_rng(sampling.seed)
+    # the ball: theta_hat + MCMC_BALL * L z, L from the eigen-decomposition (a square root also when cov is
+    # near-singular), each start redrawn until it is inside the prior and the model evaluates there
+    w, v = np.linalg.eigh(cov)
+    root = v * np.sqrt(np.maximum(w, 0.0))
+    start = np.empty((walkers, n))
+    for i in range(walkers):
+        for _ in range(100):
+            candidate = theta + MCMC_BALL * root @ rng.standard_normal(n)
+            if math.isfinite(log_posterior(candidate)):
+                break
+        else:
+            raise CalibrationError("mcmc: no starting point near the optimum where the model evaluates")
+        start[i] = candidate
+    state = emcee.State(start, random_state=np.random.RandomState(int(rng.integers(2**32))).get_state())
+    sampler = emcee.EnsembleSampler(walkers, n, log_posterior)
+    with np.errstate(over="ignore", under="ignore"):
+        sampler.run_mcmc(state, sampling.burn + steps, progress=False)
+    chain = sampler.get_chain(discard=sampling.burn)
+    log_prob = sampler.get_log_prob(discard=sampling.burn)
+    try:
+        tau = np.asarray(emcee.autocorr.integrated_time(chain, tol=0, quiet=True), dtype=float)
+    except Exception:  # emcee's estimate failed (a walker stuck, a constant series): said so, tau = nan
+        tau = np.full(n, np.nan)
+    estimated = bool(np.all(np.isfinite(tau)) and np.all(tau > 0))
+    return {
+        "chain": chain,
+        "log_prob": log_prob,
+        "acceptance": np.asarray(sampler.acceptance_fraction, dtype=float),
+        "tau": tau,
+        "estimated": estimated,
+        "walkers": walkers,
+        "steps": steps,
+        "burn": sampling.burn,
+        "seed": sampling.seed,
+        "version": str(emcee.__version__),
+        "elapsed": time.perf_counter() - started,
+    }
+
+
+def _posterior_dataset(
+    ds: xr.Dataset, keys: Sequence[str], post: Mapping[str, Any], *, weighted: bool, offsets: bool
+) -> xr.Dataset:
+    """The chain, its log-probability, acceptance and autocorrelation times, and each key's posterior summary."""
+    chain = post["chain"]
+    steps, walkers, n = chain.shape
+    values = np.exp(chain.reshape(-1, n))
+    units = [key_spec(key).units or "1" for key in keys]
+    out: dict[str, Any] = {
+        "chain": (
+            ("step", "walker", "parameter"),
+            chain,
+            {
+                "units": "1",
+                "long_name": "MCMC chain: natural logarithm of the free key's value in its units (parameter_units)",
+            },
+        ),
+        "parameter_units": ("parameter", np.array(units, dtype=object), {"long_name": "units of the free key"}),
+        "log_probability": (
+            ("step", "walker"),
+            post["log_prob"],
+            {"units": "1", "long_name": "log posterior density of log p, up to a constant, at each sample"},
+        ),
+        "acceptance_fraction": (
+            "walker",
+            post["acceptance"],
+            {"units": "1", "long_name": "fraction of the walker's proposals accepted (burn-in included)"},
+        ),
+        "autocorr_time": (
+            "parameter",
+            post["tau"],
+            {
+                "units": "1",
+                "long_name": "integrated autocorrelation time of the chain in steps (emcee.autocorr.integrated_time)",
+            },
+        ),
+    }
+    percentiles = np.array([16.0, 50.0, 84.0])
+    for j, key in enumerate(keys):
+        name = key.rsplit(".", 1)[-1]
+        attrs = {"units": units[j]}
+        out[f"{name}_posterior_mean"] = (
+            (),
+            float(values[:, j].mean()),
+            {**attrs, "long_name": f"posterior mean of {name}"},
+        )
+        out[f"{name}_posterior_sd"] = (
+            (),
+            float(values[:, j].std(ddof=1)),
+            {**attrs, "long_name": f"posterior standard deviation of {name}"},
+        )
+        out[f"{name}_posterior_percentile"] = (
+            "percentile",
+            np.percentile(values[:, j], percentiles),
+            {**attrs, "long_name": f"posterior percentiles of {name}"},
+        )
+    coords = {
+        "step": (
+            "step",
+            np.arange(post["burn"], post["burn"] + steps, dtype=np.int32),
+            {"long_name": "step of the chain, burn-in included"},
+        ),
+        "walker": ("walker", np.arange(walkers, dtype=np.int32), {"long_name": "emcee walker"}),
+        "percentile": ("percentile", percentiles, {"units": "percent", "long_name": "percentile of the posterior"}),
+    }
+    result = ds.assign_coords(coords).assign(out)
+    tau = post["tau"]
+    if post["estimated"]:
+        taus = f"{', '.join(f'{t:.3g}' for t in tau)} steps"
+        short = steps < MCMC_TAUS * float(np.max(tau))
+    else:
+        taus = "could not be estimated"
+        short = True
+    result.attrs.update(
+        mcmc=(
+            f"emcee {post['version']} EnsembleSampler (stretch move): {walkers} walkers x {steps} steps kept after "
+            f"{post['burn']} burn-in steps, seed {post['seed']}, started at the optimum + {MCMC_BALL:g} x its "
+            f"covariance's square root; {post['elapsed']:.3f} s, {post['solves']} model evaluations"
+        ),
+        mcmc_posterior=(
+            "flat prior in log p within the fit's bounds (restitution < 1); offsets marginalised analytically "
+            "(flat prior): "
+            + (
+                "log posterior = -chi2_projected / 2"
+                if weighted
+                else "sigma unknown, Jeffreys prior 1/s marginalised: log posterior = -(N - K)/2 log(rss_projected)"
+            )
+            + ("" if offsets else " (no offsets fitted)")
+        ),
+        mcmc_autocorr_time=taus,
+        mcmc_chain_short="true" if short else "false",
+    )
+    return result

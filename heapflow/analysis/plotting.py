@@ -13,7 +13,12 @@ scene's key parameters; lengths are shown in cm.
 * a steady file (``heapflow steady``): the analytic profile with the paper's form fitted;
 * a sweep file (``heapflow sweep``): every member's steady shape along x, coloured by the
   first varied key (colour bar), with its analytic profile dashed; one panel per value of
-  the other varied keys.
+  the other varied keys;
+* a calibration file (``heapflow calibrate``, :func:`calibration_figure`): every profile's
+  measured points and its fitted model (plus its offset) against the distance from the source,
+  coloured by drop height (colour bar), and below them the residuals (over sigma when the fit was
+  weighted, in mm otherwise); the free keys' estimates with their standard errors and chi2/dof
+  in the title.
 """
 
 from __future__ import annotations
@@ -37,7 +42,7 @@ from .fitting import fit_profile, fitted_curve
 from .members import is_sweep, member_scene, members, varied
 from .steady import steady_profile
 
-__all__ = ["figure_of", "plot_file", "plot_fit", "scene_caption"]
+__all__ = ["calibration_figure", "figure_of", "plot_file", "plot_fit", "scene_caption"]
 
 DPI = 150
 FONT: Any = {"font.size": 11, "axes.titlesize": 11, "axes.labelsize": 11, "legend.fontsize": 10, "figure.titlesize": 12}
@@ -335,11 +340,138 @@ def _sweep(ds: xr.Dataset) -> Figure:
     return fig
 
 
+def _ragged(ds: xr.Dataset) -> list[slice]:
+    """The points of each profile of a calibration file: the CF contiguous ragged array on ``point``
+    whose counts are ``profile_points``."""
+    counts = np.asarray(ds["profile_points"].values, dtype=int)
+    ends = np.cumsum(counts)
+    if ends.size and ends[-1] != ds.sizes["point"]:
+        raise ValueError(f"profile_points sum to {ends[-1]}, not the file's {ds.sizes['point']} points")
+    return [slice(int(e - c), int(e)) for c, e in zip(counts, ends, strict=True)]
+
+
+def _profile_colour_key(ds: xr.Dataset) -> xr.DataArray | None:
+    """The per-profile scene key the profiles are coloured by: the drop height if it varies, else the
+    first other numeric scene key that does; None when none varies."""
+    keyed = [ds[name] for name in ds.data_vars if ds[name].dims == ("profile",) and "scene_key" in ds[name].attrs]
+    keyed.sort(key=lambda v: v.attrs["scene_key"] != "source.drop_height")
+    for var in keyed:
+        values = np.asarray(var.values)
+        if values.dtype.kind in "fiu" and np.unique(values).size > 1:
+            return var
+    return None
+
+
+def _estimate_text(ds: xr.Dataset) -> str:
+    """The free keys' estimates with their standard errors, and theta_c: ``r = 0.5005 ± 0.0008, ...``."""
+    parts = []
+    for key in str(ds.attrs.get("free_keys", "")).split(", "):
+        name = key.rsplit(".", 1)[-1]
+        if not key or name not in ds:
+            continue
+        units = str(ds[name].attrs.get("units", "1"))
+        value, error = float(ds[name]), float(ds.get(f"{name}_stderr", np.nan))
+        scale, unit = (1000.0, "mm") if units == "m" else (1.0, "" if units in ("", "1") else units)
+        parts.append(f"{SYMBOLS.get(key, name)} = {_pm(value, error, scale, unit)}")
+    return ", ".join(parts)
+
+
+def _misfit_text(ds: xr.Dataset, weighted: bool) -> str:
+    dof = int(ds["dof"])
+    theta = f"θc = {_pm(float(ds['theta_c']), float(ds['theta_c_stderr']))} (derived); " if "theta_c" in ds else ""
+    if weighted:
+        return f"{theta}χ²/dof = {float(ds['misfit']):.3g} ({dof} dof)"
+    return f"{theta}unweighted: rms residual √(χ²/dof) = {math.sqrt(float(ds['misfit'])) * 1000:.3g} mm ({dof} dof)"
+
+
+def calibration_figure(ds: xr.Dataset) -> Figure:
+    """The figure of a calibration (``heapflow calibrate -o``, :func:`heapflow.calibrate`): above, each
+    profile's measured heights (points) and its fitted model plus offset (line) against the distance
+    from the source, in cm, coloured by drop height; below, the residuals, over each point's sigma when
+    the fit was weighted (``height_sigma`` in the file) and in mm otherwise.
+
+    Every profile's artists carry a ``gid``: ``data k``, ``model k``, ``residual k`` (k its index on
+    ``profile``), each drawn in the order of increasing distance."""
+    with rc_context(FONT):
+        scene = scene_of(ds)
+        pieces = _ragged(ds)
+        weighted = "height_sigma" in ds
+        colour = _profile_colour_key(ds)
+        what = "colour: drop height" if colour is not None and colour.attrs["scene_key"] == "source.drop_height" else ""
+        fig = Figure(figsize=(9.5, 7.6), layout="constrained")
+        top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=[2.3, 1])
+        distance = ds["distance"].values
+        height = ds["height"].values
+        model = ds["model_height"].values
+        residual = ds["residual"].values / ds["height_sigma"].values if weighted else ds["residual"].values * 1000
+        n = len(pieces)
+        if colour is not None:
+            scale = 100.0 if colour.attrs.get("units") == "m" else 1.0
+            values = np.asarray(colour.values, dtype=float) * scale
+            norm = Normalize(float(values.min()), float(values.max()))
+            colours = [CMAP(norm(v)) for v in values]
+        else:
+            colours = [CMAP(k / max(n - 1, 1)) for k in range(n)]
+        many = max((p.stop - p.start for p in pieces), default=0) > 150  # a photograph's ~500 columns
+        ms, lw = (2.6, 0.7) if many else (4.0, 1.0)
+        for k, (where, c) in enumerate(zip(pieces, colours, strict=True)):
+            order = np.argsort(distance[where], kind="stable")
+            d = distance[where][order] * 100
+            top.plot(d, height[where][order] * 100, "o", ms=ms, mew=0, color=c, gid=f"data {k}")
+            top.plot(d, model[where][order] * 100, "-", lw=lw, color="black", gid=f"model {k}", zorder=3)
+            bottom.plot(d, residual[where][order], "o", ms=ms * 0.7, mew=0, color=c, alpha=0.8, gid=f"residual {k}")
+        top.set_ylabel("height (cm)")
+        top.set_title("measured heights and the fitted model (each profile with its own vertical offset)")
+        handles = [
+            Line2D(
+                [],
+                [],
+                ls="",
+                marker="o",
+                ms=5,
+                mew=0,
+                color=CMAP(0.5),
+                label=f"measured ({what})" if what else "measured",
+            ),
+            Line2D([], [], color="black", lw=1.0, label="fitted model + offset"),
+        ]
+        top.legend(handles=handles, loc="best", frameon=False)
+        bottom.axhline(0.0, color="0.3", lw=0.8)
+        if weighted:
+            for level in (-2.0, 2.0):
+                bottom.axhline(level, color="0.5", lw=0.8, ls=":")
+            bottom.set_ylabel("residual / σ")
+            bottom.set_title("residuals, measured minus fitted, over each point's σ (dotted: ±2)")
+        else:
+            bottom.set_ylabel("residual (mm)")
+            bottom.set_title("residuals, measured minus fitted (unweighted fit)")
+        bottom.set_xlabel(f"{ds['distance'].attrs.get('long_name', 'distance from the source')} (cm)")
+        if colour is not None:
+            bar = fig.colorbar(ScalarMappable(norm, CMAP), ax=[top, bottom], pad=0.02, aspect=35)
+            key = colour.attrs["scene_key"]
+            unit = "cm" if colour.attrs.get("units") == "m" else str(colour.attrs.get("units", ""))
+            name = f"drop height {SYMBOLS[key]}" if key == "source.drop_height" else key
+            bar.set_label(f"{name} ({unit})" if unit not in ("", "1") else name)
+        model_name = ds.attrs.get("calibration_model", "steady")
+        points = int(ds.sizes["point"])
+        caption = scene_caption(scene, (*str(ds.attrs.get("free_keys", "")).split(", "), "source.drop_height"))
+        fig.suptitle(
+            _wrap(
+                f"{scene.name}: the {model_name} model calibrated to {n} profiles ({points} points)\n"
+                f"{_estimate_text(ds)}\n{_misfit_text(ds, weighted)}\nfixed: {caption}",
+                fig,
+            )
+        )
+    return fig
+
+
 def figure_of(ds: xr.Dataset, snapshots: int = 10) -> Figure:
     """The figure of a heapflow Dataset of any kind (see the module's doc); ValueError for one it cannot draw."""
     with rc_context(FONT):
         if is_sweep(ds):
             return _sweep(ds)
+        if ds.attrs.get("product") == "calibration":
+            return calibration_figure(ds)
         if ds.attrs.get("product") == "fit":
             raise ValueError(f"a fit (heapflow fit -o); plot the file it fitted, {ds.attrs.get('fitted_file', '?')}")
         if "height" not in ds and "steady_shape" not in ds:
