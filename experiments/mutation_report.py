@@ -149,7 +149,7 @@ def summarise(
             entry["outcome"] = outcome
             if outcome == "survived" or diffs:
                 entry["diff"] = r.diff
-            elif outcome == "killed":
+            if outcome == "killed":
                 entry["killed_by"] = failing_test(r.output or "")
             out["mutants"].append(entry)
     run = out["killed"] + out["survived"] + out["timeout"]
@@ -280,12 +280,18 @@ def render(result_dirs: list[Path]) -> str:
                 total[k] += counts[k]
             seconds_all += seconds
         lines.append(row("all", "", total, seconds_all, bold=True))
-        first_survivors = sum(len(survivors(first)) for _, first in summaries if first)
-        if first_survivors:
+        firsts = [first if first else s for s, first in summaries]
+        if any(first for _, first in summaries):
+            first_run = sum(f["run"] for f in firsts)
+            first_killed = sum(f["killed"] + f["timeout"] for f in firsts)
+            first_left = [(f["module"], v) for f in firsts for v in survivors(f)]
+            first_equivalent = sum((module, *changed_lines(v["diff"])) in equivalent for module, v in first_left)
             lines += [
                 "",
-                f"The first pass left {first_survivors} survivors; after the tests written for them, "
-                f"{len(since)} are killed (the test that fails first on each):",
+                f"The first pass killed {first_killed} of {first_run} ({percent(first_killed, first_run)} raw, "
+                f"{percent(first_killed, first_run - first_equivalent)} of the non-equivalent) and left "
+                f"{len(first_left)} survivors, {first_equivalent} of them equivalent; after the tests written for "
+                f"the others, {len(since)} are killed (the test that fails first on each):",
                 "",
                 *since,
             ]
@@ -330,10 +336,15 @@ def keep_only_lines_of(session: Path, clone: Path, module_path: str, wanted: set
 def merge_rerun(first: dict, rerun: dict) -> dict:
     """The first pass's summary with each survivor's outcome as the re-run found it (matched by
     operator and the diff's original and mutated line); a survivor not found again stays one."""
-    found = {(v["operator"], changed_lines(v["diff"])): v for v in rerun["mutants"] if v.get("diff")}
+    found: dict[tuple[str, tuple[str, str]], list[dict]] = {}
+    for v in rerun["mutants"]:
+        if v.get("diff"):
+            found.setdefault((v["operator"], changed_lines(v["diff"])), []).append(v)
     merged = json.loads(json.dumps(first))
     for v in survivors(merged):
-        again = found.get((v["operator"], changed_lines(v["diff"])))
+        # the same mutation of the same text may stand on several lines: the one nearest the old line
+        candidates = found.get((v["operator"], changed_lines(v["diff"])), [])
+        again = min(candidates, key=lambda c: abs(c["line"] - v["line"]), default=None)
         if again is not None:
             v["outcome"] = again["outcome"]
             if "killed_by" in again:

@@ -178,9 +178,16 @@ def test_the_text_keys_are_found() -> None:
     assert set(TEXT_KEYS) == {"title", "description"}  # the other string keys are choices or name lists
 
 
+@pytest.mark.slow
+def test_a_50_mb_description_is_refused() -> None:
+    """The issue's 50 MB string (5 s to build and check; the default run checks 1 MB)."""
+    with pytest.raises(SceneError, match="a string of 50000000 characters"):
+        load_scene("lead-beads", {"description": "x" * 50_000_000})
+
+
 @pytest.mark.parametrize("key", TEXT_KEYS)
 def test_a_text_key_is_capped(cli, tmp_path: Path, key: str) -> None:
-    size = 50_000_000 if key == "description" else 1_000_000  # the issue's 50 MB once (5 s), a large one else
+    size = 1_000_000  # a large one; the issue's 50 MB in test_a_50_mb_description_is_refused (slow)
     with pytest.raises(SceneError, match=f"a string of {size} characters"):
         load_scene("lead-beads", {key: "x" * size})
     load_scene("lead-beads", {key: "x" * MAX_TEXT_CHARS})  # the limit itself is allowed

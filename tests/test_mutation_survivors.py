@@ -33,6 +33,7 @@ from heapflow.analysis.translation import fit_translation
 from heapflow.engines.automaton import NOISE, AutomatonEngine, _next_random, pour
 from heapflow.model import HeapModel, processes
 from heapflow.numerics import bdf2
+from heapflow.numerics.banded import band_solve
 from heapflow.numerics.jacobian import HALF_BAND, band_limits
 
 
@@ -1032,3 +1033,111 @@ def test_a_funnel_whose_landing_zone_reaches_the_fixed_point_continues_it_beyond
     relief = float(np.ptp(integrated["height"]))
     assert relief > 0.1  # a real heap over the 1.2 m, not a flat layer
     assert float(np.abs(continued["height"] - integrated["height"]).max()) < 1e-10 * relief
+
+
+# --------------------------------------------------------------------------
+# heapflow/numerics/bdf2.py: what Newton returns as converged, the step retried after an error-test rejection
+# --------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rejecting_loop() -> dict:
+    """The walled lead-beads run of ``watched_loop`` (nx = 20, rtol = 1e-3, atol = 1e-6), to 2 s from a first
+    step of 0.3 s, far too large: the error test rejects it twice and one backward-Euler step after (3 of 14
+    solves; the run from 1e-6 s has none), and the first Newton solves start from a predictor far off.  The
+    Python loop and Newton (``py_func``; the kernels compiled), watched: each step tried (``predict``'s
+    ``h``); after each Newton solve that returns converged, one more Newton correction from the returned
+    iterate computed here, the residual ``z - base - step_factor f(z)`` with the numpy model's rates solved
+    with the loop's factors of ``I - step_factor J`` (``band_solve``), its size in the error norm; and each
+    local error, the loop's beside one recomputed here (the predictor's miss times C written out, or the
+    first step's ``h (f(z) - f(y)) / 2`` with the numpy rates, filtered by the factors).  0.1 s warm."""
+    model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 20}))
+    params = model.compiled_params()
+    nf, n = model.initial_state().shape
+    kl, ku = band_limits(model)
+    w, dx = float(model.source_flux), float(model.domain.dx)
+    rtol, atol, t_end, first_step = 1e-3, 1e-6, 2.0, 0.3
+    ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
+    compiled = {name: getattr(bdf2, name) for name in ("newton", "predict", "local_error")}
+    context: dict = {}
+    tried, corrections, errors = [], [], []  # h; scaled size of the next correction; (tried index, err, ...)
+
+    def rates(v: np.ndarray, t: float) -> np.ndarray:
+        return model.evolution_rate(v.reshape(n, nf).T.copy(), t).T.reshape(-1)
+
+    def norm(v: np.ndarray) -> float:  # the error norm, written out
+        return math.sqrt(np.mean((v / (atol + rtol * np.maximum(np.abs(ws.y), np.abs(ws.z)))) ** 2))
+
+    def predict(h, *args):
+        tried.append(h)
+        return compiled["predict"](h, *args)
+
+    def newton(params_, t, step_factor, *args):
+        context["t"] = t
+        converged, iterations, not_finite = getattr(compiled["newton"], "py_func", compiled["newton"])(
+            params_, t, step_factor, *args
+        )
+        if converged:
+            d = -(ws.z - ws.base - step_factor * rates(ws.z, t))
+            band_solve(ws.ab, kl, ku, ws.ipiv, d)
+            corrections.append(norm(d))
+        return converged, iterations, not_finite
+
+    def local_error(h, h1, h2, history, *args):
+        err, order = compiled["local_error"](h, h1, h2, history, *args)
+        if history >= 1:
+            c = h * (h + h1) / ((2 * h + h1) * (h + h1 + h2)) if history >= 2 else h / (h + h1)
+            d = c * (ws.z - ws.zp)
+        else:
+            d = 0.5 * h * (rates(ws.z, context["t"]) - rates(ws.y, context["t"] - h))
+            band_solve(ws.ab, kl, ku, ws.ipiv, d)
+        errors.append((len(tried) - 1, h, err, order, norm(d)))
+        return err, order
+
+    state = model.initial_state()
+    loop, counts = bdf2.new_loop_state(0.0, first_step), bdf2.new_counts()
+    with pytest.MonkeyPatch.context() as patch:
+        for name, spy in (("newton", newton), ("predict", predict), ("local_error", local_error)):
+            patch.setattr(bdf2, name, spy)
+        integrate = getattr(bdf2.integrate, "py_func", bdf2.integrate)
+        assert integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx) == bdf2.OK
+    return {
+        "tried": np.array(tried),
+        "corrections": np.array(corrections),
+        "errors": np.array(errors),
+        "counts": {name: int(counts[name][0]) for name in bdf2.COUNTERS},
+    }
+
+
+def test_every_converged_newton_solve_leaves_a_next_correction_within_newtons_tolerance(rejecting_loop: dict) -> None:
+    """Newton returns converged only when the iterate solves the step's equation to its tolerance: one more
+    correction from it, with the loop's own factors and the numpy model's residual, is at most about
+    NEWTON_TOL = 0.03 in the error norm.  Derivation: at the rate stop the remaining error is bounded by
+    ``|d| theta / (1 - theta) <= NEWTON_TOL`` and the next correction is ``theta |d| <= (1 - theta) NEWTON_TOL``;
+    at the plain stop (``alpha |d| <= NEWTON_TOL``, or an update already below it) the next is ``theta'``
+    times the last, ``theta' < 1`` while Newton contracts (kept Jacobians that contract by less than 1/2 are
+    refreshed).  So the bound is NEWTON_TOL up to a contraction near 1; tolerance 2 NEWTON_TOL = 0.06.
+    Measured: 14 converged solves, the next correction at most 0.017 (0.044 over the 30 of ``watched_loop``'s
+    run).  The mutant ``alpha / dnorm <= NEWTON_TOL`` returns right after a correction of 33 alpha or more: here the
+    first solves' next corrections are 2116 and 38."""
+    corrections = rejecting_loop["corrections"]
+    counts = rejecting_loop["counts"]
+    assert corrections.size == counts["steps"] + counts["error_rejections"]  # every solve converged
+    assert np.all(corrections <= 2 * bdf2.NEWTON_TOL), np.max(corrections)
+
+
+def test_a_rejected_step_is_retried_at_the_step_its_error_calls_for(rejecting_loop: dict) -> None:
+    """After the error test rejects a step ``h`` of local error ``err > 1`` (order p), the next step tried is
+    ``h max(0.2, 0.9 err^(-1/(p+1)))``, with err recomputed here (the estimate's own accuracy is tested above,
+    against the true local error; here the rule).  Measured: 3 rejections, err = 2.64, 1.66 (the first,
+    backward-Euler steps: p = 1) and 1.80, the retries 0.554, 0.699 and 0.671 of h; the recomputed err equals
+    the loop's to 3.3e-16 relative over all 14 estimates (exactly at these three), which moves the ratio by half
+    that (the root): tolerance 2e-15.  The
+    mutant with the exponent ``not 1.0 / (order + 1)`` (= 0) retries at 0.9 h whatever the error."""
+    tried = rejecting_loop["tried"]
+    rejected = [row for row in rejecting_loop["errors"] if row[2] > 1.0]
+    assert len(rejected) == rejecting_loop["counts"]["error_rejections"] >= 2
+    for index, h, err, order, recomputed in rejected:
+        assert recomputed == pytest.approx(err, rel=2e-15, abs=0)  # the loop's err is the one recomputed
+        expected = h * max(0.2, 0.9 * recomputed ** (-1.0 / (order + 1)))
+        assert tried[int(index) + 1] == pytest.approx(expected, rel=2e-15, abs=0), (h, err, tried[int(index) + 1] / h)

@@ -179,9 +179,12 @@ def test_the_memory_guard_uses_what_the_machine_has(monkeypatch: pytest.MonkeyPa
         resources.check_resources(finer, "run", PDEEngine.output_size(finer))
 
 
+@pytest.mark.slow
 def test_a_record_cut_short_does_not_count(cli, tmp_path: Path) -> None:
     """SIGKILL between a record's fields and its time leaves the time at the fill value: readers and
-    --resume stop before that record (found by the kill test above, once in several runs)."""
+    --resume stop before that record (found by the kill test above, once in several runs).  Slow (7 s:
+    two processes); the default run checks the same in-process, tests/test_write_path.py's
+    test_a_record_whose_fields_never_reached_the_disk_does_not_count."""
     import netCDF4
 
     from heapflow.io import complete_records
