@@ -8,12 +8,16 @@ computed here, independently of the code it checks.
 * the fit's standard errors (analysis/fitting.py): two-sided, against the observed spread of the
   estimates over noise draws of a hand-written profile.
 
-And the survivors of the sampled cosmic-ray run that docs/mutation.md marks "needs a test", each test
-named there beside its mutation: the process dataclasses' immutability; the open cell's volume balance
-at every snapshot and Newton's iteration count (numerics/bdf2.py); the oscillating fit's linear-prediction
-guess on a hand-written damped cosine (analysis/fitting.py); the translation fit on exact series
-(analysis/translation.py); the automaton's generator against a hand-written xorshift64*, its noise
-amplitude against a hand-written pour, and its written grid (engines/automaton.py).
+And the survivors of the sampled cosmic-ray runs (docs/mutation.md, which names the test that now
+kills each beside its mutation, as the mutation driver found it): the process dataclasses'
+immutability and the landing zone's shares; in the BDF2 loop the open cell's volume balance at every
+snapshot, Newton's iteration count, Armijo's condition at every accepted update, the counters against
+the calls they name, keep_volume with a zero interior residual, the next Newton correction after a
+converged solve and the step retried after a rejection; the oscillating fit's linear-prediction guess,
+its point counts, a negative fitted wavelength and the exponential fit's start (analysis/fitting.py);
+the translation fit on exact series; the automaton's generator, noise amplitude and written grid; the
+sink's overwrite default, reopen of a finished run, checkpoint schedule and partial files of another
+scene; the steady model's degenerate regime and a funnel whose landing zone settles.
 """
 
 from __future__ import annotations
