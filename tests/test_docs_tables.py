@@ -69,3 +69,24 @@ def test_height_step_table_equals_its_data() -> None:
             assert cells[0] == pytest.approx(float(ds["restitution"][i]), abs=0.05)
             assert cells[1] == pytest.approx(float(ds["theta_c"][i]), abs=5e-5)
             np.testing.assert_allclose(cells[2:], ds["automaton_slope"][i].values, atol=5e-5)
+
+
+def test_mutation_report_tables_are_the_stored_summaries() -> None:
+    """docs/mutation.md's results block is what experiments/mutation_report.py --write-doc writes
+    from the JSON summaries kept in experiments/mutation_results/ (no number typed by hand)."""
+    import importlib.util
+    import sys
+
+    sys.path.insert(0, str(EXPERIMENTS))
+    try:
+        spec = importlib.util.spec_from_file_location("mutation_report", EXPERIMENTS / "mutation_report.py")
+        assert spec and spec.loader
+        report = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(report)
+    finally:
+        sys.path.remove(str(EXPERIMENTS))
+    folders = sorted((EXPERIMENTS / "mutation_results").iterdir())
+    assert folders, "no stored mutation summaries"
+    text = (ROOT / "docs" / "mutation.md").read_text()
+    block = text.split(report.BEGIN, 1)[1].split(report.END, 1)[0].strip()
+    assert block == report.render(folders)
