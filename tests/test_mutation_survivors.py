@@ -1145,3 +1145,18 @@ def test_a_rejected_step_is_retried_at_the_step_its_error_calls_for(rejecting_lo
         assert recomputed == pytest.approx(err, rel=2e-15, abs=0)  # the loop's err is the one recomputed
         expected = h * max(0.2, 0.9 * recomputed ** (-1.0 / (order + 1)))
         assert tried[int(index) + 1] == pytest.approx(expected, rel=2e-15, abs=0), (h, err, tried[int(index) + 1] / h)
+
+
+def test_the_relief_a_fit_needs_grows_with_the_profiles_level() -> None:
+    """A level surface has no theta_c to fit: the relief needed is the larger of 1e-9 of the extent and
+    1e-10 of the level (a million roundings of the level).  A ramp of 5e-9 m over 0.1 m at a level of
+    100 m is refused, naming the 1e-08 m it needs (1e-10 of 100 m, above 1e-9 x 0.1 m); at a level of
+    1 cm the same ramp is 50 times the 1e-10 m needed, and it is fitted."""
+    x = np.linspace(0.0, 0.1, 41)
+    ramp = -5e-8 * x  # 5e-9 m of relief over the 0.1 m
+    with pytest.raises(ValueError, match=r"at a level of 100 m; at least 1e-08 m needed"):
+        fit_profile(xr.DataArray(100.0 + ramp, dims="x", coords={"x": x, "distance": ("x", x)}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a straight ramp: xi below the spacing, a FitWarning, expected
+        fit = fit_profile(xr.DataArray(0.01 + ramp, dims="x", coords={"x": x, "distance": ("x", x)}))
+    assert float(fit["theta_c"]) == pytest.approx(5e-8, rel=5e-9)  # measured 1.3e-9: the optimiser's tolerance
