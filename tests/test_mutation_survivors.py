@@ -1160,3 +1160,16 @@ def test_the_relief_a_fit_needs_grows_with_the_profiles_level() -> None:
         warnings.simplefilter("ignore")  # a straight ramp: xi below the spacing, a FitWarning, expected
         fit = fit_profile(xr.DataArray(0.01 + ramp, dims="x", coords={"x": x, "distance": ("x", x)}))
     assert float(fit["theta_c"]) == pytest.approx(5e-8, rel=5e-9)  # measured 1.3e-9: the optimiser's tolerance
+
+
+@pytest.mark.parametrize("distance", [-0.01, float("nan"), float("inf")])
+def test_a_funnels_steady_profile_refuses_a_distance_it_has_no_value_for(distance: float) -> None:
+    """A funnel's numerical profile (FunnelModel.solve), as the closed form's: distances are finite and
+    >= 0 (the profile is a function of the distance from the source); a negative one, NaN or inf is
+    refused, not integrated or returned as NaN."""
+    from heapflow.model import steady_model
+
+    model = steady_model(load_scene("glass-beads", {"source.radius": 0.01}))
+    assert type(model).__name__ == "FunnelModel"
+    with pytest.raises(ValueError, match="distance must be finite and >= 0"):
+        model.solve(np.array([0.0, distance, 0.05]))
