@@ -26,6 +26,7 @@ import dataclasses
 import inspect
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -1173,3 +1174,71 @@ def test_a_funnels_steady_profile_refuses_a_distance_it_has_no_value_for(distanc
     assert type(model).__name__ == "FunnelModel"
     with pytest.raises(ValueError, match="distance must be finite and >= 0"):
         model.solve(np.array([0.0, distance, 0.05]))
+
+
+def test_a_new_partial_file_is_made_durable_in_its_own_folder(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Creating ``FILE.part`` fsyncs the folder that holds it (so that the new name survives a power cut),
+    not the working directory: an output in ``tmp/out/`` with the working directory elsewhere."""
+    from heapflow.io import SnapshotFile
+    from heapflow.io import sink as sink_module
+
+    _, attrs, grid, names, shape = sink_parts()
+    synced: list[Path] = []
+    real = sink_module.fsync_folder
+    monkeypatch.setattr(sink_module, "fsync_folder", lambda folder: synced.append(Path(folder)) or real(folder))
+    (tmp_path / "out").mkdir()
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    sink = SnapshotFile(tmp_path / "out" / "run.nc", attrs, grid, names, shape)
+    try:
+        assert synced and all(folder.resolve() == (tmp_path / "out").resolve() for folder in synced), synced
+    finally:
+        sink.abandon("test")
+        sink.release()
+
+
+def test_resume_with_another_state_shape_names_both_shapes(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A partial file whose model state is of another grid (here 10 cells written, 20 expected) is refused
+    on --resume naming the file's shape (fields, cells) and the one the scene needs."""
+    from heapflow.io import OutputFileError, SnapshotFile
+
+    _, attrs, grid, names, shape = sink_parts()
+    path = tmp_path / "run.nc"
+    sink = SnapshotFile(path, attrs, grid, names, shape)
+    sink.append(0.0, {name: np.zeros(grid.nx) for name in names}, np.zeros(shape))
+    sink.abandon("interrupted")
+    sink.release()
+    other = (shape[0], shape[1] // 2)
+    with pytest.raises(OutputFileError) as refused:
+        SnapshotFile.reopen(path, attrs["scene"], other)
+    message = str(refused.value)
+    assert f"its model state has shape {tuple(shape)}, not {other}" in message, message
+
+
+def test_resume_beside_a_file_that_is_not_this_scenes_finished_run_keeps_the_partial_file(
+    tmp_path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``FILE`` is there but is not a finished run of this scene (another scene's result): --resume must
+    not take the interrupted run for finished and remove its partial file; the partial file is kept
+    whatever it then says."""
+    from heapflow.io import SnapshotFile
+    from heapflow.io.sink import partial_path
+
+    _, attrs, grid, names, shape = sink_parts()
+    path = tmp_path / "run.nc"
+    sink = SnapshotFile(path, attrs, grid, names, shape)
+    sink.append(0.0, {name: np.zeros(grid.nx) for name in names}, np.zeros(shape))
+    sink.abandon("interrupted")
+    sink.release()
+    run(load_scene("lead-beads", {**SINK_SCENE, "material.restitution": 0.55}), tmp_path / "other.nc")
+    (tmp_path / "other.nc").replace(path)  # another scene's finished run where this one's will go
+    before = partial_path(path).read_bytes()
+    try:
+        resumed = SnapshotFile.resume(path, attrs, grid, names, shape)
+    except Exception:  # refused: fine, as long as nothing was removed
+        resumed = None
+    else:
+        assert resumed is not None, "another scene's file taken for this run, finished"
+        resumed.abandon("interrupted")
+        resumed.release()
+    assert partial_path(path).is_file() and partial_path(path).read_bytes()[:64] == before[:64]
