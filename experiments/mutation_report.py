@@ -187,14 +187,26 @@ def markdown(summary: dict) -> str:
     return "\n".join(rows) + "\n"
 
 
-def equivalents() -> dict[tuple[str, str, str], str]:
-    """The survivors mutation.toml classes as equivalent: (module path, original, mutant) -> reason."""
+def equivalents() -> dict[tuple[str, str, str], list[tuple[str, str]]]:
+    """The survivors mutation.toml classes as equivalent: (module path, original, mutant) -> a list of
+    (context, reason); an entry's optional ``context`` is text its diff must hold (for a line whose text
+    stands in more than one place)."""
     config = tomllib.loads((REPO / "mutation.toml").read_text())
     paths = {name: mod["path"] for name, mod in config["modules"].items()}
-    return {
-        (paths[e["module"]], " ".join(e["original"].split()), " ".join(e["mutant"].split())): e["reason"]
-        for e in config.get("equivalent", [])
-    }
+    out: dict[tuple[str, str, str], list[tuple[str, str]]] = {}
+    for e in config.get("equivalent", []):
+        k = (paths[e["module"]], " ".join(e["original"].split()), " ".join(e["mutant"].split()))
+        out.setdefault(k, []).append((e.get("context", ""), e["reason"]))
+    return out
+
+
+def equivalence(equivalent: dict, module: str, diff: str) -> str | None:
+    """The reason a survivor (its module and diff) is equivalent, or None."""
+    before, after = changed_lines(diff)
+    for context, reason in equivalent.get((module, before, after), []):
+        if context in (diff or ""):
+            return reason
+    return None
 
 
 def key(v: dict) -> tuple[int, str, int]:
@@ -262,7 +274,7 @@ def render(result_dirs: list[Path]) -> str:
             counts["equivalent"] = 0
             for v in survivors(s):
                 before, after = changed_lines(v["diff"])
-                reason = equivalent.get((s["module"], before, after))
+                reason = equivalence(equivalent, s["module"], v["diff"])
                 counts["equivalent"] += reason is not None
                 verdict = f"equivalent: {reason}" if reason else "**needs a test**"
                 listed.append(f"- {s['module']}:{v['line']} `{before}` to `{after}`: {verdict}")
@@ -285,7 +297,7 @@ def render(result_dirs: list[Path]) -> str:
             first_run = sum(f["run"] for f in firsts)
             first_killed = sum(f["killed"] + f["timeout"] for f in firsts)
             first_left = [(f["module"], v) for f in firsts for v in survivors(f)]
-            first_equivalent = sum((module, *changed_lines(v["diff"])) in equivalent for module, v in first_left)
+            first_equivalent = sum(equivalence(equivalent, module, v["diff"]) is not None for module, v in first_left)
             lines += [
                 "",
                 f"The first pass killed {first_killed} of {first_run} ({percent(first_killed, first_run)} raw, "
