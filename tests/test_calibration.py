@@ -532,3 +532,24 @@ def test_posterior_agrees_with_least_squares_on_a_well_determined_set(scene, cle
         estimate, stderr = float(ds[name]), float(ds[f"{name}_stderr"])
         assert abs(mean - estimate) < 0.2 * sd, (name, (mean - estimate) / sd)
         assert 0.8 <= sd / stderr <= 1.25, (name, sd / stderr)
+
+
+def test_a_heapflow_run_file_is_read_by_its_steady_shape(tmp_path) -> None:
+    """`heapflow run ... -o run.nc` then `read_profiles(run.nc)`: the profile is the run's co-moving steady
+    shape on the distance from the source, with the scene's drop height (not the height's history, which
+    has a time dimension); a run that stopped before the steady state is refused in one line."""
+    from heapflow import load_scene, run
+    from heapflow.io.profiles import ProfileError, read_profiles
+
+    scene = load_scene("lead-beads", {"numerics.nx": 20, "source.drop_height": 0.03})
+    ds = run(scene, tmp_path / "run.nc")
+    (profile,) = read_profiles([tmp_path / "run.nc"])
+    assert profile.attrs["source.drop_height"] == 0.03
+    np.testing.assert_array_equal(profile["x"].values, ds["x"].values)
+    np.testing.assert_array_equal(profile["distance"].values, ds["distance"].values)
+    np.testing.assert_array_equal(profile["height"].values, ds["steady_shape"].values)
+    assert np.ptp(profile["height"].values) == pytest.approx(float(np.ptp(ds["steady_shape"].values)), rel=1e-12)
+    short = load_scene("lead-beads", {"numerics.nx": 20, "numerics.t_end": 5.0})
+    run(short, tmp_path / "short.nc")
+    with pytest.raises(ProfileError, match="without a steady_shape"):
+        read_profiles([tmp_path / "short.nc"])

@@ -15,8 +15,8 @@ CSV: ``#`` lines before the header are comments, and a comment ``# source.drop_h
 (a dotted scene key, ``=``, a number in the key's units) sets that key.  The header names the
 columns ``x``, ``h`` (or ``height``) and optionally ``sigma``, each with its units in brackets
 (``x [cm]``, ``h [mm]``); units missing in the header are given as options (``x_units="cm"``).  A
-heapflow file (``heapflow steady``/``sweep``) is read by its ``distance`` and ``height``
-(``steady_shape`` for a sweep), its scene's drop height and its varied keys; a ``distance`` variable
+heapflow file (``heapflow steady``/``run``/``sweep``) is read by its ``distance`` and ``height``
+(``steady_shape`` for a run or a sweep), its scene's drop height and its varied keys; a ``distance`` variable
 along x, as heapflow writes, is the distance from the source.
 """
 
@@ -268,6 +268,13 @@ def _read_dataset(
     source_position: float,
 ) -> list[xr.Dataset]:
     names = {canonical: _variable(ds, canonical, where) for canonical in COLUMNS}
+    if ds.attrs.get("product") == "run":  # heapflow run: the steady shape, not the height's history
+        if "steady_shape" not in ds.variables:
+            raise ProfileError(
+                f"{where}: a heapflow run without a steady_shape (it stopped before the steady state: "
+                f"{ds.attrs.get('stop_reason', 'no stop reason')}); nothing to calibrate to"
+            )
+        names["h"] = "steady_shape"
     for canonical in ("x", "h"):
         if names[canonical] is None:
             raise ProfileError(
