@@ -353,3 +353,29 @@ def test_heapflow_profile_refuses_a_photograph_of_no_heap(tmp_path: Path, capsys
     assert cli.main(["profile", str(png), "--cell-width", "0.2", "-o", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "dark.png" in err and not out.exists()
+
+
+def crater(x: np.ndarray) -> np.ndarray:
+    """A heap with a crater at the centre (as the model's heaps near the source): walls up to slope 1.9."""
+    d = np.abs(np.asarray(x) - 0.1)
+    return 0.05 - 0.2 * d - 0.03 * np.exp(-((d / 0.012) ** 2))
+
+
+def test_columns_steeper_than_one_are_not_trusted() -> None:
+    """A column cuts a surface steeper than 1 over more than one pixel row, and the midpoint of its
+    transition is biased toward the heap (-1.8 px at slopes above 2, measured on the worked example):
+    such columns are untrusted (``MAX_TRUSTED_SLOPE``), counted in ``steep_columns``.  On a crater with
+    walls of slope up to 1.9 every column whose true slope exceeds 1.5 is untrusted, and the trusted
+    columns are within the 1 px rms of the flat cases (bound 2x their worst measured 0.34 px, less than
+    the steep columns' bias)."""
+    from heapflow.io.photo import MAX_TRUSTED_SLOPE
+
+    ds = extract_profile(render_photo(crater, seed=3), WIDTH)
+    x, ok = ds["x"].values, ds["trusted"].values.astype(bool)
+    slope = np.abs(np.gradient(crater(x), x))
+    assert slope.max() > 1.8 and MAX_TRUSTED_SLOPE == 1.0  # the crater's walls: 1.94 at their steepest
+    assert not ok[slope > 1.5].any()  # the smoothing over 5 columns blurs the limit by a little
+    assert int(ds.attrs["steep_columns"]) >= int(np.count_nonzero(slope > 1.5))
+    errors = (ds["height"].values[ok] - crater(x[ok])) / PIXEL
+    assert np.sqrt(np.mean(errors**2)) < 0.7
+    assert ok[slope < 0.8].mean() > 0.95  # the gentle slopes stay trusted

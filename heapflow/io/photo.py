@@ -36,8 +36,10 @@ background).  The steps, each of which refuses a photograph it cannot use in one
 sigma, per column: the rms scatter of the surface about a local cubic (61 columns, a
 Savitzky-Golay fit) over the 61 neighbouring columns, with the floor line's uncertainty added in
 quadrature, and no less than 0.02 px.  A column is trusted when its surface was found with at least 40 % of the image's
-contrast, is single-valued, lies more than ``margin`` pixels from either wall and is no outlier (more
-than 4 robust standard deviations, and 1 px, from the local fit).
+contrast, is single-valued, lies more than ``margin`` pixels from either wall, is no outlier (more
+than 4 robust standard deviations, and 1 px, from the local fit) and is no steeper than
+:data:`MAX_TRUSTED_SLOPE` (|dh/dx| of the surface smoothed over 5 columns; a steeper surface is found
+biased toward the heap; the attribute ``steep_columns`` counts the columns left out for it).
 
 Only this module of heapflow imports scikit-image (an optional dependency: ``pip install
 'heapflow[photo]'``); it is imported when a photograph is read, so the module itself imports without it.
@@ -82,6 +84,17 @@ MIN_CONTRAST = 0.04
 MAX_MULTIVALUED = 0.1
 #: ...and one with fewer trusted columns than this
 MIN_TRUSTED = 0.5
+
+#: a column where the extracted surface is steeper than this (|dh/dx| in the image's rows per column, from
+#: the heights smoothed over 5 columns; the image's frame, as the bias is the image column's) is not
+#: trusted: such a column cuts the surface's edge over more than one pixel row, and the midpoint of its
+#: blurred transition is pulled toward the heap.  Measured on the synthetic photographs of
+#: experiments/calibration_example.py (docs/calibration.md), by the true slope: mean error -0.04 px at
+#: 0-0.5, -0.01 px at 0.5-1, -0.26 px at 1-2 and -1.82 px above 2 (rms 2.3 px, 3.5 sigma); leaving
+#: these columns out took the calibration's r, Gamma, u from about 30 standard errors off to 2.1-2.6
+MAX_TRUSTED_SLOPE = 1.0
+#: the columns over which the local slope is smoothed before it is compared with MAX_TRUSTED_SLOPE
+_SLOPE_WINDOW = 5
 
 #: sigma is never less than this many pixels (a noiseless image: the linear interpolation's own error)
 MIN_SIGMA = 0.02
@@ -490,6 +503,11 @@ def extract_profile(
         raise NotAHeapError(
             f"image {name}: not a heap: no clear surface in {100 * (1 - trusted.mean()):.0f} % of the columns"
         )
+    # a surface steeper than MAX_TRUSTED_SLOPE is found biased toward the heap: not trusted (after the test
+    # above, so that a steep heap is a profile with few trusted columns, not a refused photograph)
+    slope = np.abs(np.gradient(ndimage.uniform_filter1d(filled, _SLOPE_WINDOW, mode="nearest")))
+    steep = trusted & (slope > MAX_TRUSTED_SLOPE)
+    trusted &= ~steep
 
     points = np.column_stack([cols, filled]) - origin
     x_pts, h_pts = points @ u, points @ n
@@ -517,6 +535,8 @@ def extract_profile(
             "right_floor_px": float(corner[1]),
             "threshold": threshold,
             "invert": int(invert),
+            "max_trusted_slope": MAX_TRUSTED_SLOPE,
+            "steep_columns": int(steep.sum()),  # image columns otherwise trusted, left out as steeper than that
             "method": "surface: half-level crossing of the grey image smoothed along it; walls and floor: gradient "
             "peaks fitted by lines; sigma: scatter about a 61-column local cubic",
         }
@@ -541,7 +561,9 @@ def _dataset(x: np.ndarray, height: np.ndarray, sigma: np.ndarray, trusted: np.n
     ds["sigma"].attrs.update(
         {"units": "m", "long_name": "standard uncertainty of the height", "comment": "one standard deviation"}
     )
-    ds["trusted"].attrs.update({"long_name": "column trusted", "comment": "false: no clear surface, or by a wall"})
+    ds["trusted"].attrs.update(
+        {"long_name": "column trusted", "comment": "false: no clear surface, by a wall, or steeper than 1"}
+    )
     return ds
 
 
@@ -583,6 +605,8 @@ def extract_profiles(
     ds["count"].attrs.update({"units": "1", "long_name": "number of images averaged"})
     ds.attrs.update({"images": "; ".join(str(p.attrs["image"]) for p in profiles), "n_images": len(profiles)})
     ds.attrs["pixel_size"] = float(np.mean([p.attrs["pixel_size"] for p in profiles]))
+    ds.attrs["max_trusted_slope"] = MAX_TRUSTED_SLOPE
+    ds.attrs["steep_columns"] = int(sum(p.attrs["steep_columns"] for p in profiles))  # over all the images
     return ds
 
 
