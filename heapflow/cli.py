@@ -186,7 +186,13 @@ def _calibrate_args(p: argparse.ArgumentParser) -> None:
         metavar="KEY,KEY,...",
         help="scene keys to fit, shared by all profiles, e.g. material.restitution,material.trap_energy",
     )
-    p.add_argument("--model", default="steady", metavar="MODEL", help="forward model: steady (the only one built)")
+    p.add_argument(
+        "--model",
+        default="steady",
+        metavar="MODEL",
+        help="forward model: steady (the closed form, quasi-static) or translating (the translating state at the "
+        "scene's mobility and grid)",
+    )
     p.add_argument(
         "--set",
         dest="overrides",

@@ -553,3 +553,101 @@ def test_a_heapflow_run_file_is_read_by_its_steady_shape(tmp_path) -> None:
     run(short, tmp_path / "short.nc")
     with pytest.raises(ProfileError, match="without a steady_shape"):
         read_profiles([tmp_path / "short.nc"])
+
+
+# -- the translating model -------------------------------------------------------------------------------
+
+TRANS_Z0 = (0.02, 0.06, 0.12)
+FREE2 = ["material.restitution", "material.trap_energy"]
+
+
+def translating_profile(scene, z0: float) -> tuple[np.ndarray, np.ndarray]:
+    """The translating state of ``scene`` at drop height ``z0``, solved directly (translating_state), on one
+    side of the centre pour: its cells' distances and heights (no interpolation: the model's own nodes)."""
+    from heapflow.analysis.translating import translating_state
+
+    ds = translating_state(scene.with_overrides({"source.drop_height": z0}), stability=False)
+    right = ds["x"].values > 0.5 * scene.cell.width
+    return ds["distance"].values[right], ds["steady_shape"].values[right]
+
+
+@pytest.fixture(scope="module")
+def translating_set():
+    sc = load_scene("lead-beads", overrides={"numerics.nx": 40})
+    return sc, [translating_profile(sc, z0) for z0 in TRANS_Z0]
+
+
+def test_translating_model_recovers_its_own_parameters(translating_set) -> None:
+    """Profiles of the translating state (nx = 40) at the scene's r, u, at arbitrary offsets: recovered from
+    a start 20-30 % off, noise-free to the optimiser's tolerance, with 1 % noise within 3 standard errors."""
+    sc, states = translating_set
+    offsets = (0.05, 0.08, 0.11)
+    clean_set = [profile(d, h + b, z0) for (d, h), b, z0 in zip(states, offsets, TRANS_Z0, strict=True)]
+    start = {"material.restitution": 0.6, "material.trap_energy": 1.4e-3}
+    ds = calibrate(clean_set, sc, FREE2, model="translating", start=start)
+    assert ds.attrs["calibration_model"] == "translating" and ds.attrs["converged"] == "true"
+    # measured: 4e-14 (r) and 2.9e-9 (u, the weaker-determined key; the fit stops on gtol 1e-10, the heights
+    # solved to their fixed point's update ~1e-14): bound 1.5e-8.  The model solves each
+    # profile's state at its own drop height; one drop height for all misses by 1e-2
+    for key in FREE2:
+        name = key.split(".")[1]
+        assert float(ds[name]) == pytest.approx(TRUTH[name], rel=1.5e-8)
+    # offsets: h_model = H(x) - H(0), H(0) the not-a-knot cubic through the cells extrapolated to the source,
+    # so the fitted offset is b + H(0); measured 5.6e-11 m (u's 2.9e-9 times dh/dlog u ~ 0.02 m): bound 5e-9 m
+    from scipy.interpolate import CubicSpline
+
+    expected = [b + float(CubicSpline(d, h)(0.0)) for (d, h), b in zip(states, offsets, strict=True)]
+    np.testing.assert_allclose(ds["offset"].values, expected, rtol=0, atol=5e-9)
+    rng = np.random.default_rng(5)
+    noisy = []
+    for (d, h), z0 in zip(states, TRANS_Z0, strict=True):
+        s = np.full_like(h, 0.01 * np.ptp(h))
+        noisy.append(profile(d, h + s * rng.standard_normal(h.size), z0, sigma=s))
+    ds = calibrate(noisy, sc, FREE2, model="translating", start=start)
+    # 1 % of the relief on 60 points (measured -0.75 and +0.69 stderr, misfit 0.91): 3 standard errors is
+    # exceeded with probability 0.3 % a key
+    for key in FREE2:
+        name = key.split(".")[1]
+        assert abs(float(ds[name]) - TRUTH[name]) < 3 * float(ds[f"{name}_stderr"])
+    # chi2 of 60 - 3 - 2 = 55 dof: 0.55-1.6 is its 99.8 % range
+    assert 0.55 < float(ds["misfit"]) < 1.6
+
+
+def test_translating_model_tends_to_the_steady_one(scene) -> None:
+    """Closed-form profiles (the quasi-static limit) fitted by the translating model: (a) changing the mobility
+    D moves the estimates by at most the finite-mobility correction's size; (b) the grid's error falls with nx.
+
+    (a) docs/model.md: in the translating state the slope exceeds the critical one by ``q / D``, ``q = c (L -
+    xi)``, so the heights differ from the quasi-static ones by at most ``int_0^L q / D = W L / (4 D)`` (centre
+    pour, ``L`` half the width; the energy's feedback included, the shape's change from D = 1e-2 to 1e2 measured
+    0.27 of it).  Two fits of the same data by models differing by ``|dh| <= delta`` differ, to first order, by
+    ``|d log p_j| <= sqrt(C_jj) ||dh / delta|| <= sqrt(N) sqrt(C_jj)`` (Cauchy-Schwarz) with ``C`` the
+    covariance of ``log p`` for ``sigma = delta``."""
+    x = np.linspace(0.0, 0.1, 21)
+    closed = [profile(x, clean_height(z0, x), z0) for z0 in TRANS_Z0]
+    flux, width = scene.source.flux, scene.cell.width
+    fits = {}
+    for nx, mobility in ((80, 1e-2), (80, 1e2), (160, 1e2)):
+        sc = scene.with_overrides({"numerics.nx": nx, "dynamics.mobility": mobility})
+        delta = flux * (width / 2) / (4 * 1e-2)  # the correction at the smaller D, 2.5e-5 m
+        fits[nx, mobility] = calibrate(closed, sc, FREE2, model="translating", sigma=delta)
+    n = 3 * x.size
+    a, b = fits[80, 1e-2], fits[80, 1e2]
+    for key in FREE2:
+        name = key.split(".")[1]
+        bound = np.sqrt(n) * float(a[f"{name}_stderr"]) / float(a[name])
+        # measured: 6e-8 (r) and 3.6e-5 (u) in log p, bounds 6.3e-4 and 2.2e-3 (a worst case: dh along J)
+        assert abs(np.log(float(a[name]) / float(b[name]))) < bound
+    # (b) the rms residual against the closed form, the grid's error: measured 4.6e-4 m at nx = 80 and 1.0e-4 m
+    # at 160 (a factor 4.6, about dx^2's 4); required at least 2.5 (order 1.3)
+    rms80 = float(np.sqrt(np.mean(fits[80, 1e2]["residual"].values ** 2)))
+    rms160 = float(np.sqrt(np.mean(fits[160, 1e2]["residual"].values ** 2)))
+    assert rms160 < rms80 / 2.5
+
+
+def test_translating_model_is_registered(csv_set, capsys) -> None:
+    from heapflow.analysis.calibration import MODELS, PLANNED_MODELS
+
+    assert "translating" in MODELS and "translating" not in PLANNED_MODELS
+    assert main(["calibrate", *csv_set[:2], "--free", "material.restitution", "--model", "translating"]) == 0
+    assert "(translating model)" in capsys.readouterr().out

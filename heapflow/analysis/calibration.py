@@ -63,8 +63,11 @@ of freedom and scale matrix ``s^2 (J^T J)^-1``, ``s^2 = Q_0/dof``: the least-squ
 times ``dof/(dof-2)``.  The walkers start at ``theta_hat + 0.1 L z`` (``L L^T = C``, ``z`` standard
 normal), run ``burn`` steps that are discarded, then ``N / walkers`` steps that are kept.
 
-Forward models are chosen by name (``model="steady"``); the others the command line lists
-(translating, transient, automaton) are planned and refused for now.
+Forward models are chosen by name: ``model="steady"`` (the closed form or the steady ODEs, the quasi-static
+limit) and ``model="translating"`` (:class:`TranslatingForward`: the transient model's translating state at
+the scene's finite mobility D and grid, solved directly by
+:func:`heapflow.analysis.translating.translating_state`, what a growing heap shows once its shape has
+settled).  The others (transient, automaton) are planned and refused for now.
 """
 
 from __future__ import annotations
@@ -74,7 +77,7 @@ import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import xarray as xr
@@ -87,7 +90,7 @@ from ..scene import Scene, SceneError, key_spec, load_scene
 if TYPE_CHECKING:
     from numpy.typing import NDArray
 
-__all__ = ["MODELS", "PLANNED_MODELS", "CalibrationError", "SteadyForward", "calibrate"]
+__all__ = ["MODELS", "PLANNED_MODELS", "CalibrationError", "SteadyForward", "TranslatingForward", "calibrate"]
 
 #: Step of the central differences in log-parameter space.
 FD_STEP = 1e-6
@@ -104,7 +107,7 @@ RANK_TOL = 1e-12
 ALIGNED = 0.98
 
 #: Models planned but not built yet (refused with a one-line error naming the ones there are).
-PLANNED_MODELS = ("translating", "transient", "automaton")
+PLANNED_MODELS = ("transient", "automaton")
 
 
 class CalibrationError(ValueError):
@@ -112,6 +115,14 @@ class CalibrationError(ValueError):
 
 
 # -- forward models ------------------------------------------------------------------------------
+
+
+class _Evaluator(Protocol):
+    """``values -> [h_model(distance_k)]`` for the free keys' values; ``solves`` counts the model's evaluations."""
+
+    solves: int
+
+    def __call__(self, values: Sequence[float] | NDArray[np.float64]) -> list[NDArray[np.float64]]: ...
 
 
 @dataclass(frozen=True)
@@ -142,7 +153,7 @@ class SteadyForward:
 
     def evaluator(
         self, scenes: Sequence[Scene], distances: Sequence[NDArray[np.float64]], free: Sequence[str]
-    ) -> _Heights:
+    ) -> _Evaluator:
         """``values -> [h_model(distance_k)]`` for the free keys' values, the rest from each profile's scene."""
         models = [steady_model(scene) for scene in scenes]
         names = [self.fields()[key] for key in free]
@@ -212,8 +223,68 @@ class _Heights:
         return out
 
 
+@dataclass(frozen=True)
+class TranslatingForward(SteadyForward):
+    r"""The transient model's translating state at the scene's finite mobility D, on its grid
+    (:func:`heapflow.analysis.translating.translating_state`, ``stability=False``): what a heap growing in
+    the cell shows once its shape has settled, ``h = H(x) + c t``.
+
+    ``h_model(x; p) = H(x) - H(0)``: the state's heights on the cells, by distance from the source (one
+    side of a centre pour; the other is its mirror image), interpolated to the profile's distances by a
+    cubic spline (not-a-knot) through the cell centres and extrapolated to ``x = 0`` (half a cell before
+    the first centre) and to the wall.  One solve a profile: every profile has its own drop height, and
+    the state is not linear in it (no shared evaluation).  The free keys are the steady model's; theta_c
+    and xi_+- are reported as the quasi-static closed form's at the estimates.
+    """
+
+    name: str = "translating"
+
+    def evaluator(
+        self, scenes: Sequence[Scene], distances: Sequence[NDArray[np.float64]], free: Sequence[str]
+    ) -> _Evaluator:
+        """``values -> [h_model(distance_k)]``, one translating state a profile."""
+        from .translating import refuse
+
+        for scene in scenes:
+            try:
+                refuse(scene)
+            except SceneError as exc:
+                raise CalibrationError(f"the translating model: {exc}") from None
+        return _TranslatingHeights(scenes, free, distances)
+
+
+class _TranslatingHeights:
+    """The translating state's heights at every profile's points; ``solves`` counts the states solved."""
+
+    def __init__(self, scenes: Sequence[Scene], free: Sequence[str], distances: Sequence[NDArray[np.float64]]) -> None:
+        self.scenes = list(scenes)
+        self.free = list(free)
+        self.distances = [np.asarray(d, dtype=float) for d in distances]
+        self.solves = 0
+
+    def __call__(self, values: Sequence[float] | NDArray[np.float64]) -> list[NDArray[np.float64]]:
+        from scipy.interpolate import CubicSpline
+
+        from .translating import translating_state
+
+        changes = dict(zip(self.free, (float(v) for v in values), strict=True))
+        out = []
+        for scene, distance in zip(self.scenes, self.distances, strict=True):
+            ds = translating_state(scene.with_overrides(changes), stability=False)
+            self.solves += 1
+            d = np.asarray(ds["distance"].values, dtype=float)
+            h = np.asarray(ds["steady_shape"].values, dtype=float)
+            order = np.argsort(d, kind="stable")
+            d, h = d[order], h[order]
+            # one side of a centre pour: the mirror cells' distances are equal to round-off, not exactly
+            keep = np.concatenate(([True], np.diff(d) > 0.25 * (d[-1] - d[0]) / max(d.size, 1)))
+            spline = CubicSpline(d[keep], h[keep], extrapolate=True)
+            out.append(np.asarray(spline(distance) - spline(0.0), dtype=float))
+        return out
+
+
 #: The forward models calibrate knows, by name.
-MODELS: dict[str, SteadyForward] = {"steady": SteadyForward()}
+MODELS: dict[str, SteadyForward] = {"steady": SteadyForward(), "translating": TranslatingForward()}
 
 DERIVED = {
     "theta_c": ("1", "angle of repose (asymptotic slope), (1-r) u / (r delta)"),
@@ -314,7 +385,8 @@ def calibrate(
     free:
         Scene keys to fit: a comma-separated string or a sequence.
     model:
-        The forward model: ``"steady"`` (the paper's steady profile).
+        The forward model: ``"steady"`` (the paper's steady profile, the quasi-static limit) or
+        ``"translating"`` (the transient model's translating state at the scene's mobility and grid).
     overrides:
         Scene keys replaced before the fit (``{"material.gamma": 0.2}``).
     start:
