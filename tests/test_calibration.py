@@ -651,3 +651,39 @@ def test_translating_model_is_registered(csv_set, capsys) -> None:
     assert "translating" in MODELS and "translating" not in PLANNED_MODELS
     assert main(["calibrate", *csv_set[:2], "--free", "material.restitution", "--model", "translating"]) == 0
     assert "(translating model)" in capsys.readouterr().out
+
+
+def test_an_estimate_that_runs_off_to_a_bound_is_flagged() -> None:
+    """A heap rising away from its source is no profile of the model: restitution runs toward 0 (2e-7
+    from the scene's 0.5, more than RUN_AWAY = 1e3 times), and the fit says so in a FitWarning and the
+    file's ``warnings``; a profile of the model itself (the closed form at the scene's parameters, from
+    a start 20 % off) raises none."""
+    import warnings as w
+
+    import xarray as xr
+
+    from heapflow import SteadyModel, calibrate, load_scene
+    from heapflow.analysis import FitWarning
+    from heapflow.io.profiles import read_profiles
+
+    x = np.linspace(0.0, 0.02, 3)
+    rising = xr.Dataset({"height": ("x", [0.01, 0.02, 0.03], {"units": "m"})}, coords={"x": ("x", x, {"units": "m"})})
+    rising.attrs["source.drop_height"] = 0.05
+    with pytest.warns(FitWarning, match=r"material\.restitution ran to .* toward 0, more than 1000 times"):
+        cal = calibrate(read_profiles([rising]), load_scene("lead-beads"), ["material.restitution"])
+    assert "ran to" in cal.attrs["warnings"]
+    x = np.linspace(0.0, 0.1, 41)
+    good = xr.Dataset(
+        {"height": ("x", SteadyModel(0.5, 1.08e-3, 2e-3, 0.1, 0.05).solve(x)["height"], {"units": "m"})},
+        coords={"x": ("x", x, {"units": "m"})},
+    )
+    good.attrs["source.drop_height"] = 0.05
+    with w.catch_warnings():
+        w.simplefilter("error", FitWarning)
+        fine = calibrate(
+            read_profiles([good]),
+            load_scene("lead-beads"),
+            ["material.restitution"],
+            start={"material.restitution": 0.6},
+        )
+    assert "warnings" not in fine.attrs and float(fine["restitution"]) == pytest.approx(0.5, rel=1e-8)

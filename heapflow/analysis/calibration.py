@@ -75,6 +75,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
@@ -86,6 +87,7 @@ from ..io import global_attributes
 from ..io.profiles import ProfileError, read_profiles
 from ..model.steady import SteadyModel, steady_model
 from ..scene import Scene, SceneError, key_spec, load_scene
+from .fitting import FitWarning
 
 if TYPE_CHECKING:
     from numpy.typing import NDArray
@@ -664,9 +666,47 @@ def calibrate(
         elapsed=elapsed,
         exclude=exclude,
     )
+    cautions = _ran_to_a_bound(keys, theta, theta0, upper, estimate, forward.name)
+    for text in cautions:
+        warnings.warn(text, FitWarning, stacklevel=2)
+    if cautions:
+        ds.attrs["warnings"] = "\n".join(cautions)
     if posterior is not None:
         ds = _posterior_dataset(ds, keys, posterior, weighted=weighted, offsets=offsets)
     return ds
+
+
+#: An estimate more than this factor from its start (the scene's value, or --start) has run off toward 0
+#: or infinity: with data the model fits, a material parameter does not move by three orders of magnitude.
+RUN_AWAY = 1e3
+
+
+def _ran_to_a_bound(
+    keys: Sequence[str],
+    theta: NDArray[np.float64],
+    theta0: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    estimate: NDArray[np.float64],
+    model: str,
+) -> list[str]:
+    """One line for each free key whose estimate ran to a bound of the fit (its upper limit, e.g.
+    restitution at 1) or off toward 0 or infinity (``RUN_AWAY`` from its start): the data may not be
+    a profile this model makes (a heap rising away from its source, say), and the estimate, with its
+    standard error, is not to be trusted."""
+    lines = []
+    for key, t, t0, top, value in zip(keys, theta, theta0, upper, estimate, strict=True):
+        if np.isfinite(top) and t >= top - 2 * FD_STEP:
+            where = f"its upper limit ({math.exp(top + 10 * FD_STEP):g})"
+        elif abs(t - t0) > math.log(RUN_AWAY):
+            where = "0" if t < t0 else "infinity"
+            where = f"{where}, more than {RUN_AWAY:g} times from its start {math.exp(t0):.3g}"
+        else:
+            continue
+        lines.append(
+            f"calibrate: {key} ran to {value:.3g}, toward {where}: the data may not be profiles the {model} model "
+            "makes; this estimate and its standard error are not to be trusted"
+        )
+    return lines
 
 
 def _least_squares(
