@@ -32,16 +32,14 @@ class _Parser(argparse.ArgumentParser):
         self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def _key_values(p: argparse.ArgumentParser, flag: str, dest: str, help: str) -> None:
+    """A repeatable ``FLAG KEY=VALUE`` option, collected in ``args.<dest>`` (a list, empty by default)."""
+    p.add_argument(flag, dest=dest, action="append", default=[], metavar="KEY=VALUE", help=help)
+
+
 def _scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scene", metavar="SCENE", help="built-in scene name (see `heapflow scenes`) or path to a TOML file")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scene key, e.g. --set material.restitution=0.6 (repeatable)",
-    )
+    _key_values(p, "--set", "overrides", "override a scene key, e.g. --set material.restitution=0.6 (repeatable)")
     p.add_argument("-o", "--output", metavar="FILE.nc", help="netCDF file to write")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
 
@@ -150,13 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--edges", metavar="LEFT,RIGHT", help="the walls' pixel columns (found when not given)")
     p.add_argument("--tilt", type=float, metavar="DEG", help="the camera's tilt in degrees (found from the floor)")
     p.add_argument("--invert", action="store_true", help="the heap is brighter than the air (lit from the front)")
-    p.add_argument(
-        "--key",
-        dest="keys",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="a scene key of the profile, written with it for calibrate (e.g. source.drop_height=0.05)",
+    _key_values(
+        p, "--key", "keys", "a scene key of the profile, written with it for calibrate (e.g. source.drop_height=0.05)"
     )
     p.add_argument("-o", "--output", default="profile.csv", metavar="FILE", help="profile.csv (default) or a .nc")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
@@ -193,23 +186,14 @@ def _calibrate_args(p: argparse.ArgumentParser) -> None:
         help="forward model: steady (the closed form, quasi-static) or translating (the translating state at the "
         "scene's mobility and grid)",
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scene key before the fit (repeatable)",
-    )
-    p.add_argument(
+    _key_values(p, "--set", "overrides", "override a scene key before the fit (repeatable)")
+    _key_values(
+        p,
         "--key",
-        dest="keys",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="a scene key of every profile given (e.g. source.drop_height=0.05), replacing the files' own",
+        "keys",
+        "a scene key of every profile given (e.g. source.drop_height=0.05), replacing the files' own",
     )
-    p.add_argument("--start", action="append", default=[], metavar="KEY=VALUE", help="starting value of a free key")
+    _key_values(p, "--start", "start", "starting value of a free key")
     for column in ("x", "h", "sigma"):
         p.add_argument(
             f"--{column}-units", metavar="UNITS", help=f"units of column {column} when the header has none (m, cm, mm)"
@@ -584,8 +568,9 @@ def _refuse_without_snapshot(ds: Any, file: str, doing: str) -> None:
 def _other_contents(file: str, exc: BaseException) -> Any:
     """The refusal of a file with heapflow's attributes but not the contents of a heapflow file."""
     from .io import OutputFileError
+    from .io.netcdf import first_line
 
-    detail = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    detail = first_line(exc)
     return OutputFileError(
         f"file {file!r}: has heapflow's attributes but not the contents of a heapflow file "
         f"({type(exc).__name__}: {detail[:120]}); make it again with heapflow"

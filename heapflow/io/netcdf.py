@@ -143,8 +143,7 @@ def write_error(path: str | os.PathLike[str], exc: BaseException, written: Path 
     refusal = _refusal_of(written) if written is not None else None
     if refusal is not None:
         return OutputWriteError(path, str(refusal.strerror), refusal.errno)
-    text = str(exc).strip()
-    return OutputWriteError(path, text.splitlines()[0] if text else type(exc).__name__)
+    return OutputWriteError(path, first_line(exc))
 
 
 #: What :func:`_refusal_of` appends to a failed file to learn why it failed (a disk with less free
@@ -333,6 +332,12 @@ def write_netcdf(ds: xr.Dataset, path: str | os.PathLike[str]) -> Path:
     )
 
 
+def first_line(exc: BaseException) -> str:
+    """An exception's message cut to its first line (its type's name when it has none), for one-line errors."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
 def open_output(path: str | os.PathLike[str]) -> xr.Dataset:
     """Open a heapflow netCDF file, with a one-line error for anything else."""
     p = Path(path)
@@ -341,7 +346,7 @@ def open_output(path: str | os.PathLike[str]) -> xr.Dataset:
     try:
         ds = xr.open_dataset(p, engine="netcdf4")
     except Exception as exc:  # netCDF4 raises OSError, ValueError, RuntimeError...
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        first = first_line(exc)
         raise OutputFileError(f"file {str(p)!r}: not a readable netCDF file ({first})") from None
     if "scene" not in ds.attrs or not str(ds.attrs.get("source", "")).startswith("heapflow"):
         ds.close()
@@ -369,7 +374,7 @@ def _intact_records_of(path: Path, ds: xr.Dataset) -> int:
             return intact_records(nc)[0]
     except Exception as exc:  # netCDF4 raises OSError, RuntimeError, IndexError on a damaged file
         ds.close()
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        first = first_line(exc)
         raise OutputFileError(f"file {str(path)!r}: a partial file whose records cannot be read ({first})") from None
 
 

@@ -58,7 +58,7 @@ import numpy as np
 import xarray as xr
 from scipy import ndimage, signal
 
-from .netcdf import CONVENTIONS, REFERENCE, __version__, history_line, write_atomically, write_netcdf
+from .netcdf import CONVENTIONS, REFERENCE, __version__, first_line, history_line, write_atomically, write_netcdf
 from .variables import VARIABLES
 
 __all__ = [
@@ -138,7 +138,7 @@ def _grey(image: str | os.PathLike[str] | np.ndarray, name: str) -> tuple[np.nda
         try:
             data = np.asarray(ski.io.imread(os.fspath(image)))
         except (OSError, ValueError, SyntaxError) as exc:
-            why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            why = first_line(exc)
             raise PhotoError(f"image {name}: cannot be read: {why}") from None
     else:
         data = np.asarray(image)

@@ -33,6 +33,7 @@ import numpy as np
 import xarray as xr
 
 from ..scene import SCHEMA, SceneError, key_spec, scene_from_toml
+from .netcdf import first_line
 
 __all__ = ["LENGTH_UNITS", "ProfileError", "read_profiles"]
 
@@ -395,7 +396,7 @@ def read_profiles(
         try:
             ds = xr.open_dataset(path, engine="netcdf4")
         except Exception as exc:  # netCDF4 raises OSError, ValueError, RuntimeError...
-            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            first = first_line(exc)
             raise ProfileError(f"{where}: neither a CSV (.csv) nor a readable netCDF file ({first})") from None
         with ds:
             out.extend(_read_dataset(ds.load(), where, units, checked, source_position))

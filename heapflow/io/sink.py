@@ -25,6 +25,7 @@ from .netcdf import (
     annotate,
     declared_attributes,
     file_mode,
+    first_line,
     fsync_folder,
     intact_records,
     output_exists,
@@ -146,7 +147,7 @@ class SnapshotFile:
             tmp = temporary_beside(self.path)
             self.nc = netCDF4.Dataset(tmp, "w", format="NETCDF3_64BIT_OFFSET")
         except WRITE_ERRORS as exc:
-            raise OutputFileError(f"output {str(self.path)!r}: cannot be written ({_first_line(exc)})") from None
+            raise OutputFileError(f"output {str(self.path)!r}: cannot be written ({first_line(exc)})") from None
         nc = self.nc
         nc.createDimension("t", None)
         nc.createDimension("x", grid.nx)
@@ -184,7 +185,7 @@ class SnapshotFile:
             nc.close()
             self._close_fd()
             tmp.unlink(missing_ok=True)
-            raise OutputFileError(f"output {str(self.path)!r}: cannot be written ({_first_line(exc)})") from None
+            raise OutputFileError(f"output {str(self.path)!r}: cannot be written ({first_line(exc)})") from None
         checkpoint_path(self.path).unlink(missing_ok=True)  # an older run's, of no record of this one
         fsync_folder(self.path.parent if str(self.path.parent) else Path("."))
         fault_point("part-created")
@@ -239,14 +240,14 @@ class SnapshotFile:
         try:
             self.nc = netCDF4.Dataset(self.part, "a")
         except WRITE_ERRORS as exc:
-            raise _resume_error(f"{str(self.part)!r} is not a readable netCDF file ({_first_line(exc)})") from None
+            raise _resume_error(f"{str(self.part)!r} is not a readable netCDF file ({first_line(exc)})") from None
         nc = self.nc
         nc.set_auto_mask(False)
         try:
             self.fd = os.open(self.part, os.O_RDONLY)  # to fsync each commit (:meth:`append`)
         except OSError as exc:
             nc.close()
-            raise _resume_error(f"{str(self.part)!r} cannot be opened ({_first_line(exc)})") from None
+            raise _resume_error(f"{str(self.part)!r} cannot be opened ({first_line(exc)})") from None
         if "scene" not in nc.ncattrs() or MODEL_STATE not in nc.variables or "t" not in nc.variables:
             nc.close()
             raise _resume_error(f"{str(self.part)!r} is not a partial heapflow run")
@@ -269,7 +270,7 @@ class SnapshotFile:
                 good -= 1  # an older heapflow's record cut short (no checksum): not a state to resume from
         except (*WRITE_ERRORS, ValueError, IndexError, KeyError, AttributeError) as exc:
             nc.close()
-            raise _resume_error(f"{str(self.part)!r} is corrupt ({_first_line(exc)})") from None
+            raise _resume_error(f"{str(self.part)!r} is corrupt ({first_line(exc)})") from None
         if good == 0 and claimed > 0:
             nc.close()
             raise _resume_error(
@@ -346,7 +347,7 @@ class SnapshotFile:
             series = {name: np.asarray(nc[name][:n], dtype=float) for name in TIME_SERIES if name in nc.variables}
         except WRITE_ERRORS as exc:
             self.close()
-            raise _resume_error(f"{str(self.part)!r} cannot be read ({_first_line(exc)})") from None
+            raise _resume_error(f"{str(self.part)!r} cannot be read ({first_line(exc)})") from None
         if not (np.all(np.isfinite(times)) and np.all(np.isfinite(states))):
             self.close()
             raise _resume_error(f"{str(self.part)!r} is corrupt: its snapshots hold non-finite values")
@@ -407,7 +408,7 @@ class SnapshotFile:
                     self._fsync()  # the commit durable before the run goes on
             except WRITE_ERRORS as exc:
                 self.broken = True
-                raise OutputFileError(f"output {str(self.part)!r}: cannot be written ({_first_line(exc)})") from None
+                raise OutputFileError(f"output {str(self.part)!r}: cannot be written ({first_line(exc)})") from None
             self.count += 1
             arrays = checkpoint() if checkpoint is not None and self.checked else None
             if arrays is not None:
@@ -467,7 +468,7 @@ class SnapshotFile:
                 ds = part.isel(t=slice(0, self.count)).load()
         except (*WRITE_ERRORS, ValueError) as exc:
             raise OutputFileError(
-                f"output {str(self.path)!r}: cannot read {str(self.part)!r} ({_first_line(exc)})"
+                f"output {str(self.path)!r}: cannot read {str(self.part)!r} ({first_line(exc)})"
             ) from None
         if "stop_reason" in ds.attrs:  # the partial file's, padded to its reserved length
             ds.attrs["stop_reason"] = stop_reason_of(ds.attrs["stop_reason"])
@@ -480,7 +481,7 @@ class SnapshotFile:
         try:
             write_netcdf(ds, self.path)
         except WRITE_ERRORS as exc:
-            kept, cause = str(self.part), exc.cause if isinstance(exc, OutputWriteError) else _first_line(exc)
+            kept, cause = str(self.part), exc.cause if isinstance(exc, OutputWriteError) else first_line(exc)
             raise OutputFileError.naming(
                 lambda option: (
                     f"output {str(self.path)!r}: cannot be written ({cause}); the snapshots are kept "
@@ -614,7 +615,7 @@ def _acquire(path: Path) -> int:
     try:
         fd = os.open(lock, os.O_RDWR | os.O_CREAT | getattr(os, "O_NOFOLLOW", 0), file_mode())
     except OSError as exc:
-        raise OutputFileError(f"output {str(path)!r}: cannot be locked ({_first_line(exc)})") from None
+        raise OutputFileError(f"output {str(path)!r}: cannot be locked ({first_line(exc)})") from None
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
@@ -642,11 +643,6 @@ def _never_close(nc: Any) -> None:
     if not any(kept is nc for kept in _KEPT_OPEN):
         _KEPT_OPEN.append(nc)
         ctypes.pythonapi.Py_IncRef(ctypes.py_object(nc))  # never collected, so never closed again
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _holds_no_snapshot(part: Path, scene_toml: str | None = None) -> bool:
