@@ -1197,17 +1197,27 @@ def test_a_new_partial_file_is_made_durable_in_its_own_folder(tmp_path, monkeypa
         sink.release()
 
 
-def test_resume_with_another_state_shape_names_both_shapes(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A partial file whose model state is of another grid (here 10 cells written, 20 expected) is refused
-    on --resume naming the file's shape (fields, cells) and the one the scene needs."""
-    from heapflow.io import OutputFileError, SnapshotFile
+def interrupted_with_one_record(path: Path) -> tuple:
+    """``path``'s partial file holding one record, as an interrupted run leaves it; returns the sink's
+    ``(attrs, grid, names, state_shape)``."""
+    from heapflow.io import SnapshotFile
 
     _, attrs, grid, names, shape = sink_parts()
-    path = tmp_path / "run.nc"
     sink = SnapshotFile(path, attrs, grid, names, shape)
     sink.append(0.0, {name: np.zeros(grid.nx) for name in names}, np.zeros(shape))
     sink.abandon("interrupted")
     sink.release()
+    return attrs, grid, names, shape
+
+
+def test_resume_with_another_state_shape_names_both_shapes(tmp_path) -> None:
+    """A partial file whose model state is of another grid (written with the scene's cells, resumed
+    expecting half as many) is refused on --resume naming the file's shape (fields, cells) and the one
+    expected."""
+    from heapflow.io import OutputFileError, SnapshotFile
+
+    path = tmp_path / "run.nc"
+    attrs, _, _, shape = interrupted_with_one_record(path)
     other = (shape[0], shape[1] // 2)
     with pytest.raises(OutputFileError) as refused:
         SnapshotFile.reopen(path, attrs["scene"], other)
@@ -1215,21 +1225,15 @@ def test_resume_with_another_state_shape_names_both_shapes(tmp_path, monkeypatch
     assert f"its model state has shape {tuple(shape)}, not {other}" in message, message
 
 
-def test_resume_beside_a_file_that_is_not_this_scenes_finished_run_keeps_the_partial_file(
-    tmp_path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_resume_beside_a_file_that_is_not_this_scenes_finished_run_keeps_the_partial_file(tmp_path) -> None:
     """``FILE`` is there but is not a finished run of this scene (another scene's result): --resume must
     not take the interrupted run for finished and remove its partial file; the partial file is kept
     whatever it then says."""
     from heapflow.io import SnapshotFile
     from heapflow.io.sink import partial_path
 
-    _, attrs, grid, names, shape = sink_parts()
     path = tmp_path / "run.nc"
-    sink = SnapshotFile(path, attrs, grid, names, shape)
-    sink.append(0.0, {name: np.zeros(grid.nx) for name in names}, np.zeros(shape))
-    sink.abandon("interrupted")
-    sink.release()
+    attrs, grid, names, shape = interrupted_with_one_record(path)
     run(load_scene("lead-beads", {**SINK_SCENE, "material.restitution": 0.55}), tmp_path / "other.nc")
     (tmp_path / "other.nc").replace(path)  # another scene's finished run where this one's will go
     before = partial_path(path).read_bytes()
