@@ -37,7 +37,7 @@ from heapflow.analysis.fitting import _prony
 from heapflow.analysis.translation import fit_translation
 from heapflow.engines.automaton import NOISE, AutomatonEngine, _next_random, pour
 from heapflow.model import HeapModel, processes
-from heapflow.numerics import bdf2
+from heapflow.numerics import bdf2, norms
 from heapflow.numerics.banded import band_solve
 from heapflow.numerics.jacobian import HALF_BAND, band_limits
 
@@ -138,7 +138,7 @@ def test_bdf2_local_error_estimate_on_linear_decay_matches_the_true_local_error(
             # 3.5e-10 of the miss; tolerance 1e-9
             assert abs(ws.zp[0] - predicted) < 1e-9 * abs(miss)
             ws.z[0] = z
-            err, order = bdf2.local_error(h, h1, h2, history, ws, 0, 0, 0.0, 1.0)  # rtol 0, atol 1: err = |d|
+            err, order = bdf2.local_error(h, h1, h2, history, ws, 0, 0, 0.0, 1.0, 0)  # rtol 0, atol 1, RMS: err = |d|
             assert order == history
             true_error = abs(z - math.exp(lam * (t + h)))
             # Error estimate: the ratio is (1 + C) up to the next order's terms, O(|lambda| h) relative.
@@ -215,7 +215,7 @@ SNAPSHOTS = np.arange(1, 21) * 0.05  # s: the outflow starts near 0.25 s; by 1 s
 def open_loop() -> dict:
     """The compiled BDF2 loop itself on an open lead-beads cell of 20 cells, called once a snapshot
     up to 1 s (as py-pde's tracker calls it): the heights and the drained volume at each t_end, and the
-    counters at the end.  0.2 s warm."""
+    counters at the end, in the RMS norm (Newton's stop below is derived in it).  0.2 s warm."""
     model = HeapModel.from_scene(load_scene("lead-beads", {"cell.boundary": "open", "numerics.nx": 20}))
     params = model.compiled_params()
     state = model.initial_state()
@@ -226,7 +226,9 @@ def open_loop() -> dict:
     w, dx = float(model.source_flux), float(model.domain.dx)
     heights, drained = [state[0].copy()], [0.0]
     for t_end in SNAPSHOTS:
-        status = bdf2.integrate(state, float(t_end), params, 1e-6, 1e-9, 10**6, False, kl, ku, ws, loop, counts, w, dx)
+        status = bdf2.integrate(
+            state, float(t_end), params, 1e-6, 1e-9, 10**6, False, kl, ku, ws, loop, counts, w, dx, norms.RMS
+        )
         assert status == bdf2.OK
         heights.append(state[0].copy())
         drained.append(float(loop["drained_out"][0]))
@@ -855,12 +857,12 @@ def watched_loop() -> dict:
         ):
             patch.setattr(bdf2, name, spy)
         integrate = getattr(bdf2.integrate, "py_func", bdf2.integrate)
-        assert integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx) == bdf2.OK
+        assert integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx, 1) == bdf2.OK
     watched = {name: int(counts[name][0]) for name in bdf2.COUNTERS}
     state = model.initial_state()
     ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
     loop, counts = bdf2.new_loop_state(0.0, 1e-6), bdf2.new_counts()
-    assert bdf2.integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx) == bdf2.OK
+    assert bdf2.integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx, 1) == bdf2.OK
     return {
         "kl": kl,
         "ku": ku,
@@ -1055,7 +1057,8 @@ def rejecting_loop() -> dict:
     iterate computed here, the residual ``z - base - step_factor f(z)`` with the numpy model's rates solved
     with the loop's factors of ``I - step_factor J`` (``band_solve``), its size in the error norm; and each
     local error, the loop's beside one recomputed here (the predictor's miss times C written out, or the
-    first step's ``h (f(z) - f(y)) / 2`` with the numpy rates, filtered by the factors).  0.1 s warm."""
+    first step's ``h (f(z) - f(y)) / 2`` with the numpy rates, filtered by the factors).  In the RMS norm
+    (``norms.RMS``), the one written out here.  0.1 s warm."""
     model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 20}))
     params = model.compiled_params()
     nf, n = model.initial_state().shape
@@ -1105,7 +1108,8 @@ def rejecting_loop() -> dict:
         for name, spy in (("newton", newton), ("predict", predict), ("local_error", local_error)):
             patch.setattr(bdf2, name, spy)
         integrate = getattr(bdf2.integrate, "py_func", bdf2.integrate)
-        assert integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx) == bdf2.OK
+        status = integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx, norms.RMS)
+        assert status == bdf2.OK
     return {
         "tried": np.array(tried),
         "corrections": np.array(corrections),

@@ -75,14 +75,25 @@ def test_whole_run_mass_balance_closes_to_round_off(position: str) -> None:
     assert float(ds["cumulative_outflow"][-1]) > 0.1 * w * t[-1]  # a good part of the poured mass left
 
 
-def test_cumulative_outflow_is_the_integral_of_the_edge_flux() -> None:
+@pytest.mark.parametrize("error_norm", ["rms", "volume"])
+def test_cumulative_outflow_is_the_integral_of_the_edge_flux(error_norm: str) -> None:
     """The stepper's integral is that of the model's edge flux (cell_outflow, from face_slopes): the
-    trapezoidal integral of the outflow series converges to it as the snapshots get finer (measured
-    1.0e-3 of the poured mass at 1 s, 2.6e-6 at 0.01 s: the outflow's onset is a kink, so the rule is
-    first order there and second order elsewhere; a wrong integral stays apart at every interval)."""
+    trapezoidal integral of the outflow series converges to it as the snapshots get finer (measured to
+    t = 120 s: 4.1e-3 and 4.2e-3 of the poured mass at 1 s, 1.7e-6 and 1.6e-6 at 0.01 s, rms and volume:
+    the outflow's onset is a kink, so the rule is first order there and second order elsewhere; a wrong
+    integral stays apart at every interval).  Bound 1e-5, 6 times the measured."""
     gaps = []
     for interval in (1.0, 0.01):
-        scene = load_scene("lead-beads", overrides={**OPEN, "output.interval": interval, "numerics.steady_tol": 1e-12})
+        scene = load_scene(
+            "lead-beads",
+            overrides={
+                **OPEN,
+                "output.interval": interval,
+                "numerics.steady_tol": 1e-15,  # not steady before t_end: the same span in every case
+                "numerics.t_end": 120.0,
+                "numerics.error_norm": error_norm,
+            },
+        )
         ds = run(scene)
         trapezoid = cumulative_outflow(ds["t"].values, ds["outflow"].values)
         gap = np.abs(trapezoid - ds["cumulative_outflow"].values).max()

@@ -45,7 +45,7 @@ def to_steady(scene, interval: float = 10.0, t_max: float = 4000.0):  # type: ig
         before = state[0].copy()
         t += interval
         n = scene.numerics
-        assert cs.advance(state, t, p, n.rtol, n.atol, interval, 10**7, loop, counts) == cs.OK
+        assert cs.advance(state, t, p, n.rtol, n.atol, interval, 10**7, loop, counts, 1) == cs.OK
         rate = (state[0] - before) / interval
         streak = streak + 1 if np.max(np.abs(rate - rate.mean())) < n.steady_tol * speed else 0
         if streak >= 3:
@@ -203,7 +203,7 @@ def test_transient_is_the_limit_of_finite_mobility() -> None:
         worst = 0.0
         for k, t in enumerate(times):
             if t > 0:
-                assert cs.advance(state, float(t), p, n.rtol, n.atol, 10.0, 10**7, loop, counts) == cs.OK
+                assert cs.advance(state, float(t), p, n.rtol, n.atol, 10.0, 10**7, loop, counts, 1) == cs.OK
                 h = model.domain.to_cell(state[0])
                 worst = max(worst, float(np.max(np.abs(h - heights[k])) / np.ptp(h)))
         differences.append(worst)

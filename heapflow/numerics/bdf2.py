@@ -16,17 +16,23 @@ loop (:func:`integrate`), derived in docs/model.md ("Time stepping"):
   model's banded Jacobian by coloured finite differences (:mod:`heapflow.numerics.jacobian`),
   factorised by a banded LU with partial pivoting (:func:`band_lu`, LAPACK's
   ``dgbtf2``) on the band the rates actually reach (:func:`band_limits`: 7 below and 3
-  above the diagonal in the interleaved ordering ``(h_c, e_c, g_c)``); the factors are
-  kept while ``step_factor`` changes by less than a factor 1.3, ``J`` while Newton contracts;
+  above the diagonal in the interleaved ordering ``(h_c, e_c, g_c)``); every step attempt takes
+  the height rows anew at its predictor, analytically
+  (:func:`heapflow.model.compiled.height_jacobian`, one pass: the flow law's switches live
+  there) and factorises, while the energy and closure rows (smooth) are kept while Newton contracts;
 * an Armijo line search on the scaled residual, so that Newton survives the switches,
-  and a new Jacobian at the iterate when it contracts slowly; where the search finds no
+  and when it contracts slowly the height rows at the iterate, then a whole new Jacobian
+  there; where the search finds no
   descent, a correction is taken only from a Jacobian at the iterate itself (a stale one can
   hold a face flowing that is frozen at the iterate, whose stiffness makes the correction
   tiny while the residual is not);
 * the local error from the predictor's miss: Newton starts from the parabola through
   the last three states, and ``C (z - z_pred)`` with
   ``C = h (h + h_1) / ((2h + h_1)(h + h_1 + h_2))`` estimates BDF2's ``h^3 y'''`` term
-  (``2/9`` at constant steps), in the weighted RMS norm of ``atol + rtol max(|y_n|, |z|)``;
+  (``2/9`` at constant steps), in the error norm ``numerics.error_norm`` of the cells' tolerances
+  ``atol + rtol max(|y_n|, |z|)`` (:mod:`heapflow.numerics.norms`: the volume norm by default, in which
+  the thin layer's tip does not set the step cell by cell, or the weighted RMS norm), and Newton's
+  corrections in the same norm (:func:`correction_norm`);
   the step follows ``h_new = h min(2, 0.9 err^(-1/3))`` (BDF2 is zero-stable for step
   ratios below ``1 + sqrt 2``);
 * mass: in a closed cell every Newton update solves with a matrix whose height rows'
@@ -60,10 +66,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..model.compiled import evolution_rate
+from ..model.compiled import evolution_rate, height_jacobian
 from ..model.jit import jit
 from .banded import band_solve, factor_shifted
 from .jacobian import band
+from .norms import VOLUME, scaled_max, scaled_norm, scaled_rms, scaled_volume
 
 __all__ = [
     "COUNTERS",
@@ -82,8 +89,6 @@ __all__ = [
 NEWTON_ITERATIONS = 25
 #: Halvings of the Newton step in the line search.
 LINE_SEARCH_HALVINGS = 12
-#: The factors of I - h J are kept while the step stays within this ratio of theirs.
-REFACTOR_RATIO = 1.3
 #: Newton stops when its (estimated) remaining correction is below this, in the error norm.
 NEWTON_TOL = 0.03
 
@@ -130,6 +135,7 @@ COUNTERS = (
     "newton_not_finite",
     "newton_stalled",
     "newton_iterations",
+    "height_jacobians",
 )
 #: The counters as a record (:func:`new_counts`).
 COUNTS = np.dtype([(name, np.int64) for name in COUNTERS])
@@ -265,13 +271,20 @@ def parabola_weights(s, h1, h2):  # pragma: no cover - compiled
 
 
 @jit
-def scaled_rms(v, y, z, rtol, atol):  # pragma: no cover - compiled
-    """``sqrt(mean((v / (atol + rtol max(|y|, |z|)))^2))``: the error norm."""
-    total = 0.0
-    for i in range(v.size):
-        sc = atol + rtol * max(abs(y[i]), abs(z[i]))
-        total += (v[i] / sc) ** 2
-    return math.sqrt(total / v.size)
+def correction_norm(d, y, z, rtol, atol, norm):  # pragma: no cover - compiled
+    """A Newton correction's size against :data:`NEWTON_TOL`, in the step's error norm.
+
+    RMS: ``scaled_rms(d)``.  Volume: ``max(scaled_volume(d), NEWTON_TOL scaled_max(d))``, so Newton
+    stops when its remaining correction is below ``NEWTON_TOL`` of the tolerance in volume and below
+    the tolerance in every cell (the volume norm alone would let one cell's leftover grow as ``n``).
+    """
+    if norm == VOLUME:
+        volume = scaled_volume(d, y, z, rtol, atol)
+        big = NEWTON_TOL * scaled_max(d, y, z, rtol, atol)
+        if math.isnan(volume) or math.isnan(big):  # max() would drop a NaN
+            return math.nan
+        return max(volume, big)
+    return scaled_rms(d, y, z, rtol, atol)
 
 
 # --------------------------------------------------------------------------
@@ -312,15 +325,18 @@ def predict(h, h1, h2, history, ws):  # pragma: no cover - compiled
 
 
 @jit
-def newton(params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts):  # pragma: no cover - compiled
+def newton(params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts, norm):  # pragma: no cover - compiled
     """Solve ``R(z) = z - base - step_factor f(t, z) = 0`` from the predictor: ``(converged, iterations, not_finite)``.
 
     Damped Newton on the factors of ``I - step_factor J`` in ``ws``: from ``z = ws.zp`` each update
     solves with them (and, in a closed cell, keeps the mass exactly, :func:`keep_mass`) and is
     backtracked on the scaled residual (Armijo) unless it is already far below the tolerance;
-    when Newton contracts slowly the Jacobian is taken anew at the iterate and refactorised
-    (``loop.step_factor_lu``, ``loop.fresh`` follow).  On convergence ``ws.z`` holds the solution and
-    ``ws.fz`` its rates.  ``not_finite``: the last update was NaN or Inf.
+    when Newton contracts slowly the Jacobian's height rows are taken anew at the iterate
+    (analytically, :func:`heapflow.model.compiled.height_jacobian`: the flow law's switches are
+    there) and, if it is slow again, the whole Jacobian; each is refactorised
+    (``loop.step_factor_lu``, ``loop.fresh`` follow).  The corrections are measured by
+    :func:`correction_norm` in the error norm ``norm``, the residual in the RMS norm.  On convergence
+    ``ws.z`` holds the solution and ``ws.fz`` its rates.  ``not_finite``: the last update was NaN or Inf.
     """
     nf, n = ws.work.shape
     m = nf * n
@@ -336,6 +352,7 @@ def newton(params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts)
         res[i] = z[i] - base[i] - step_factor * fz[i]
     rnorm = scaled_rms(res, y, z, rtol, atol)
     at_iterate = False  # the Jacobian (and its factors) were taken at the present iterate z
+    heights_next = True  # a slow iteration takes the height rows anew first, the whole Jacobian after
     dprev = -1.0
     for iteration in range(1, NEWTON_ITERATIONS + 1):
         for i in range(m):
@@ -343,7 +360,7 @@ def newton(params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts)
         band_solve(ws.ab, kl, ku, ws.ipiv, d)
         if closed:
             keep_mass(d, res, nf)
-        dnorm = scaled_rms(d, y, z, rtol, atol)
+        dnorm = correction_norm(d, y, z, rtol, atol, norm)
         if not math.isfinite(dnorm):
             counts.newton_not_finite += 1
             return False, iteration, True
@@ -397,22 +414,31 @@ def newton(params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts)
             if at_iterate and not accepted:  # the Jacobian at z itself gives no descent
                 counts.newton_stalled += 1
                 return False, iteration, False
-            # a new Jacobian at the present iterate
             deinterleave(z, work)
-            counts.rhs_evaluations += band(work, t, params, b, ws.jac, kl, ku)
-            counts.jacobians += 1
+            if heights_next:
+                # the height rows at the present iterate (one pass, no differences): where a face
+                # switched between frozen and flowing since the Jacobian was taken, that is what changed
+                height_jacobian(work, params, b, ws.jac, kl, ku)
+                counts.height_jacobians += 1
+                heights_next = False
+            else:
+                # a new Jacobian at the present iterate
+                counts.rhs_evaluations += band(work, t, params, b, ws.jac, kl, ku)
+                counts.jacobians += 1
+                at_iterate = True
+                heights_next = True
             factor_shifted(ws.jac, b, step_factor, ws.ab, kl, ku, ws.ipiv)
             counts.factorisations += 1
             loop.step_factor_lu = step_factor
-            at_iterate = True
             loop.fresh = False
             dprev = -1.0
     return False, NEWTON_ITERATIONS, False
 
 
 @jit
-def local_error(h, h1, h2, history, ws, kl, ku, rtol, atol):  # pragma: no cover - compiled
-    """``(err, order)``: the step's local error in the error norm, from the predictor's miss.
+def local_error(h, h1, h2, history, ws, kl, ku, rtol, atol, norm):  # pragma: no cover - compiled
+    """``(err, order)``: the step's local error in the error norm ``norm`` (:mod:`heapflow.numerics.norms`),
+    from the predictor's miss.
 
     docs/model.md, "Time stepping": BDF2: ``-h (h + h1) / ((2 h + h1)(h + h1 + h2)) (z - zp)``;
     backward Euler: ``h / (h + h1) (z - zp)``; the first step: ``h (f(z) - f(y)) / 2``, filtered by
@@ -434,7 +460,7 @@ def local_error(h, h1, h2, history, ws, kl, ku, rtol, atol):  # pragma: no cover
             d[i] = 0.5 * h * (ws.fz[i] - ws.fy[i])
         band_solve(ws.ab, kl, ku, ws.ipiv, d)
         order = 1
-    return scaled_rms(d, y, z, rtol, atol), order
+    return scaled_norm(d, y, z, rtol, atol, norm), order
 
 
 @jit
@@ -529,7 +555,7 @@ def drained_next(h, h1, history, loop, step_factor, rate):  # pragma: no cover -
 
 
 @jit
-def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, loop_state, counters, inflow, dx):
+def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, loop_state, counters, inflow, dx, norm):
     """Step until ``t >= t_end``; write the state at ``t_end`` into ``state``; a code of :data:`STATUS`.
 
     ``params`` is the model's :class:`heapflow.model.compiled.ModelParams`, ``ws`` the
@@ -540,7 +566,8 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
     of the factors.  The method is backward Euler for the first two steps and BDF2 after.
     An open cell (``closed`` False) also integrates its outflow (:func:`edge_outflow`, with the
     source's area flux ``inflow`` and the cell size ``dx``) by the same formula
-    (:func:`drained_next`): ``loop_state.drained_out`` is its value at ``t_end``.
+    (:func:`drained_next`): ``loop_state.drained_out`` is its value at ``t_end``.  ``norm``: the error
+    norm's code (:data:`heapflow.numerics.norms.NORMS`).
     """
     loop = loop_state[0]
     counts = counters[0]
@@ -579,17 +606,17 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
         h1 = loop.h_prev
         h2 = loop.h_prev2
         step_factor = predict(h, h1, h2, history, ws)
-        step_factor_lu = loop.step_factor_lu
-        if (
-            step_factor_lu <= 0.0
-            or step_factor > REFACTOR_RATIO * step_factor_lu
-            or step_factor * REFACTOR_RATIO < step_factor_lu
-        ):
-            factor_shifted(ws.jac, b, step_factor, ws.ab, kl, ku, ws.ipiv)
-            counts.factorisations += 1
-            loop.step_factor_lu = step_factor
+        # the height rows at the predictor (analytic, one pass): Newton starts from the flow's state
+        # at the predictor, not at the step its Jacobian was taken (a stale height row holds a face
+        # frozen that has started to flow; lead-beads at nx = 1600: 13 % fewer Newton iterations)
+        deinterleave(ws.zp, work)
+        height_jacobian(work, params, b, ws.jac, kl, ku)
+        counts.height_jacobians += 1
+        factor_shifted(ws.jac, b, step_factor, ws.ab, kl, ku, ws.ipiv)
+        counts.factorisations += 1
+        loop.step_factor_lu = step_factor
         converged, iterations, newton_not_finite = newton(
-            params, t + h, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts
+            params, t + h, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts, norm
         )
         counts.newton_iterations += iterations
         if converged:
@@ -608,7 +635,7 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
             continue
         if not closed:
             counts.rhs_evaluations += keep_volume(params, t + h, step_factor, ws)
-        err, order = local_error(h, h1, h2, history, ws, kl, ku, rtol, atol)
+        err, order = local_error(h, h1, h2, history, ws, kl, ku, rtol, atol, norm)
         if not math.isfinite(err):
             status = NOT_FINITE
             break

@@ -32,9 +32,9 @@ and grows as Prigozhin's evolutionary variational inequality ``(dh/dt - S, k - h
    the crater's wall at the bare prefix, ``s_b = -h_b / dx``, and on the side pour's long block not at all.
 
 :func:`advance` steps to a time with the step controlled by step doubling: one step of ``tau`` against
-two of ``tau / 2``, their difference (the local error of the first-order step, in the weighted RMS norm
-of ``atol + rtol max(|h_n|, |h_{n+1}|)`` that the other solvers use) at most 1, the next step
-``tau min(2, max(0.2, 0.9 err^(-1/2)))``; the two half steps are kept.  Once the heap translates, the
+two of ``tau / 2``, their difference (the local error of the first-order step, in bdf2's error norm
+``numerics.error_norm`` of ``atol + rtol max(|h_n|, |h_{n+1}|)``, :mod:`heapflow.numerics.norms`) at most 1,
+the next step ``tau min(2, max(0.2, 0.9 err^(-1/2)))``; the two half steps are kept.  Once the heap translates, the
 step is exact (``y`` is constant: ``h_{f-1} - h_f = c_f`` on every face), the error vanishes and the step
 grows to ``max_step``.
 
@@ -51,6 +51,7 @@ import numpy as np
 
 from ..model.jit import jit
 from ..model.processes import footprint_share, jump_length_at, solve_jump_balance
+from .norms import VOLUME
 
 if TYPE_CHECKING:
     from numpy.typing import NDArray
@@ -414,13 +415,24 @@ def _rms(a, b, h0, rtol, atol):  # pragma: no cover - compiled
 
 
 @jit
-def advance(state, t_end, p, rtol, atol, max_step, max_steps, loop, counts):  # pragma: no cover - compiled
+def _difference(a, b, h0, rtol, atol, norm):  # pragma: no cover - compiled
+    """``a - b`` in the error norm ``norm`` (:mod:`heapflow.numerics.norms`) of ``atol + rtol max(|h0|, |b|)``."""
+    total = 0.0
+    for i in range(a.size):
+        sc = atol + rtol * max(abs(h0[i]), abs(b[i]))
+        total += abs(a[i] - b[i]) / sc if norm == VOLUME else ((a[i] - b[i]) / sc) ** 2
+    return total / a.size if norm == VOLUME else math.sqrt(total / a.size)
+
+
+@jit
+def advance(state, t_end, p, rtol, atol, max_step, max_steps, loop, counts, norm):  # pragma: no cover - compiled
     """Step ``state = (h, e, g)`` from ``loop[0]`` (t) to ``t_end``, the step ``loop[1]`` controlled by step
     doubling (module text), the prefix ``loop[2]`` carried on, and ``loop[3:]`` the last step's ``dh/dt``
     (:func:`new_loop`), from which the first Picard pass of a step predicts ``h``; e and g end as
     :func:`march_faces` of h.
 
-    ``counts`` (:data:`COUNTERS`) accumulates; at ``counts[0] >= max_steps`` returns :data:`MAX_STEPS`."""
+    ``counts`` (:data:`COUNTERS`) accumulates; at ``counts[0] >= max_steps`` returns :data:`MAX_STEPS`.
+    ``norm``: the code of the step error's norm (:data:`heapflow.numerics.norms.NORMS`)."""
     h = state[0]
     n = h.size
     ws = _work(n)
@@ -454,7 +466,7 @@ def advance(state, t_end, p, rtol, atol, max_step, max_steps, loop, counts):  # 
             counts[2] += 1
             tau = 0.25 * step
             continue
-        err = _rms(big, full, h, rtol, atol)
+        err = _difference(big, full, h, rtol, atol, norm)
         if err <= 1.0:
             for i in range(n):
                 rate[i] = (full[i] - h[i]) / step

@@ -70,6 +70,9 @@ Solver = Literal[
     "quasi-static",
 ]
 
+#: The norms of the local error over the cells, ``numerics.error_norm`` (:mod:`heapflow.numerics.norms`).
+ErrorNorm = Literal["volume", "rms"]
+
 #: The time steppers, the one list of them: ``heapflow.engines.pde.solvers`` maps each name to the
 #: factory of its solver and refuses to import when the two lists differ.
 SOLVERS: dict[Solver, str] = {
@@ -257,6 +260,13 @@ class Numerics:
     )
     atol: float = field(
         default=1e-9, metadata=number("m", "> 0 (m)", lambda v: v > 0, "absolute tolerance of adaptive steppers")
+    )
+    error_norm: ErrorNorm = field(
+        default="volume",
+        metadata=choice(
+            "norm of the local error over the cells for bdf2 and quasi-static (scipy's solvers use rms): volume,"
+            " mean |error| / tolerance, one cell's error counts by its share of the heap; rms, the root mean square"
+        ),
     )
     flux_smoothing: float = field(
         default=1e-4,

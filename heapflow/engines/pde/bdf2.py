@@ -12,6 +12,7 @@ from pde.solvers.base import SolverBase
 from ...numerics.bdf2 import COUNTERS, MAX_STEPS, OK, STATUS, integrate, new_counts, new_loop_state, workspace
 from ...numerics.errors import StepperError, step_budget_exceeded
 from ...numerics.jacobian import HALF_BAND, band_limits
+from ...numerics.norms import NORMS
 
 __all__ = ["CHUNK_STEPS", "BDF2Solver"]
 
@@ -28,6 +29,8 @@ class BDF2Solver(SolverBase):
         pde: a heapflow :class:`~heapflow.engines.pde.HeapPDE` (the loop needs the model's compiled
             parameters, :meth:`heapflow.model.HeapModel.compiled_params`, and its banded Jacobian).
         rtol, atol: tolerances of the local error, relative and absolute (m for the height).
+        error_norm: the norm of the local error over the cells, ``"volume"`` or ``"rms"``
+            (:mod:`heapflow.numerics.norms`).
         first_step: the first step (s).
         max_steps: steps allowed in the whole run (None: no limit); more raise :class:`StepperError`.
 
@@ -45,6 +48,7 @@ class BDF2Solver(SolverBase):
         *,
         rtol: float = 1e-6,
         atol: float = 1e-9,
+        error_norm: str = "volume",
         first_step: float = 1e-6,
         max_steps: int | None = None,
         backend: str = "numba",
@@ -53,6 +57,9 @@ class BDF2Solver(SolverBase):
         if not hasattr(pde, "model"):
             raise TypeError("bdf2 integrates heapflow's HeapPDE only (it needs the model's kernels)")
         self.rtol, self.atol = float(rtol), float(atol)
+        if error_norm not in NORMS:
+            raise ValueError(f"error_norm: got {error_norm!r}; allowed: one of {', '.join(map(repr, NORMS))}")
+        self.error_norm = error_norm
         self.first_step = float(first_step)
         self.max_steps = max_steps
         #: The outflow over the computed domain's open edge integrated from the start (m2).
@@ -127,6 +134,7 @@ class BDF2Solver(SolverBase):
                     counters,
                     inflow,
                     dx,
+                    NORMS[self.error_norm],
                 )
                 if not (status == MAX_STEPS and budget < max_steps):
                     break

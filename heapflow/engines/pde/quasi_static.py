@@ -5,8 +5,8 @@ The state keeps the transient model's layout, ``(h, e, g)`` on the cells and fac
 a resumed run and the derived results are those of any other solver; ``e`` and ``g`` are the discrete
 steady faces of ``h`` (the quasi-static energy).  Each step is the L2 projection of ``h_n + tau S`` onto
 the surfaces nowhere steeper than critical (docs/model.md, "The quasi-static limit"), the step ``tau``
-controlled by step doubling against ``numerics.rtol`` and ``numerics.atol`` in the weighted RMS norm the
-other solvers use, and bounded by ``output.interval``.  Centre and side pours, a point source or a funnel's
+controlled by step doubling against ``numerics.rtol`` and ``numerics.atol`` in bdf2's error norm
+(``numerics.error_norm``), and bounded by ``output.interval``.  Centre and side pours, a point source or a funnel's
 radius, a tracking or a fixed funnel, both jump laws; walls only: an open edge is refused
 (:func:`heapflow.numerics.critical_state.unsupported`).
 """
@@ -30,6 +30,7 @@ from ...numerics.critical_state import (
     unsupported,
 )
 from ...numerics.errors import StepperError, step_budget_exceeded
+from ...numerics.norms import NORMS
 
 __all__ = ["CHUNK_STEPS", "QuasiStaticSolver"]
 
@@ -43,6 +44,7 @@ class QuasiStaticSolver(SolverBase):
     Args:
         pde: a heapflow :class:`~heapflow.engines.pde.HeapPDE` whose model has walls.
         rtol, atol: tolerances of the local error of h, relative and absolute (m), as for bdf2.
+        error_norm: the norm of the local error over the cells, ``"volume"`` or ``"rms"``, as for bdf2.
         max_step: the longest step (s); the run's ``output.interval``.
         first_step: the first step (s).
         max_steps: steps allowed in the whole run (None: no limit); more raise :class:`StepperError`.
@@ -56,6 +58,7 @@ class QuasiStaticSolver(SolverBase):
         *,
         rtol: float = 1e-6,
         atol: float = 1e-9,
+        error_norm: str = "volume",
         max_step: float = 10.0,
         first_step: float = 1e-3,
         max_steps: int | None = None,
@@ -69,6 +72,9 @@ class QuasiStaticSolver(SolverBase):
         if key:
             raise ValueError(f"{key}: {why}")
         self.rtol, self.atol = float(rtol), float(atol)
+        if error_norm not in NORMS:
+            raise ValueError(f"error_norm: got {error_norm!r}; allowed: one of {', '.join(map(repr, NORMS))}")
+        self.error_norm = error_norm
         self.max_step, self.first_step = float(max_step), float(first_step)
         self.max_steps = max_steps
 
@@ -92,7 +98,16 @@ class QuasiStaticSolver(SolverBase):
             while True:
                 budget = min(max_steps, int(counters[0]) + CHUNK_STEPS)
                 status = advance(
-                    data, float(t_end), params, self.rtol, self.atol, self.max_step, budget, loop, counters
+                    data,
+                    float(t_end),
+                    params,
+                    self.rtol,
+                    self.atol,
+                    self.max_step,
+                    budget,
+                    loop,
+                    counters,
+                    NORMS[self.error_norm],
                 )
                 if not (status == MAX_STEPS and budget < max_steps):
                     break

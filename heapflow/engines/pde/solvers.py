@@ -246,12 +246,19 @@ SolverFactory = Callable[["HeapPDE", "HeapModel", "Scene"], tuple[Any, float | N
 
 def _bdf2(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, float | None]:
     n = scene.numerics
-    return BDF2Solver(pde, rtol=n.rtol, atol=n.atol, max_steps=n.max_steps), None
+    return BDF2Solver(pde, rtol=n.rtol, atol=n.atol, error_norm=n.error_norm, max_steps=n.max_steps), None
 
 
 def _quasi_static(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, float | None]:
     n = scene.numerics
-    solver = QuasiStaticSolver(pde, rtol=n.rtol, atol=n.atol, max_step=scene.output.interval, max_steps=n.max_steps)
+    solver = QuasiStaticSolver(
+        pde,
+        rtol=n.rtol,
+        atol=n.atol,
+        error_norm=n.error_norm,
+        max_step=scene.output.interval,
+        max_steps=n.max_steps,
+    )
     return solver, None
 
 
