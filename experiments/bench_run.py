@@ -20,6 +20,10 @@ that fails, or stops without reaching the steady state (t_end, the step budget, 
 machine under load), is reported with its stop reason (deviation NaN) and the others go on.
 
     python experiments/bench_run.py [--scene lead-beads] [--repeat 3] [--baseline-nx 200] [--set KEY=VALUE ...]
+        [--write]
+
+``--write`` (without ``--against``) puts that table and its ratios into docs/performance.md between the
+bench_run markers.
 
 ``--against REV``: the default run (``heapflow.run`` of the scene, solver as the scene has it) of the
 working tree beside the same run at git revision REV (issue 13: "within 1.3 x of today's bdf2, at the
@@ -62,6 +66,8 @@ from _docs import write_between_markers
 
 ROOT = Path(__file__).resolve().parent.parent
 DOC = ROOT / "docs" / "performance.md"
+BEGIN = "<!-- bench_run: begin (written by experiments/bench_run.py --write) -->"
+END = "<!-- bench_run: end -->"
 AGAINST_BEGIN = "<!-- bench_run against: begin (written by experiments/bench_run.py --against REV --write) -->"
 AGAINST_END = "<!-- bench_run against: end -->"
 #: The worker's one line of results on its stdout starts with this (warnings may print other lines).
@@ -79,7 +85,7 @@ def parser() -> argparse.ArgumentParser:
     out.add_argument("--set", dest="overrides", action="append", default=[])
     out.add_argument("--against", metavar="REV", help="the default run beside the same at git revision REV")
     out.add_argument("--rounds", type=int, default=2, help="processes a side, alternating (with --against)")
-    out.add_argument("--write", action="store_true", help="with --against: the table into docs/performance.md")
+    out.add_argument("--write", action="store_true", help="the table into docs/performance.md")
     out.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     return out
 
@@ -116,6 +122,8 @@ def bench(args: argparse.Namespace) -> None:
         "scipy": {"numerics.solver": "scipy"},
     }
 
+    solver_used: dict[tuple, str] = {}  # the run's solver attribute, by the case's overrides
+
     def heapflow_case(extra):
         def go():
             started = time.perf_counter()
@@ -124,6 +132,7 @@ def bench(args: argparse.Namespace) -> None:
             reason = str(ds.attrs.get("stop_reason", ""))
             # no steady state reached (t_end, a funnel, ...): no steady shape, nothing to compare
             deviation = float(ds["deviation_from_analytic"]) if "deviation_from_analytic" in ds else math.nan
+            solver_used[tuple(extra.items())] = str(ds.attrs.get("solver", ""))
             return wall, int(ds.attrs["rhs_evaluations"]), deviation, reason
 
         return go
@@ -170,6 +179,58 @@ def bench(args: argparse.Namespace) -> None:
     for name in cases:
         if name != "default":
             print(f"{name} / default wall-time ratio: {medians[name] / medians['default']:.2f}")
+    if args.write:
+        default_solver = solver_name(solver_used.get((), scene.numerics.solver))
+        table = bench_table(args, scene.numerics.nx, default_solver, repeat, samples, not_steady)
+        write_between_markers(DOC, BEGIN, END, "\n".join(table))
+        print(f"written into {DOC.relative_to(ROOT)}")
+
+
+def bench_table(
+    args: argparse.Namespace,
+    nx: int,
+    default_solver: str,
+    repeat: int,
+    samples: dict[str, list],
+    not_steady: list[str],
+) -> list[str]:
+    """The default mode's result as markdown: the command, a row a case (median, every wall, counters,
+    deviation, stop) and the ratios of every case's median to the default's."""
+    shown = ["python experiments/bench_run.py"]
+    shown += [] if args.scene == "lead-beads" else [f"--scene {shlex.quote(args.scene)}"]
+    shown += [] if args.repeat is None else [f"--repeat {repeat}"]
+    shown += [] if args.baseline_nx == 200 else [f"--baseline-nx {args.baseline_nx}"]
+    shown += [f"--set {shlex.quote(t)}" for t in args.overrides]
+    date = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    labels = {
+        "default": f"default solver (`{default_solver}`), nx = {nx}",
+        "persistent-bdf": f"`persistent-bdf`, nx = {nx}",
+        "scipy-sparse": f"`scipy-sparse`, nx = {nx}",
+        "scipy": f"`scipy` (py-pde stock), nx = {nx}",
+    }
+    lines = [
+        f"`{' '.join(shown)}`, {date}: one process, warm, interleaved, {repeat} runs a case; "
+        "a shared 2-core machine, so the walls are indicative and the counters exact.",
+        "",
+        f"| case | wall (median of {repeat}) | all walls (s) | rhs evaluations | steady shape vs analytic | stop |",
+        "| --- | ---: | ---: | ---: | ---: | --- |",
+    ]
+    medians = {}
+    for name, rows in samples.items():
+        walls = [r[0] for r in rows]
+        medians[name] = statistics.median(walls)
+        label = labels.get(name, f"hand-written baseline, {args.baseline_nx} cells" if name.startswith("mol") else name)
+        stop = " / ".join(sorted({r[3].split(":")[0] if r[3].startswith("steady") else r[3][:60] for r in rows}))
+        lines.append(
+            f"| {label} | {medians[name]:.2f} s | {' '.join(f'{w:.2f}' for w in walls)} "
+            f"| {f'{rows[-1][1]:,d}'.replace(',', ' ')} | {rows[-1][2]:.3e} | {stop} |"
+        )
+    ratios = ", ".join(f"{name} {medians[name] / medians['default']:.1f}" for name in samples if name != "default")
+    lines += ["", f"Median wall / the default's: {ratios}."]
+    if not_steady:
+        listed = ", ".join(not_steady)
+        lines.append(f"Not steady in every run (their walls are not the time to the steady state): {listed}.")
+    return lines
 
 
 # -- --against REV: the working tree's default run beside REV's, each side in processes of its own ----------

@@ -3,10 +3,11 @@
 For lead-beads and glass-beads at nx = 200, 400, ..., 12800 with dynamics.mobility = inf: the critical-state
 solver (heapflow.numerics.critical_state.advance, the loop the "quasi-static" solver runs) from the empty
 cell, a snapshot every output.interval, until dh/dt is uniform to numerics.steady_tol of W/width three
-intervals in a row (the run's steady tracker); the wall time of that loop (warm: compiled first), its cost
-ratio per doubling, the steps and projections, and the steady shape's deviation from the closed form
-(heapflow.model.steady_model(scene), the paper's profile; with the glass scene's funnel the landing zone's)
-with the observed order in dx.
+intervals in a row (the run's steady tracker), its step doubling in the scene's numerics.error_norm
+(the volume norm by default since 2026-12-15, the RMS norm before); the wall time of that loop (warm:
+compiled first), its cost ratio per doubling, the steps and projections, and the steady shape's deviation
+from the closed form (heapflow.model.steady_model(scene), the paper's profile; with the glass scene's
+funnel the landing zone's) with the observed order in dx.
 
     python experiments/quasi_static_limit.py            # print the table
     python experiments/quasi_static_limit.py --write    # and write it into docs/model.md
@@ -24,6 +25,7 @@ import numpy as np
 from heapflow import load_scene
 from heapflow.model import HeapModel, steady_model
 from heapflow.numerics import critical_state as cs
+from heapflow.numerics.norms import NORMS
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "model.md"
 BEGIN = "<!-- quasi_static_limit: begin (written by experiments/quasi_static_limit.py --write) -->"
@@ -39,11 +41,12 @@ def to_steady(scene, t_max: float = 1e5):  # type: ignore[no-untyped-def]
     state = model.initial_state()
     loop, counts = cs.new_loop(0.0, 1e-3, model.domain.n), cs.new_counts()
     speed = model.source_flux / model.domain.length
+    norm = NORMS[n.error_norm]  # the step doubling's norm, numerics.error_norm (default "volume")
     streak, t = 0, 0.0
     while t < t_max:
         before = state[0].copy()
         t += interval
-        status = cs.advance(state, t, p, n.rtol, n.atol, interval, n.max_steps, loop, counts)
+        status = cs.advance(state, t, p, n.rtol, n.atol, interval, n.max_steps, loop, counts, norm)
         if status != cs.OK:
             raise RuntimeError(f"{cs.STATUS[status]} at t = {loop[0]:g} s")
         rate = (state[0] - before) / interval

@@ -19,12 +19,16 @@ source.drop_height = 10 m (the grains reach the walls).  For each:
     python experiments/regimes.py --only gamma=1
 
 Writes experiments/regimes_profiles.png, regimes_residual.png, regimes_resolution.png; the runs are kept
-in --cache (default a directory under the system's temporary one) and reused when there.
+in --cache (default a directory under the system's temporary one), in a subdirectory named by a hash of
+heapflow's source, and reused when there: a run of other code is never reused (the solver's error norm
+changed on 2026-12-15 and a stale cache would have given the old numbers).  About 12 minutes on a loaded
+2-core machine from an empty cache (restitution 0.99 at nx 200 alone about 4).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import tempfile
 import time
 from pathlib import Path
@@ -32,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
+import heapflow
 from heapflow import load_scene, run, steady_profile
 from heapflow.engines.pde.engine import steady_fill_time
 from heapflow.model import HeapModel, steady_model
@@ -53,6 +58,16 @@ NX_PAIR = 50
 SPEED = 1e-5 / 0.2
 #: A cell rising at less than this share of W/width is idle (the tracker's IDLE_SHARE).
 IDLE = 1e-2
+
+
+def code_tag() -> str:
+    """A short hash of heapflow's source files: the cache's subdirectory, so that other code's runs are not reused."""
+    digest = hashlib.sha1()
+    root = Path(heapflow.__file__).resolve().parent
+    for path in sorted(root.rglob("*.py")):
+        digest.update(str(path.relative_to(root)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:12]
 
 
 def _slug(overrides: dict) -> str:
@@ -139,6 +154,7 @@ def study(cache: Path, only: str) -> tuple[list[str], list[str], dict]:
         }
         keep[label]["resolution"] = resolution
         keep[label]["pair"] = pair
+        keep[label]["t_common"] = t_common
         _, ra, _ = rates(ds_a)
         _, rb, _ = rates(ds_b)
         floors = " / ".join(f"{np.median(rates(resolution[nx][0])[1][-20:]):.2g}" for nx in resolutions)
@@ -168,6 +184,28 @@ STUDY_HEAD = (
 )
 
 
+def panel_title(label: str, entry: dict) -> str:
+    """The panel's title: the key changed (its name in the scene file, with its unit) and how the run ended."""
+    key, value = next(iter(entry["overrides"].items()))
+    unit = " m" if key == "source.drop_height" else ""
+    name = "source.drop_height (Z0)" if key == "source.drop_height" else key
+    ds = entry["user"]
+    reason = str(ds.attrs["stop_reason"])
+    t_last = float(ds["t"].values[-1])
+    if reason.startswith("Reached final time"):
+        state = reason.split("; ")[1].split(":")[0] if "; " in reason else "finished"
+        t_fill = entry["closed"]["t_fill"]
+        how = f"t_end = {t_last:g} s reached, still {state} (steady not before t_fill = {t_fill:.2g} s)"
+    else:
+        how = f"stopped at t = {t_last:g} s: {reason.split(':')[0]}"
+    return f"lead-beads, {name} = {value:g}{unit}, nx 200\n{how}"
+
+
+def _legend_outside(ax, size: int = 8) -> None:  # type: ignore[no-untyped-def]
+    """The legend to the right of the panel, where it hides no curve."""
+    ax.legend(fontsize=size, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+
+
 def figures(keep: dict) -> None:
     import matplotlib
 
@@ -175,40 +213,59 @@ def figures(keep: dict) -> None:
     import matplotlib.pyplot as plt
 
     labels = list(keep)
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8), constrained_layout=True)
+    fig, axes = plt.subplots(2, 2, figsize=(14, 8.5), constrained_layout=True)
     for ax, label in zip(axes.flat, labels, strict=False):
         ds = keep[label]["user"]
         t, x, h = ds["t"].values, ds["x"].values, ds["height"].values
         for k in np.unique(np.linspace(1, t.size - 1, 9).astype(int)):
             ax.plot(x * 100, h[k] * 100, lw=1, label=f"t = {t[k]:.0f} s")
         closed = steady_profile(load_scene("lead-beads", keep[label]["overrides"]))["height"].values
-        ax.plot(x * 100, (closed - closed.mean() + h[-1].mean()) * 100, "k--", lw=1, label="closed form (same mean)")
-        ax.set(title=f"lead-beads, {label}, nx 200", xlabel="x (cm)", ylabel="height (cm)")
-        ax.legend(fontsize=6)
-    fig.savefig(HERE / "regimes_profiles.png", dpi=80)
+        if rates(ds)[2][-1] == 0:  # every cell rises at the end: the shape to compare is at the same mean
+            ax.plot(
+                x * 100, (closed - closed.mean() + h[-1].mean()) * 100, "k--", lw=1.2, label="closed form,\nsame mean"
+            )
+        else:  # still filling: the steady heap it is on its way to, the closed form with its lowest point on the floor
+            ax.plot(
+                x * 100,
+                (closed - closed.min()) * 100,
+                "k--",
+                lw=1.2,
+                label="closed form on\nthe floor (the\nsteady heap)",
+            )
+        ax.set_title(panel_title(label, keep[label]), fontsize=10)
+        ax.set(xlabel="x (cm)", ylabel="height h (cm)")
+        _legend_outside(ax)
+    fig.suptitle("Profiles of the run a user gets (nx 200, default solver), from the empty cell to the stop")
+    fig.savefig(HERE / "regimes_profiles.png", dpi=90)
     plt.close(fig)
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8), constrained_layout=True)
+    fig, axes = plt.subplots(2, 2, figsize=(14, 8.5), constrained_layout=True)
     for ax, label in zip(axes.flat, labels, strict=False):
         for solver, (ds, _) in keep[label]["pair"].items():
             t, r, _ = rates(ds)
             ax.semilogy(t, r, lw=1, label=f"{solver}, nx {NX_PAIR}")
         t, r, _ = rates(keep[label]["user"])
-        ax.semilogy(t, r, lw=1, label="bdf2, nx 200 (the tracker's run)")
-        ax.axhline(1e-6, color="k", ls=":", lw=1, label="steady_tol")
-        ax.set(title=f"{label}: translation residual", xlabel="t (s)", ylabel="max|dh/dt - mean| / (W/width)")
-        ax.legend(fontsize=6)
-    fig.savefig(HERE / "regimes_residual.png", dpi=80)
+        ax.semilogy(t, r, lw=1, label="bdf2, nx 200\n(the tracker's run)")
+        ax.axhline(1e-6, color="k", ls=":", lw=1, label="numerics.steady_tol")
+        ax.set_title(f"{label}: translation residual", fontsize=10)
+        ax.set(xlabel="t (s)", ylabel="max|dh/dt - mean| / (W/width)")
+        _legend_outside(ax)
+    fig.suptitle("Translation residual per output interval (W/width = 5e-5 m/s; steady below numerics.steady_tol)")
+    fig.savefig(HERE / "regimes_residual.png", dpi=90)
     plt.close(fig)
 
-    fig, axes = plt.subplots(2, 2, figsize=(11, 8), constrained_layout=True)
+    fig, axes = plt.subplots(2, 2, figsize=(14, 8.5), constrained_layout=True)
     for ax, label in zip(axes.flat, labels, strict=False):
         for nx, (ds, _) in keep[label]["resolution"].items():
-            ax.plot(ds["x"].values * 100, ds["height"].values[-1] * 100, lw=1, label=f"nx {nx}")
-        t_end = float(next(iter(keep[label]["resolution"].values()))[0]["t"].values[-1])
-        ax.set(title=f"{label}: height at t = {t_end:g} s", xlabel="x (cm)", ylabel="height (cm)")
-        ax.legend(fontsize=7)
-    fig.savefig(HERE / "regimes_resolution.png", dpi=80)
+            t_last = float(ds["t"].values[-1])
+            ax.plot(ds["x"].values * 100, ds["height"].values[-1] * 100, lw=1, label=f"nx {nx}, t = {t_last:g} s")
+        ax.set_title(
+            f"{label}: last height, bdf2 (to t = {keep[label]['t_common']:g} s or the tracker's stop)", fontsize=10
+        )
+        ax.set(xlabel="x (cm)", ylabel="height h (cm)")
+        _legend_outside(ax)
+    fig.suptitle("Resolution study: the height at the end of each run")
+    fig.savefig(HERE / "regimes_resolution.png", dpi=90)
     plt.close(fig)
 
 
@@ -218,7 +275,7 @@ def main() -> None:
     parser.add_argument("--only", default="", help="only the cases whose label contains this text")
     parser.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "heapflow-regimes"))
     args = parser.parse_args()
-    cache = Path(args.cache)
+    cache = Path(args.cache) / code_tag()
     cache.mkdir(parents=True, exist_ok=True)
     rows_user, rows_study, keep = study(cache, args.only)
     user = USER_HEAD + "\n" + "\n".join(rows_user)

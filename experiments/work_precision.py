@@ -16,15 +16,20 @@ steady shape, both max |difference| of the co-moving shapes over the relief:
 Also the hand-written method of lines of the solver issue (experiments/mol_baseline.py,
 first-order upwind, numpy, scipy BDF with a sparsity pattern) at the same nx, run
 to t = 2000 s as the issue did.  Writes experiments/work_precision.nc and .png and
-prints a markdown table with the observed orders and the time ratios.
+prints a markdown table with the observed orders and the time ratios; ``--write`` puts them into
+docs/performance.md between the work_precision markers.  ``auto`` is ``bdf2`` here, with the scene's
+error norm (``numerics.error_norm``, "volume" by default since 2026-12-15).
 
-    python experiments/work_precision.py            # about 12 minutes on 2 cores
+    python experiments/work_precision.py            # about 13 minutes on 2 cores
     python experiments/work_precision.py --quick    # nx 50 and 100 only
+    python experiments/work_precision.py --write    # and write the table into docs/performance.md
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
+import sys
 import time
 from pathlib import Path
 
@@ -35,6 +40,9 @@ from heapflow import RunError, load_scene, run
 from heapflow.analysis import comoving_shape
 
 HERE = Path(__file__).parent
+DOC = HERE.parent / "docs" / "performance.md"
+BEGIN = "<!-- work_precision: begin (written by experiments/work_precision.py --write) -->"
+END = "<!-- work_precision: end -->"
 
 #: solver -> (resolutions, tolerances); explicit steppers are stiffness-bound, so only the coarse grids.
 PLAN = {
@@ -72,9 +80,8 @@ def relative(shape: xr.DataArray, reference: xr.DataArray) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="nx 50 and 100 only")
+    parser.add_argument("--write", action="store_true", help="the table into docs/performance.md")
     args = parser.parse_args()
-    import sys
-
     sys.path.insert(0, str(HERE))
     from mol_baseline import baseline_run
 
@@ -132,40 +139,69 @@ def main() -> None:
     for k, u in units.items():
         ds[k].attrs["units"] = u
     ds.to_netcdf(HERE / "work_precision.nc")
-    report(ds)
+    lines = report(ds)
+    print("\n" + "\n".join(lines))
     plot(ds)
+    if args.write:
+        from _docs import write_between_markers
+
+        command = "python experiments/work_precision.py" + (" --quick" if args.quick else "")
+        date = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+        norm = load_scene("lead-beads").numerics.error_norm
+        head = (
+            f"`{command}`, {date}: one process, warm; `auto` is `bdf2` with its local error and Newton's "
+            f'corrections in the "{norm}" norm (`numerics.error_norm`); a shared 2-core machine, so the walls '
+            "are indicative."
+        )
+        write_between_markers(DOC, BEGIN, END, "\n".join([head, "", *lines]))
+        print(f"written into {DOC.relative_to(HERE.parent)}")
 
 
-def report(ds: xr.Dataset) -> None:
-    print("\n| solver | nx | rtol | wall (s) | steady at (s) | error vs reference | error vs analytic | mass |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+def report(ds: xr.Dataset) -> list[str]:
+    """The runs as a markdown table, then the observed orders in nx and rtol and the wall-time ratios
+    at the default scene (nx = 200, rtol 1e-6), as a list."""
+    lines = [
+        "| solver | nx | rtol | wall (s) | steady at (s) | error vs reference | error vs analytic | mass |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     for i in range(ds.sizes["run"]):
         r = {k: ds[k].values[i] for k in ds}
-        print(
+        lines.append(
             f"| {r['solver']} | {r['nx']} | {r['rtol']:.0e} | {r['wall_time']:.2f} | {r['steady_time']:.0f} | "
             f"{r['error_reference']:.2e} | {r['error_analytic']:.2e} | {r['mass_balance_error']:.1e} |"
         )
+    lines.append("")
     solver = ds["solver"].values
     auto = (solver == "auto") & (ds["rtol"].values == 1e-8)
     nxs, errs = ds["nx"].values[auto], ds["error_analytic"].values[auto]
     orders = np.log(errs[:-1] / errs[1:]) / np.log(nxs[1:] / nxs[:-1])
-    print("\nobserved order in nx (auto, rtol 1e-8, against the analytic profile):", np.round(orders, 2))
-    print("nx:", nxs, "errors:", errs)
+    shown = ", ".join(f"{o:.2f}" for o in orders)
+    lines.append(
+        f"* observed order in nx (auto, rtol 1e-8, against the analytic profile, nx = "
+        f"{', '.join(str(n) for n in nxs)}): {shown}"
+    )
     for nx in np.unique(ds["nx"].values[solver == "auto"]):
         sel = (solver == "auto") & (ds["nx"].values == nx)
         tol, err = ds["rtol"].values[sel], ds["error_reference"].values[sel]
-        if len(tol) > 1 and np.all(err > 0):
-            slope = np.polyfit(np.log(tol), np.log(err), 1)[0]
-            print(f"observed order in rtol (auto, nx = {nx}, against the reference): {slope:.2f}")
+        good = np.isfinite(err) & (err > 0)
+        if good.sum() > 1:
+            slope = np.polyfit(np.log(tol[good]), np.log(err[good]), 1)[0]
+            lines.append(
+                f"* observed order in rtol (auto, nx = {nx}, against the reference, the {good.sum()} steady runs): "
+                f"{slope:.2f}"
+            )
     default = (solver == "auto") & (ds["nx"].values == 200) & (ds["rtol"].values == 1e-6)
     if default.any():
         t_default = ds["wall_time"].values[default][0]
+        ratios = []
         for other in ("mol-baseline", "scipy", "scipy-sparse", "persistent-bdf"):
             sel = (solver == other) & (ds["nx"].values == 200)
-            if other == "persistent-bdf":
+            if other != "mol-baseline":
                 sel &= ds["rtol"].values == 1e-6
             if sel.any():
-                print(f"{other} (nx 200) / default wall time: {ds['wall_time'].values[sel][0] / t_default:.2f}")
+                ratios.append(f"{other} {ds['wall_time'].values[sel][0] / t_default:.1f}")
+        lines.append(f"* wall / the default's (nx = 200, rtol 1e-6): {', '.join(ratios)}")
+    return lines
 
 
 def plot(ds: xr.Dataset) -> None:

@@ -266,16 +266,16 @@ def test_newton_stops_by_its_convergence_rate(open_loop: dict) -> None:
     """Newton stops once the remaining correction, estimated from the rate ``theta = |d_k| / |d_{k-1}|`` as
     ``|d_k| theta / (1 - theta)``, is below NEWTON_TOL = 0.03 (in the error norm), not only once an update
     is itself below it.  On this run the first update is the predictor's miss, ``err / C`` with C = 2/9 at
-    equal steps: up to 6.5, typically 3 to 5 (measured); the kept Jacobian contracts linearly, theta 0.135
-    (median; at most 0.59).  With d_1 = 4.5, theta = 0.135 the rate test passes at the first k with
-    ``4.5 theta^(k-1) theta / (1 - theta) <= 0.03``, k = 3 (2.6 rounded up), the plain test at the first k
-    with ``4.5 theta^(k-1) <= 0.03``, k = 4 (3.5).  So at most 3 iterations a Newton solve on average
-    (solves = accepted steps + rejected ones + Newton failures): measured 365 over 127 solves, 2.87.
-    Mutants that disable the rate stop (``dprev < 0.0``, ``alpha == 0.0``): 465, 3.66 a solve."""
+    equal steps: typically 3 to 5.  With the height rows of the Jacobian taken at each predictor Newton
+    contracts fast: with d_1 = 4.5 the rate test passes at k = 2 for any theta below 0.078
+    (``4.5 theta^2 / (1 - theta) <= 0.03``), while the plain test ``4.5 theta^(k-1) <= 0.03`` needs k = 3
+    unless theta is below 0.0067.  So the rate stop makes most solves end at k = 2 and without it most end
+    at k = 3: bound 2.4 a solve (solves = accepted steps + rejected ones + Newton failures).  Measured: 246
+    over 127 solves, 1.94; the mutant that disables the rate stop (``dprev < 0.0``) 356, 2.80."""
     counts = open_loop["counts"]
     solves = counts["steps"] + counts["error_rejections"] + counts["newton_failures"]
     assert counts["steps"] > 100  # the transient is stepped, not jumped over
-    assert counts["newton_iterations"] <= 3 * solves, (counts["newton_iterations"], solves)
+    assert counts["newton_iterations"] <= 2.4 * solves, (counts["newton_iterations"], solves)
 
 
 # --------------------------------------------------------------------------
@@ -813,8 +813,11 @@ def watched_loop() -> dict:
     ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
     context: dict = {}
     updates = []  # (|R| before, |R| after, alpha) of each accepted update
-    calls = {"evolution_rate": 0, "band": 0, "band_evaluations": 0, "factor_shifted": 0}
-    compiled = {name: getattr(bdf2, name) for name in ("newton", "copy", "evolution_rate", "band", "factor_shifted")}
+    calls = {"evolution_rate": 0, "band": 0, "band_evaluations": 0, "factor_shifted": 0, "height_jacobian": 0}
+    compiled = {
+        name: getattr(bdf2, name)
+        for name in ("newton", "copy", "evolution_rate", "band", "factor_shifted", "height_jacobian")
+    }
 
     def scaled_residual(z: np.ndarray) -> float:
         rates = model.evolution_rate(z.reshape(n, nf).T.copy(), context["t"]).T.reshape(-1)
@@ -845,6 +848,10 @@ def watched_loop() -> dict:
         calls["factor_shifted"] += 1
         return compiled["factor_shifted"](*args)
 
+    def height_jacobian(*args):
+        calls["height_jacobian"] += 1
+        return compiled["height_jacobian"](*args)
+
     state = model.initial_state()
     loop, counts = bdf2.new_loop_state(0.0, 1e-6), bdf2.new_counts()
     with pytest.MonkeyPatch.context() as patch:
@@ -854,6 +861,7 @@ def watched_loop() -> dict:
             ("evolution_rate", evolution_rate),
             ("band", band),
             ("factor_shifted", factor_shifted),
+            ("height_jacobian", height_jacobian),
         ):
             patch.setattr(bdf2, name, spy)
         integrate = getattr(bdf2.integrate, "py_func", bdf2.integrate)
@@ -879,12 +887,13 @@ def test_every_accepted_newton_update_decreases_the_scaled_residual_by_armijos_f
     ``1 - 1e-4 alpha``: ``|R(z + alpha d)| <= (1 - 1e-4 alpha) |R(z)|``, ``R(z) = z - base - step_factor f(z)``
     and ``|.|`` the error norm (RMS of ``R / (atol + rtol max(|y|, |z|))``), here with the numpy model's rates.
 
-    Measured: 44 accepted updates, 2 of them backtracked (alpha = 1/2, both at t = 0.066 s, where the full
-    update would raise the residual), the largest ratio 0.9969, at least 0.003 inside Armijo's bound.  Error
+    Measured: 37 accepted updates, 1 of them backtracked (alpha = 1/2, where the full update would raise the
+    residual), the largest ratio 0.940, at least 0.06 inside Armijo's bound.  Error
     estimate: these residual norms and the loop's own (``scaled_rms`` of ``ws.res`` and ``ws.rest``) differ by
     at most 2.3e-16 relative (measured), so the ratio is the loop's to 5e-16; tolerance 2e-15.  The mutants
-    ``math.isfinite(rtn) or ...`` and ``(1.0 / 1e-4 * alpha) * rnorm`` take every full update: 13 of 76
-    accepted updates raise the residual, up to 2.8 times (and Newton then fails once: 24 Jacobians for 10)."""
+    ``math.isfinite(rtn) or ...`` and ``(1.0 / 1e-4 * alpha) * rnorm`` take every full update, the one that
+    raises the residual too (measured before the height rows were taken at every predictor, 2026-12-15: 13 of
+    76 accepted updates raised the residual, up to 2.8 times)."""
     before, after, alpha = watched_loop["updates"].T
     bound = (1.0 - 1e-4 * alpha) * before * (1.0 + 2e-15)
     assert np.all(after <= bound), np.max(after / before)
@@ -900,14 +909,19 @@ def test_loop_counters_count_the_calls_they_name(watched_loop: dict) -> None:
     counters' own bookkeeping: every rate evaluation outside ``band`` is one of Newton's (one at the
     predictor, one a line-search trial or taken update), so in a walled cell (no keep_volume)
     ``rhs_evaluations >= 1 + (kl + ku + 2) jacobians + solves + newton_iterations - newton_not_finite``, the
-    excess being the line search's extra trials.  All exact integers (measured: 30 steps, 10 Jacobians,
-    31 factorisations, 66 iterations, 219 evaluations, an excess of 2: the two updates backtracked once, above).
-    The mutant that counts the start's Jacobian twice (``counts.jacobians += 2``) gives 11 for 10 calls."""
+    excess being the line search's extra trials; ``height_jacobians`` the calls of ``height_jacobian`` (one at
+    each predictor, one at each slow iteration).  All exact integers (measured: 28 steps, 2 Jacobians, 33
+    height rows, 34 factorisations, 61 iterations, 115 evaluations, an excess of 1: the update backtracked
+    once, above).  The mutant that counts the start's Jacobian twice (``counts.jacobians += 2``) gives 3 for 2
+    calls."""
     kl, ku, calls, counts = watched_loop["kl"], watched_loop["ku"], watched_loop["calls"], watched_loop["counts"]
     assert watched_loop["watched"] == counts  # the watched Python loop is the compiled one
     assert calls["band"] > 1 and calls["band_evaluations"] == (kl + ku + 2) * calls["band"]
     assert counts["jacobians"] == calls["band"]
     assert counts["factorisations"] == calls["factor_shifted"]
+    # the height rows alone: one at every predictor (every solve) and one at each slow Newton iteration
+    # (band writes its own height rows inside its compiled code, not through this name)
+    assert counts["height_jacobians"] == calls["height_jacobian"] >= counts["steps"]
     assert counts["rhs_evaluations"] == calls["evolution_rate"] + calls["band_evaluations"]
     solves = counts["steps"] + counts["error_rejections"] + counts["newton_failures"]
     excess = counts["rhs_evaluations"] - (
@@ -1126,9 +1140,8 @@ def test_every_converged_newton_solve_leaves_a_next_correction_within_newtons_to
     at the plain stop (``alpha |d| <= NEWTON_TOL``, or an update already below it) the next is ``theta'``
     times the last, ``theta' < 1`` while Newton contracts (kept Jacobians that contract by less than 1/2 are
     refreshed).  So the bound is NEWTON_TOL up to a contraction near 1; tolerance 2 NEWTON_TOL = 0.06.
-    Measured: 14 converged solves, the next correction at most 0.017 (0.044 over the 30 of ``watched_loop``'s
-    run).  The mutant ``alpha / dnorm <= NEWTON_TOL`` returns right after a correction of 33 alpha or more: here the
-    first solves' next corrections are 2116 and 38."""
+    Measured: 14 converged solves, the next correction at most 0.040.  The mutant ``alpha / dnorm <= NEWTON_TOL``
+    returns right after a correction of 33 alpha or more: here the first solves' next corrections are 404 and 2.7."""
     corrections = rejecting_loop["corrections"]
     counts = rejecting_loop["counts"]
     assert corrections.size == counts["steps"] + counts["error_rejections"]  # every solve converged
@@ -1138,8 +1151,8 @@ def test_every_converged_newton_solve_leaves_a_next_correction_within_newtons_to
 def test_a_rejected_step_is_retried_at_the_step_its_error_calls_for(rejecting_loop: dict) -> None:
     """After the error test rejects a step ``h`` of local error ``err > 1`` (order p), the next step tried is
     ``h max(0.2, 0.9 err^(-1/(p+1)))``, with err recomputed here (the estimate's own accuracy is tested above,
-    against the true local error; here the rule).  Measured: 3 rejections, err = 2.64, 1.66 (the first,
-    backward-Euler steps: p = 1) and 1.80, the retries 0.554, 0.699 and 0.671 of h; the recomputed err equals
+    against the true local error; here the rule).  Measured: 3 rejections, err = 3.38, 1.32 and 1.99 (all
+    backward-Euler steps: p = 1), the retries 0.490, 0.782 and 0.638 of h; the recomputed err equals
     the loop's to 3.3e-16 relative over all 14 estimates (exactly at these three), which moves the ratio by half
     that (the root): tolerance 2e-15.  The
     mutant with the exponent ``not 1.0 / (order + 1)`` (= 0) retries at 0.9 h whatever the error."""

@@ -77,7 +77,10 @@ def test_both_norms_reach_the_same_steady_shape() -> None:
     """The steady shape carries no time error (a rigidly translating profile is exact for BDF2), so the
     two norms' runs, with their different steps, agree to the steady test's tolerance: the profile is
     steady when dh/dt is uniform to steady_tol = 1e-6 of W/width, and the shape is known to that times the
-    relief (measured 7.1e-10 of it at nx 50); bound 1e-6 of the relief."""
+    relief (measured 7.1e-10 of it at nx 50); bound 1e-6 of the relief.  And the volume norm is the
+    cheaper: the thin layer's tip, one cell at a time, weighs 1/n in it instead of 1/sqrt(n), so its
+    fillings are not resolved cell by cell (measured 8 258 against 10 581 rate evaluations; 13 139 against
+    30 307 at nx 200)."""
     base = {"numerics.nx": 50, "numerics.solver": "bdf2"}
     volume = run(load_scene("lead-beads", {**base, "numerics.error_norm": "volume"}), progress=False)
     rms = run(load_scene("lead-beads", {**base, "numerics.error_norm": "rms"}), progress=False)
@@ -85,6 +88,7 @@ def test_both_norms_reach_the_same_steady_shape() -> None:
     shape_v, shape_r = volume["steady_shape"].values, rms["steady_shape"].values
     relief = float(np.ptp(shape_r))
     assert float(np.max(np.abs(shape_v - shape_r))) < 1e-6 * relief
+    assert int(volume.attrs["rhs_evaluations"]) < int(rms.attrs["rhs_evaluations"])
 
 
 def test_a_bad_error_norm_is_refused_naming_the_key() -> None:
