@@ -178,8 +178,13 @@ def main() -> None:
     args = parser.parse_args()
     _watch_bdf2()
     solvers = args.solvers.split(",")
-    for solver in solvers:  # warm-up: compile
-        one_case("lead-beads", {"numerics.solver": solver, "numerics.t_end": 1.0}, 600.0)
+    series = args.series.split(",")
+    # warm-up: compile every composition of processes a table runs (glass-beads' is not lead-beads': its
+    # first run would otherwise count ~5 s of compilation, or loading numba's cache)
+    scenes = ("lead-beads", "glass-beads") if "nx" in series else ("lead-beads",)
+    for solver in solvers:
+        for scene_name in scenes:
+            one_case(scene_name, {"numerics.solver": solver, "numerics.t_end": 1.0}, 600.0)
     nxs = [200 * 2**k for k in range(8) if 200 * 2**k <= args.max_nx]
     header = [
         f"Warm, one process, wall limit {args.wall_limit:g} s a case (python experiments/bench_cliffs.py "
@@ -187,7 +192,6 @@ def main() -> None:
         "a shared 2-core machine, so the walls are indicative and the counters exact.",
         "",
     ]
-    series = args.series.split(",")
     nx_out: list[str] = []
     d_out: list[str] = []
     for solver in solvers:

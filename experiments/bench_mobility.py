@@ -6,7 +6,8 @@ numba compilation is not counted), beside the default scene (D = 1e-2, auto); th
 or the quasi-static limit where D agrees with it: heapflow.engines.pde.solvers.auto_choice), the ratio of the
 wall time to the default scene's, the steady shape's deviation from the closed form (deviation_from_analytic)
 and from the scene's own finite-mobility profile (deviation_from_finite_mobility).  A shared machine: the walls
-are indicative.
+are indicative; each wall is the median of ``--repeat`` runs (3: one run of ~0.3 s varies by 20 % with the
+machine's load, as much as the ratios' distance from 1), and every run's wall is shown.
 
     python experiments/bench_mobility.py            # print the table
     python experiments/bench_mobility.py --write    # and write it into docs/performance.md
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -50,34 +52,53 @@ def one_case(overrides: dict[str, Any]) -> dict[str, Any]:
         "solver": picked,
         "analytic": value("deviation_from_analytic"),
         "finite": value("deviation_from_finite_mobility"),
+        "t": float(ds["t"][-1]) if "t" in ds.coords else math.nan,
     }
+
+
+def short_stop(row: dict[str, Any]) -> str:
+    """``"steady, t = 1300 s"`` for a steady stop, else the stop reason's first 60 characters."""
+    stop = str(row["stop"])
+    return f"steady, t = {row['t']:.0f} s" if stop.startswith("steady") else stop[:60]
+
+
+def median_case(overrides: dict[str, Any], repeat: int) -> dict[str, Any]:
+    """``repeat`` runs of :func:`one_case`: the last run's results, the median wall and every wall."""
+    rows = [one_case(overrides) for _ in range(repeat)]
+    walls = [r["wall"] for r in rows]
+    return {**rows[-1], "wall": statistics.median(walls), "walls": walls}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--nx", type=int, default=200)
+    parser.add_argument("--repeat", type=int, default=3, help="runs a case (the wall is their median)")
     parser.add_argument("--write", action="store_true")
     args = parser.parse_args()
     nx = {"numerics.nx": args.nx}
     for warm in (1e-2, "inf"):  # compile bdf2 and the quasi-static loop first, at the series' nx
         one_case({**nx, "numerics.t_end": 20.0, "dynamics.mobility": warm})
     one_case(nx)  # and the default scene once through: its second run is the one timed
-    default = one_case(nx)
+    default = median_case(nx, args.repeat)
+    shown = " ".join(f"{w:.2f}" for w in default["walls"])
     lines = [
-        f"Warm, one process (python experiments/bench_mobility.py --nx {args.nx}); lead-beads, nx = {args.nx}, "
-        '`numerics.solver = "auto"`; a shared 2-core machine, so the walls are indicative.',
+        f"Warm, one process (python experiments/bench_mobility.py --nx {args.nx} --repeat {args.repeat}); "
+        f'lead-beads, nx = {args.nx}, `numerics.solver = "auto"`; each wall the median of {args.repeat} runs; '
+        "a shared 2-core machine, so the walls are indicative.",
         "",
-        f"the default scene (D = 1e-2): {default['wall']:.2f} s, {default['solver']}, {default['stop']}",
+        f"the default scene (D = 1e-2): {default['wall']:.2f} s (runs: {shown}), {default['solver']}, "
+        f"{default['stop']}",
         "",
-        "| D (m2/s) | auto picked | wall (s) | / default scene's | deviation from closed form | from finite-D profile "
-        "| stop |",
-        "| ---: | --- | ---: | ---: | ---: | ---: | --- |",
+        "| D (m2/s) | auto picked | wall (s) | all walls (s) | / default scene's | deviation from closed form "
+        "| from finite-D profile | stop |",
+        "| ---: | --- | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for mobility in MOBILITIES:
-        row = one_case({**nx, "dynamics.mobility": mobility})
+        row = median_case({**nx, "dynamics.mobility": mobility}, args.repeat)
         line = (
-            f"| {mobility} | {row['solver']} | {row['wall']:.2f} | {row['wall'] / default['wall']:.2f} "
-            f"| {row['analytic']:.3e} | {row['finite']:.3e} | {row['stop'][:60]} |"
+            f"| {mobility} | {row['solver']} | {row['wall']:.2f} | {' '.join(f'{w:.2f}' for w in row['walls'])} "
+            f"| {row['wall'] / default['wall']:.2f} | {row['analytic']:.3e} | {row['finite']:.3e} "
+            f"| {short_stop(row)} |"
         )
         print(line, flush=True)
         lines.append(line)

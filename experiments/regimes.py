@@ -14,21 +14,30 @@ source.drop_height = 10 m (the grains reach the walls).  For each:
   against the cell size dx, and t_fill = A / W, the least time to its steady state
   (heapflow.engines.pde.engine.steady_fill_time).
 
-    python experiments/regimes.py              # the runs (a few minutes on 2 cores), the tables, the figures
+    python experiments/regimes.py              # the runs (about 7 minutes on 2 cores), the tables, the figures
     python experiments/regimes.py --write      # also the tables into docs/stability.md, between markers
     python experiments/regimes.py --only gamma=1
+    python experiments/regimes.py --cli --write  # issue 13's check from the command line (about 3 minutes)
+
+``--cli`` runs ``heapflow run lead-beads --set KEY=VALUE`` for each case in a process of its own (the
+whole process: start-up, compilation from the numba cache, run, file), with a timeout of 120 s, and
+writes its table (wall time against issue 13's 60 s, the time reached and the stop reason) between
+the regimes:cli markers.
 
 Writes experiments/regimes_profiles.png, regimes_residual.png, regimes_resolution.png; the runs are kept
 in --cache (default a directory under the system's temporary one), in a subdirectory named by a hash of
 heapflow's source, and reused when there: a run of other code is never reused (the solver's error norm
-changed on 2026-12-15 and a stale cache would have given the old numbers).  About 12 minutes on a loaded
-2-core machine from an empty cache (restitution 0.99 at nx 200 alone about 4).
+changed on 2026-12-15 and a stale cache would have given the old numbers).  About 7 minutes on a loaded
+2-core machine from an empty cache (restitution 0.99 at nx 200 alone about 2.5, persistent-bdf on gamma = 1
+about 1.5).
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -100,6 +109,44 @@ def covered_time(ds: xr.Dataset) -> float:
     if busy.size == 0:
         return float(t[0])
     return float(t[busy[-1] + 1]) if busy[-1] + 1 < t.size else float("nan")
+
+
+#: Issue 13: each of the four rows must end within this wall time (s) at nx 200, from the command line.
+CLI_BUDGET = 60.0
+#: The command-line runs are killed after this wall time (s).
+CLI_TIMEOUT = 120.0
+
+CLI_HEAD = "| change | wall (s) | within 60 s | ends at t (s) | stop reason |\n| --- | ---: | --- | ---: | --- |"
+
+
+def cli_rows(only: str) -> list[str]:
+    """``heapflow run lead-beads --set KEY=VALUE`` for each case, timed as a whole process; a table row each."""
+    heapflow_cli = Path(sys.executable).parent / "heapflow"
+    rows = []
+    for label, overrides, _, _ in CASES:
+        if only and only not in label:
+            continue
+        ((key, value),) = overrides.items()
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "run.nc"
+            command = [str(heapflow_cli), "run", "lead-beads", "--set", f"{key}={value:g}", "-o", str(out)]
+            started = time.perf_counter()
+            try:
+                subprocess.run(command, capture_output=True, text=True, timeout=CLI_TIMEOUT, check=False)
+            except subprocess.TimeoutExpired:
+                wall, t_last, reason = time.perf_counter() - started, "-", f"none: killed at {CLI_TIMEOUT:g} s"
+            else:
+                wall = time.perf_counter() - started
+                if out.exists():
+                    with xr.open_dataset(out, engine="netcdf4") as ds:
+                        t_last = f"{float(ds['t'].values[-1]):g}"
+                        reason = str(ds.attrs["stop_reason"]).replace("|", "/")
+                else:
+                    t_last, reason = "-", "no output file"
+        ok = "yes" if wall <= CLI_BUDGET and t_last != "-" else "no"
+        rows.append(f"| {key} = {value:g} | {wall:.1f} | {ok} | {t_last} | {reason} |")
+        print(rows[-1], flush=True)
+    return rows
 
 
 def closed_form_numbers(overrides: dict) -> dict:
@@ -274,7 +321,16 @@ def main() -> None:
     parser.add_argument("--write", action="store_true", help="write the tables into docs/stability.md")
     parser.add_argument("--only", default="", help="only the cases whose label contains this text")
     parser.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "heapflow-regimes"))
+    parser.add_argument("--cli", action="store_true", help="only the command-line runs, timed (issue 13's 60 s)")
     args = parser.parse_args()
+    if args.cli:
+        cli = CLI_HEAD + "\n" + "\n".join(cli_rows(args.only))
+        print(cli)
+        if args.write and not args.only:
+            from _docs import write_between_markers
+
+            write_between_markers(DOC, "<!-- regimes:cli begin -->", "<!-- regimes:cli end -->", cli)
+        return
     cache = Path(args.cache) / code_tag()
     cache.mkdir(parents=True, exist_ok=True)
     rows_user, rows_study, keep = study(cache, args.only)

@@ -45,6 +45,7 @@ CASES: list[tuple[str, dict, bool]] = [
     ("restitution 0.01", {"material.restitution": 0.01, "numerics.nx": 40}, True),
     ("restitution 0.99", {"material.restitution": 0.99, "numerics.nx": 40}, False),
     ("complex eigenvalues (Gamma = 1)", {"material.gamma": 1.0, "numerics.nx": 40}, False),
+    ("complex eigenvalues, short wavelength (Gamma = 10)", {"material.gamma": 10.0, "numerics.nx": 40}, False),
     ("Gamma tiny (1e-6)", {"material.gamma": 1e-6, "numerics.nx": 40}, False),
     ("Z0 = 0", {"source.drop_height": 0.0, "numerics.nx": 40}, True),
     ("Z0 = 10 m, far above the cell", {"source.drop_height": 10.0, "numerics.nx": 40}, True),
@@ -131,7 +132,7 @@ def main() -> None:
     run_case({"numerics.nx": 20, "numerics.t_end": 1.0, **extra}, Path(tempfile.mkdtemp()))  # compile first
     command = " ".join(["python experiments/stability_matrix.py", *sys.argv[1:]])
     lines = [
-        f"Measured with `{command}` (wall times from one run on 2 cores).",
+        f"Measured with `{command}` (wall times from one run on a 2-core machine shared with other jobs: indicative).",
         "",
         "| case | outcome | t reached (s) | wall (s) | mass balance | speed / (W/width) - 1 | steady shape vs analytic "
         "| what it said |",

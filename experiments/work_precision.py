@@ -20,7 +20,7 @@ prints a markdown table with the observed orders and the time ratios; ``--write`
 docs/performance.md between the work_precision markers.  ``auto`` is ``bdf2`` here, with the scene's
 error norm (``numerics.error_norm``, "volume" by default since 2026-12-15).
 
-    python experiments/work_precision.py            # about 13 minutes on 2 cores
+    python experiments/work_precision.py            # about 4 minutes on 2 cores (13 in the RMS norm)
     python experiments/work_precision.py --quick    # nx 50 and 100 only
     python experiments/work_precision.py --write    # and write the table into docs/performance.md
 """
@@ -205,29 +205,41 @@ def report(ds: xr.Dataset) -> list[str]:
 
 
 def plot(ds: xr.Dataset) -> None:
+    """Both errors against the wall time: a colour a solver, a marker a resolution, each solver's runs at
+    one nx (its rtol sweep) joined by a line; two legends, no labels on the points (they overlapped)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    solver = ds["solver"].values
-    for name in dict.fromkeys(solver):
-        sel = solver == name
-        for ax, key in zip(axes, ("error_analytic", "error_reference"), strict=True):
-            y = ds[key].values[sel]
-            if np.all(~np.isfinite(y)):
-                continue
-            ax.loglog(ds["wall_time"].values[sel], y, "o", label=name)
-            for x_, y_, n_ in zip(ds["wall_time"].values[sel], y, ds["nx"].values[sel], strict=True):
-                if np.isfinite(y_):
-                    ax.annotate(str(n_), (x_, y_), fontsize=7)
-    axes[0].set(xlabel="wall time to the steady state (s)", ylabel="steady shape vs analytic (of relief)")
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+    solver, nxs, wall = ds["solver"].values, ds["nx"].values, ds["wall_time"].values
+    names = list(dict.fromkeys(solver))
+    colours = {name: f"C{i}" for i, name in enumerate(names)}
+    markers = dict(zip(sorted(set(nxs.tolist())), "os^Dv<>", strict=False))
+    shown: set[str] = set()
+    for ax, key in zip(axes, ("error_analytic", "error_reference"), strict=True):
+        y = ds[key].values
+        for name in names:
+            for nx in sorted(set(nxs[solver == name].tolist())):
+                sel = (solver == name) & (nxs == nx) & np.isfinite(y)
+                if not sel.any():
+                    continue
+                order = np.argsort(wall[sel])
+                ax.loglog(
+                    wall[sel][order], y[sel][order], marker=markers[nx], color=colours[name], lw=0.8, ms=6, alpha=0.85
+                )
+                shown.add(name)
+    axes[0].set(xlabel="wall time (s; mol-baseline: to t = 2000 s)", ylabel="steady shape vs analytic (of relief)")
     axes[1].set(xlabel="wall time to the steady state (s)", ylabel="steady shape vs same-nx reference (of relief)")
+    solver_handles = [Line2D([], [], color=colours[n], marker="o", lw=0.8, label=n) for n in names if n in shown]
+    nx_handles = [Line2D([], [], color="0.3", marker=m, ls="", label=f"nx = {n}") for n, m in markers.items()]
     for ax in axes:
-        ax.legend(fontsize=8)
         ax.grid(True, which="both", alpha=0.3)
-    fig.suptitle("lead-beads: work-precision (labels: nx)")
+    axes[0].legend(handles=solver_handles, fontsize=8, loc="upper right", title="solver", title_fontsize=8)
+    axes[1].legend(handles=nx_handles, fontsize=8, loc="upper right", title="resolution", title_fontsize=8)
+    fig.suptitle("lead-beads: work-precision (lines join one solver's runs at one nx, rtol 1e-4 to 1e-8)")
     fig.tight_layout()
     fig.savefig(HERE / "work_precision.png", dpi=120)
 
