@@ -30,10 +30,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-import heapflow.engines.pde.bdf2 as bdf2_engine
 from heapflow import load_scene, run
 
 sys.path.insert(0, str(Path(__file__).parent))
+from _bdf2_watch import watch_bdf2
 from _docs import write_between_markers
 
 DOC = Path(__file__).parent.parent / "docs" / "performance.md"
@@ -46,25 +46,6 @@ MOBILITIES = (1e-4, 1e-2, 1.0, 50.0, 1e4)
 
 #: bdf2's counters at the end of the last run (read from its solver by a wrapped make_stepper).
 _COUNTERS: dict[str, Any] = {}
-
-
-def _watch_bdf2() -> None:
-    """Keep bdf2's info counters of each run in ``_COUNTERS`` (the solver is made inside ``run``)."""
-    original = bdf2_engine.BDF2Solver.make_stepper
-
-    def make_stepper(self: Any, state: Any, dt: float | None = None) -> Any:
-        step = original(self, state, dt)
-
-        def stepper(state_obj: Any, t_start: float, t_end: float) -> float:
-            try:
-                return step(state_obj, t_start, t_end)
-            finally:
-                _COUNTERS.clear()
-                _COUNTERS.update(self.info)
-
-        return stepper
-
-    bdf2_engine.BDF2Solver.make_stepper = make_stepper  # type: ignore[method-assign]
 
 
 class _OverLimit(KeyboardInterrupt):
@@ -176,7 +157,7 @@ def main() -> None:
     parser.add_argument("--series", default="nx,D", help="nx, D or both")
     parser.add_argument("--write", action="store_true")
     args = parser.parse_args()
-    _watch_bdf2()
+    watch_bdf2(_COUNTERS)
     solvers = args.solvers.split(",")
     series = args.series.split(",")
     # warm-up: compile every composition of processes a table runs (glass-beads' is not lead-beads': its

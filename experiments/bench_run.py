@@ -34,8 +34,8 @@ the scene once to warm up (numba compilation, reported apart) and then times ``-
 sides' processes alternate, ``--rounds`` times each (working tree, REV, working tree, REV, ...), so
 that the machine's load falls on both alike.  Prints each side's median and every wall, the ratio
 working tree / REV, bdf2's counters and both steady shapes' deviations from the analytic profile,
-and whether those agree to 1e-9 relative (the "same error").  Only the scene's name and the
-``--set`` overrides given are passed to either side (REV may not know newer keys); a side that
+and whether those agree to 1e-6 relative (the "same error": within a steady shape's time error).
+Only the scene's name and the ``--set`` overrides given are passed to either side (REV may not know newer keys); a side that
 cannot run the scene is one line and exit status 2.  ``--write`` puts the table into
 docs/performance.md between the bench_run against markers.
 
@@ -62,6 +62,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).parent))
+from _bdf2_watch import watch_bdf2
 from _docs import write_between_markers
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -73,7 +74,10 @@ AGAINST_END = "<!-- bench_run against: end -->"
 #: The worker's one line of results on its stdout starts with this (warnings may print other lines).
 WORKER_PREFIX = "bench_run worker result: "
 #: The "same error": the two steady shapes' deviations from the analytic profile agree to this, relative.
-SAME_ERROR_RTOL = 1e-9
+#: A steady shape carries the time error of the steps that led to it, up to ~1e-9 of the relief at
+#: rtol 1e-6 (experiments/work_precision.py: 1.2e-9 for 826af8b's bdf2, 3.5e-12 for the volume norm's),
+#: and the default scene's deviation is 1.9e-3 of the relief: 1e-6 of it is 1.9e-9 of the relief.
+SAME_ERROR_RTOL = 1e-6
 
 
 def parser() -> argparse.ArgumentParser:
@@ -248,24 +252,8 @@ def worker(scene_name: str, override_texts: list[str], repeat: int) -> dict[str,
     import heapflow
 
     counters: dict[str, Any] = {}
-    try:  # bdf2's counters of each run (its solver is made inside run): kept by a wrapped make_stepper
-        import heapflow.engines.pde.bdf2 as bdf2_engine
-
-        original = bdf2_engine.BDF2Solver.make_stepper
-
-        def make_stepper(self: Any, state: Any, dt: float | None = None) -> Any:
-            step = original(self, state, dt)
-
-            def stepper(state_obj: Any, t_start: float, t_end: float) -> float:
-                try:
-                    return step(state_obj, t_start, t_end)
-                finally:
-                    counters.clear()
-                    counters.update({k: v for k, v in self.info.items() if isinstance(v, int)})
-
-            return stepper
-
-        bdf2_engine.BDF2Solver.make_stepper = make_stepper  # type: ignore[method-assign]
+    try:  # bdf2's counters of each run (its solver is made inside run)
+        watch_bdf2(counters)
     except (ImportError, AttributeError):  # a tree without it: no counters
         pass
     from heapflow import load_scene, run
@@ -292,7 +280,7 @@ def worker(scene_name: str, override_texts: list[str], repeat: int) -> dict[str,
             "t": float(ds["t"][-1]) if "t" in ds.coords else math.nan,
             "solver": str(ds.attrs.get("solver", "")),
             "nx": int(ds.sizes["x"]) if "x" in ds.sizes else None,
-            "counters": dict(counters),
+            "counters": {k: v for k, v in counters.items() if isinstance(v, int)},
         }
 
     warm = one()

@@ -64,12 +64,13 @@ def test_worker_result_line_is_found_among_other_output() -> None:
         bench_run.parse_worker_output(bench_run.WORKER_PREFIX + "[1, 2]")
 
 
-def test_same_error_is_relative_1e_9() -> None:
-    """Two steady shapes' deviations agree to 1e-9 relative: 5e-10 apart yes, 2e-9 apart no; NaN (a
-    side not steady) never agrees; the scale is the larger one, so the check is symmetric."""
+def test_same_error_is_relative_1e_6() -> None:
+    """Two steady shapes' deviations agree to 1e-6 relative (a steady shape's time error, bench_run's
+    SAME_ERROR_RTOL): 5e-7 apart yes, 2e-6 apart no; NaN (a side not steady) never agrees; the scale is the
+    larger one, so the check is symmetric."""
     d = 1.864981856e-3
-    assert bench_run.same_error(d, d * (1 + 5e-10)) and bench_run.same_error(d * (1 + 5e-10), d)
-    assert not bench_run.same_error(d, d * (1 + 2e-9)) and not bench_run.same_error(d * (1 + 2e-9), d)
+    assert bench_run.same_error(d, d * (1 + 5e-7)) and bench_run.same_error(d * (1 + 5e-7), d)
+    assert not bench_run.same_error(d, d * (1 + 2e-6)) and not bench_run.same_error(d * (1 + 2e-6), d)
     assert not bench_run.same_error(math.nan, d) and not bench_run.same_error(d, math.nan)
 
 
@@ -88,13 +89,13 @@ def _side(walls: list[float], deviation: float, warmup: float = 9.0) -> dict:
 def test_table_takes_the_median_over_every_round() -> None:
     """The median is over all timed runs of all of a side's processes (here 0.5 s and 0.4 s, each of
     five walls in two processes, not either process's own median; ratio 1.25); deviations differing
-    by 1e-6 relative are said not to be the same error."""
+    by 1e-5 relative are said not to be the same error."""
     args = bench_run.parser().parse_args(["--against", "826af8b", "--repeat", "2", "--set", "numerics.nx=100"])
     names = {"new": "working tree", "old": "826af8b"}
     d = 1.864981856e-3
     results = {
         "new": [_side([0.6, 0.5, 0.45], d), _side([0.9, 0.4], d)],
-        "old": [_side([0.4, 0.3, 0.5], d * (1 + 1e-6)), _side([0.35, 0.45], d * (1 + 1e-6))],
+        "old": [_side([0.4, 0.3, 0.5], d * (1 + 1e-5)), _side([0.35, 0.45], d * (1 + 1e-5))],
     }
     lines = bench_run.against_table(args, names, results, 2)
     assert lines[0].startswith("`python experiments/bench_run.py --against 826af8b --repeat 2 --set numerics.nx=100`")
@@ -103,9 +104,9 @@ def test_table_takes_the_median_over_every_round() -> None:
     assert "| 0.500 s |" in new_row and "| auto: bdf2 |" in new_row and "| 9.0 9.0 |" in new_row
     assert "| 0.400 s |" in old_row and "steady, t = 1310 s" in old_row
     assert "**working tree / 826af8b: 1.25**" in lines[-1]
-    assert "do NOT agree to 1e-09 relative" in lines[-1]
+    assert "do NOT agree to 1e-06 relative" in lines[-1]
     results["old"] = [_side([0.4, 0.3, 0.5], d), _side([0.35, 0.45], d)]
-    assert "agree to 1e-09 relative (the same error" in bench_run.against_table(args, names, results, 2)[-1]
+    assert "agree to 1e-06 relative (the same error" in bench_run.against_table(args, names, results, 2)[-1]
 
 
 def test_solver_name_is_the_auto_choice() -> None:

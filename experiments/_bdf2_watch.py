@@ -1,0 +1,29 @@
+"""The benchmarks' view of bdf2's counters: the solver is made inside ``heapflow.run``, so its counters are
+read from it by a wrapped ``make_stepper`` (bench_cliffs.py, bench_run.py)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+def watch_bdf2(counters: dict[str, Any]) -> None:
+    """From now on ``counters`` holds the ``info`` of the last bdf2 solver after each of its stepper calls
+    (so after a run, that run's counters).  Raises ImportError or AttributeError in a heapflow without
+    the bdf2 engine."""
+    import heapflow.engines.pde.bdf2 as bdf2_engine
+
+    original = bdf2_engine.BDF2Solver.make_stepper
+
+    def make_stepper(self: Any, state: Any, dt: float | None = None) -> Any:
+        step = original(self, state, dt)
+
+        def stepper(state_obj: Any, t_start: float, t_end: float) -> float:
+            try:
+                return step(state_obj, t_start, t_end)
+            finally:
+                counters.clear()
+                counters.update(self.info)
+
+        return stepper
+
+    bdf2_engine.BDF2Solver.make_stepper = make_stepper  # type: ignore[method-assign]
