@@ -35,8 +35,8 @@ sides' processes alternate, ``--rounds`` times each (working tree, REV, working 
 that the machine's load falls on both alike.  Prints each side's median and every wall, the ratio
 working tree / REV, bdf2's counters and both steady shapes' deviations from the analytic profile,
 and whether those agree to 1e-6 relative (the "same error": within a steady shape's time error).
-Only the scene's name and the ``--set`` overrides given are passed to either side (REV may not know newer keys); a side that
-cannot run the scene is one line and exit status 2.  ``--write`` puts the table into
+Only the scene's name and the ``--set`` overrides given are passed to either side (REV may not know
+newer keys); a side that cannot run the scene is one line and exit status 2.  ``--write`` puts the table into
 docs/performance.md between the bench_run against markers.
 
     python experiments/bench_run.py --against 826af8b [--scene lead-beads] [--repeat 5] [--rounds 2]
