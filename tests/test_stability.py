@@ -190,6 +190,11 @@ def test_an_overflowing_scene_fails_with_the_cause_and_keeps_its_file(tmp_path):
     ):
         run(scene, path)
     assert not path.exists()
+    # and it names the key that put the scene out of reach (202 decades above validity.LAB_SCALE's 1 cm)
+    with pytest.raises(
+        RunError, match=r"; source\.drop_height = 1e\+200 is 202 decades from a laboratory heap's 0\.01"
+    ):
+        run(scene)
     import xarray as xr
 
     with xr.open_dataset(tmp_path / "overflow.nc.part") as back:

@@ -165,6 +165,21 @@ def _check_start(scene: Scene, model: HeapModel, initial: NDArray[np.float64]) -
     )
 
 
+#: A failed run names the key farthest from a laboratory heap's scale when it is more than this many
+#: decades from it (the stability matrix's scenes a million times off, such as dynamics.mobility x 1e6,
+#: integrate; a failure there is the solver's, not the scene's).
+FAR_DECADES = 6.0
+
+
+def _far_key(scene: Scene) -> str:
+    """``"; KEY = VALUE is N decades from a laboratory heap's SCALE"`` for the key of
+    :func:`heapflow.model.validity.extreme_key` when it is more than :data:`FAR_DECADES` off, else ``""``."""
+    key, decades = extreme_key(scene)
+    if decades <= FAR_DECADES:
+        return ""
+    return f"; {key} = {float(scene.get(key)):g} is {decades:.0f} decades from a laboratory heap's {LAB_SCALE[key]:g}"
+
+
 class PDEEngine:
     """The transient PDE model of a scene (``engine = "pde"``, the default)."""
 
@@ -309,7 +324,7 @@ class PDEEngine:
             controller.run(state, dt=dt)
         except Exception as exc:
             t = controller.diagnostics.get("last_tracker_time", float("nan"))
-            raise EngineError(f"failed at t = {t:g} s: {exc}") from exc
+            raise EngineError(f"failed at t = {t:g} s: {exc}{_far_key(scene)}") from exc
         reason = str(controller.info.get("stop_reason", "unknown"))
         regime = self.steady.regime
         if reason == PY_PDE_FINAL_TIME and regime is not None and not self.steady.reached:
