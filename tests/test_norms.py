@@ -94,3 +94,21 @@ def test_both_norms_reach_the_same_steady_shape() -> None:
 def test_a_bad_error_norm_is_refused_naming_the_key() -> None:
     with pytest.raises(SceneError, match=r'numerics\.error_norm: got .l2.; allowed: one of "volume", "rms"'):
         load_scene("lead-beads", {"numerics.error_norm": "l2"})
+
+
+def test_quasi_static_step_doubling_difference_is_in_the_chosen_norm(
+    sample: tuple[np.ndarray, np.ndarray, np.ndarray],
+) -> None:
+    """quasi-static's step-doubling error, the difference of one step and two half steps, is measured in
+    numerics.error_norm with the tolerance of ``max(|h_n|, |h_{n+1}|)`` (``_difference(big, full, h)``):
+    against the formulas written out, to round-off."""
+    from heapflow.numerics import critical_state
+
+    v, y, z = sample
+    a = z + v
+    r = (a - z) / _scale(y, z)
+    volume = critical_state._difference(a, z, y, RTOL, ATOL, norms.VOLUME)
+    rms = critical_state._difference(a, z, y, RTOL, ATOL, norms.RMS)
+    assert volume == pytest.approx(np.mean(np.abs(r)), rel=1e-12)
+    assert rms == pytest.approx(np.sqrt(np.mean(r**2)), rel=1e-12)
+    assert volume < rms  # a non-uniform difference: Cauchy-Schwarz strictly
