@@ -262,7 +262,7 @@ def _height_rows(model: HeapModel, state: np.ndarray) -> tuple[np.ndarray, np.nd
     """(analytic, central differences): the height rows of d(rate)/d(state) in the interleaved ordering,
     the first from the Jacobian the stepper uses, the second from the numpy right-hand side."""
     from heapflow.numerics import bdf2
-    from heapflow.numerics.jacobian import HALF_BAND, band
+    from heapflow.numerics.jacobian import HALF_BAND, band, band_limits
 
     nf, n = state.shape
     m = nf * n
@@ -347,3 +347,33 @@ def test_a_step_newton_has_not_solved_is_not_accepted() -> None:
     rise = (ds["height"][-1] - ds["height"][-2]).values / float(ds.t[-1] - ds.t[-2])
     speed = float(ds["translation_speed"])
     assert np.max(np.abs(rise / speed - 1.0)) < 1e-4  # three checks at 1e-6 each between snapshots, with margin
+
+
+def test_the_jacobian_of_the_empty_cell_has_the_energy_rows_dependence_on_the_heights() -> None:
+    """The energy and closure rates of the constant jump law are linear in the state (face slopes of h,
+    e and g), so their rows of the Jacobian are the same at the empty cell (h = 0 everywhere) as on any
+    heap, to the differences' noise (measured 1.7e-5 relative; bound 1e-3).  With the empty field's own
+    scale, 0, the difference step underflowed and those rows' height columns came out 0 (a change of
+    0.62 of the rows' largest entry)."""
+    from heapflow.numerics.jacobian import HALF_BAND, band, band_limits
+
+    model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 40}))
+    params = model.compiled_params()
+    kl, ku = band_limits(model)
+    empty = model.initial_state()
+    nf, n = empty.shape
+    b = min(HALF_BAND, nf * n - 1)
+    rng = np.random.default_rng(0)
+    heap = empty.copy()
+    heap[0] = 0.05 * rng.random(n)
+    heap[1] = 0.01 * rng.random(n) + 1e-3
+    heap[2] = 1e-3 * rng.random(n)
+    jacobians = []
+    for state in (empty, heap):
+        out = np.zeros((2 * b + 1, nf * n))
+        band(np.ascontiguousarray(state), 0.0, params, b, out, kl, ku)
+        jacobians.append(out)
+    row = (np.arange(2 * b + 1)[:, None] - b) + np.arange(nf * n)[None, :]  # out[b + i - j, j] is row i
+    energy_rows = (row % nf != 0) & (row >= 0) & (row < nf * n)
+    change = np.abs(jacobians[0] - jacobians[1])[energy_rows].max()
+    assert change < 1e-3 * np.abs(jacobians[1][energy_rows]).max()

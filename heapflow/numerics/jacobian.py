@@ -8,7 +8,8 @@ The loop runs in numba, so a Jacobian of the default scene takes about a
 millisecond instead of scipy's ``num_jac`` overhead of several.
 
 Column ``j`` is perturbed by ``1e-3 sqrt(eps) max(|y_j|, max|field|)``: the field's
-scale keeps the step meaningful where the value itself is zero (a bare floor), and
+scale keeps the step meaningful where the value itself is zero (a bare floor; a field zero
+everywhere, the empty cell's heights, takes the largest field's scale), and
 the step is far below the usual ``sqrt(eps)`` because a flowing cell's excess slope
 lies inside the flow law's C1 ramp, where a larger step misjudged F' by several
 per cent (at D = 1 m2/s that made BDF 20 times slower than with scipy's ``num_jac``).
@@ -74,6 +75,15 @@ def band(state, t, params, b, out, kl, ku):  # pragma: no cover - compiled
         for c in range(n):
             big = max(big, abs(state[k, c]))
         scale[k] = big
+    # a field that is zero everywhere (the empty cell's heights at t = 0) takes the largest field's scale
+    # (all three are lengths, m): with its own, 0, the step underflowed to 1e-30 STEP, which rounding
+    # swallowed, and the energy rows' dependence on the heights came out 0 instead of v r / dx
+    largest = 0.0
+    for k in range(nf):
+        largest = max(largest, scale[k])
+    for k in range(nf):
+        if scale[k] == 0.0:
+            scale[k] = largest
     colours = min(kl + ku + 1, m)  # columns this far apart share no row
     steps = np.empty(m)
     for col in range(colours):
