@@ -262,7 +262,7 @@ def _height_rows(model: HeapModel, state: np.ndarray) -> tuple[np.ndarray, np.nd
     """(analytic, central differences): the height rows of d(rate)/d(state) in the interleaved ordering,
     the first from the Jacobian the stepper uses, the second from the numpy right-hand side."""
     from heapflow.numerics import bdf2
-    from heapflow.numerics.jacobian import HALF_BAND, band, band_limits
+    from heapflow.numerics.jacobian import HALF_BAND, band
 
     nf, n = state.shape
     m = nf * n
