@@ -45,7 +45,7 @@ from ..numerics.bdf2 import OK, integrate, new_counts, new_loop_state, workspace
 from ..numerics.critical_state import discrete_steady_state, unsupported
 from ..numerics.fixed_point import FixedPoint, co_moving_jacobian, leading_eigenvalues, solve_translating
 from ..numerics.jacobian import HALF_BAND, band_limits
-from ..numerics.norms import NORMS
+from ..numerics.norms import norm_code
 from ..scene import OutputSize, SceneError, check_resources
 
 if TYPE_CHECKING:
@@ -272,7 +272,7 @@ def _settled(scene: Scene, model: HeapModel, band: Band, speed: float) -> tuple[
             counts,
             float(model.source_flux),
             float(model.domain.dx),
-            NORMS[numerics.error_norm],
+            norm_code(numerics.error_norm),
         )
         if status != OK:
             break

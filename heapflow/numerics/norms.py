@@ -26,12 +26,19 @@ import math
 
 from ..model.jit import jit
 
-__all__ = ["NORMS", "RMS", "VOLUME", "scaled_max", "scaled_norm", "scaled_rms", "scaled_volume"]
+__all__ = ["NORMS", "RMS", "VOLUME", "norm_code", "scaled_max", "scaled_norm", "scaled_rms", "scaled_volume"]
 
 #: The codes of the norms in the compiled loops.
 RMS, VOLUME = 0, 1
 #: ``numerics.error_norm``'s values and their codes.
 NORMS = {"rms": RMS, "volume": VOLUME}
+
+
+def norm_code(error_norm: str) -> int:
+    """The compiled loops' code of the norm named ``error_norm``; a ValueError naming the choices else."""
+    if error_norm not in NORMS:
+        raise ValueError(f"error_norm: got {error_norm!r}; allowed: one of {', '.join(map(repr, NORMS))}")
+    return NORMS[error_norm]
 
 
 @jit

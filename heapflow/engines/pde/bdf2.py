@@ -12,7 +12,7 @@ from pde.solvers.base import SolverBase
 from ...numerics.bdf2 import COUNTERS, MAX_STEPS, OK, STATUS, integrate, new_counts, new_loop_state, workspace
 from ...numerics.errors import StepperError, step_budget_exceeded
 from ...numerics.jacobian import HALF_BAND, band_limits
-from ...numerics.norms import NORMS
+from ...numerics.norms import norm_code
 
 __all__ = ["CHUNK_STEPS", "BDF2Solver"]
 
@@ -57,9 +57,8 @@ class BDF2Solver(SolverBase):
         if not hasattr(pde, "model"):
             raise TypeError("bdf2 integrates heapflow's HeapPDE only (it needs the model's kernels)")
         self.rtol, self.atol = float(rtol), float(atol)
-        if error_norm not in NORMS:
-            raise ValueError(f"error_norm: got {error_norm!r}; allowed: one of {', '.join(map(repr, NORMS))}")
         self.error_norm = error_norm
+        self._norm = norm_code(error_norm)
         self.first_step = float(first_step)
         self.max_steps = max_steps
         #: The outflow over the computed domain's open edge integrated from the start (m2).
@@ -134,7 +133,7 @@ class BDF2Solver(SolverBase):
                     counters,
                     inflow,
                     dx,
-                    NORMS[self.error_norm],
+                    self._norm,
                 )
                 if not (status == MAX_STEPS and budget < max_steps):
                     break

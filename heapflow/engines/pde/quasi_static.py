@@ -30,7 +30,7 @@ from ...numerics.critical_state import (
     unsupported,
 )
 from ...numerics.errors import StepperError, step_budget_exceeded
-from ...numerics.norms import NORMS
+from ...numerics.norms import norm_code
 
 __all__ = ["CHUNK_STEPS", "QuasiStaticSolver"]
 
@@ -72,9 +72,8 @@ class QuasiStaticSolver(SolverBase):
         if key:
             raise ValueError(f"{key}: {why}")
         self.rtol, self.atol = float(rtol), float(atol)
-        if error_norm not in NORMS:
-            raise ValueError(f"error_norm: got {error_norm!r}; allowed: one of {', '.join(map(repr, NORMS))}")
         self.error_norm = error_norm
+        self._norm = norm_code(error_norm)
         self.max_step, self.first_step = float(max_step), float(first_step)
         self.max_steps = max_steps
 
@@ -107,7 +106,7 @@ class QuasiStaticSolver(SolverBase):
                     budget,
                     loop,
                     counters,
-                    NORMS[self.error_norm],
+                    self._norm,
                 )
                 if not (status == MAX_STEPS and budget < max_steps):
                     break
