@@ -111,7 +111,6 @@ LOOP_STATE = np.dtype(
         ("tau", np.float64),  # the next step to try
         ("h_prev", np.float64),  # the last accepted step
         ("h_prev2", np.float64),  # the one before
-        ("step_factor_lu", np.float64),  # the factors in the workspace are those of I - step_factor_lu J (<= 0: none)
         ("history", np.int64),  # accepted steps behind the state, at most 2 (BDF2 from 2 on)
         ("fresh", np.bool_),  # the Jacobian was taken at the present step's start
         ("started", np.bool_),  # False: start afresh from the state handed in, at t, trying tau first
@@ -168,7 +167,7 @@ class Workspace(NamedTuple):
     y2: np.ndarray  # and the one before that (at t - h_prev - h_prev2)
     fy: np.ndarray  # the rates at y
     jac: np.ndarray  # the banded Jacobian, jac[b + i - j, j] (numerics.jacobian.band)
-    ab: np.ndarray  # the banded LU factors of I - step_factor_lu J (numerics.banded)
+    ab: np.ndarray  # the banded LU factors of I - step_factor J, for the step attempt under way (numerics.banded)
     ipiv: np.ndarray  # their pivots
     work: np.ndarray  # a state in the model's layout (nf, n)
     base: np.ndarray  # the formula's known part: z - base = step_factor f(t + h, z)
@@ -334,7 +333,7 @@ def newton(params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts,
     when Newton contracts slowly the Jacobian's height rows are taken anew at the iterate
     (analytically, :func:`heapflow.model.compiled.height_jacobian`: the flow law's switches are
     there) and, if it is slow again, the whole Jacobian; each is refactorised
-    (``loop.step_factor_lu``, ``loop.fresh`` follow).  The corrections are measured by
+    (``loop.fresh`` follows).  The corrections are measured by
     :func:`correction_norm` in the error norm ``norm``, the residual in the RMS norm.  On convergence
     ``ws.z`` holds the solution and ``ws.fz`` its rates.  ``not_finite``: the last update was NaN or Inf.
     """
@@ -429,7 +428,6 @@ def newton(params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts,
                 heights_next = True
             factor_shifted(ws.jac, b, step_factor, ws.ab, kl, ku, ws.ipiv)
             counts.factorisations += 1
-            loop.step_factor_lu = step_factor
             loop.fresh = False
             dprev = -1.0
     return False, NEWTON_ITERATIONS, False
@@ -588,7 +586,6 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
         loop.drained2 = loop.drained
         loop.h_prev = 0.0
         loop.h_prev2 = 0.0
-        loop.step_factor_lu = -1.0
         loop.history = 0
         loop.fresh = True
         loop.started = True
@@ -614,7 +611,6 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
         counts.height_jacobians += 1
         factor_shifted(ws.jac, b, step_factor, ws.ab, kl, ku, ws.ipiv)
         counts.factorisations += 1
-        loop.step_factor_lu = step_factor
         converged, iterations, newton_not_finite = newton(
             params, t + h, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts, norm
         )
@@ -631,7 +627,6 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
                 counts.rhs_evaluations += band(work, t, params, b, ws.jac, kl, ku)
                 counts.jacobians += 1
                 loop.fresh = True
-                loop.step_factor_lu = -1.0
             continue
         if not closed:
             counts.rhs_evaluations += keep_volume(params, t + h, step_factor, ws)
