@@ -107,8 +107,9 @@ def test_quasi_static_step_doubling_difference_is_in_the_chosen_norm(
     v, y, z = sample
     a = z + v
     r = (a - z) / _scale(y, z)
-    volume = critical_state._difference(a, z, y, RTOL, ATOL, norms.VOLUME)
-    rms = critical_state._difference(a, z, y, RTOL, ATOL, norms.RMS)
+    scratch = np.empty_like(a)
+    volume = critical_state._difference(a, z, y, RTOL, ATOL, norms.VOLUME, scratch)
+    rms = critical_state._difference(a, z, y, RTOL, ATOL, norms.RMS, scratch)
     assert volume == pytest.approx(np.mean(np.abs(r)), rel=1e-12)
     assert rms == pytest.approx(np.sqrt(np.mean(r**2)), rel=1e-12)
     assert volume < rms  # a non-uniform difference: Cauchy-Schwarz strictly

@@ -51,7 +51,7 @@ import numpy as np
 
 from ..model.jit import jit
 from ..model.processes import footprint_share, jump_length_at, solve_jump_balance
-from .norms import VOLUME
+from .norms import scaled_norm
 
 if TYPE_CHECKING:
     from numpy.typing import NDArray
@@ -415,13 +415,12 @@ def _rms(a, b, h0, rtol, atol):  # pragma: no cover - compiled
 
 
 @jit
-def _difference(a, b, h0, rtol, atol, norm):  # pragma: no cover - compiled
-    """``a - b`` in the error norm ``norm`` (:mod:`heapflow.numerics.norms`) of ``atol + rtol max(|h0|, |b|)``."""
-    total = 0.0
+def _difference(a, b, h0, rtol, atol, norm, out):  # pragma: no cover - compiled
+    """``a - b`` (written into ``out``) in the error norm ``norm`` (:mod:`heapflow.numerics.norms`) of
+    ``atol + rtol max(|h0|, |b|)``."""
     for i in range(a.size):
-        sc = atol + rtol * max(abs(h0[i]), abs(b[i]))
-        total += abs(a[i] - b[i]) / sc if norm == VOLUME else ((a[i] - b[i]) / sc) ** 2
-    return total / a.size if norm == VOLUME else math.sqrt(total / a.size)
+        out[i] = a[i] - b[i]
+    return scaled_norm(out, h0, b, rtol, atol, norm)
 
 
 @jit
@@ -466,7 +465,7 @@ def advance(state, t_end, p, rtol, atol, max_step, max_steps, loop, counts, norm
             counts[2] += 1
             tau = 0.25 * step
             continue
-        err = _difference(big, full, h, rtol, atol, norm)
+        err = _difference(big, full, h, rtol, atol, norm, guess)  # guess is set anew before the next step
         if err <= 1.0:
             for i in range(n):
                 rate[i] = (full[i] - h[i]) / step
