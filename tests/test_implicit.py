@@ -150,7 +150,9 @@ def test_newton_returns_converged_and_iterations() -> None:
     band(state, 0.0, params, b, ws.jac, kl, ku)
     assert bdf2.predict(h, 0.0, 0.0, 0, ws) == h  # backward Euler: step_factor = h, the predictor explicit Euler
     factor_shifted(ws.jac, b, h, ws.ab, kl, ku, ws.ipiv)
-    converged, iterations, not_finite = bdf2.newton(params, h, h, ws, kl, ku, 1e-6, 1e-9, True, loop[0], counts[0], 1)
+    converged, iterations, not_finite = bdf2.newton(
+        params, h, h, ws, kl, ku, 1e-6, 1e-9, True, loop[0], counts[0], 1, model.affine_energy_and_closure
+    )
     assert converged and not not_finite and 1 <= iterations <= 3
     assert counts["rhs_evaluations"][0] >= iterations
     z = np.empty((nf, n))
@@ -177,7 +179,9 @@ kl, ku = band_limits(model)
 ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
 loop, counts = bdf2.new_loop_state(0.0, 1e-6), bdf2.new_counts()
 params = model.compiled_params()
-status = bdf2.integrate(state, 5.0, params, 1e-6, 1e-9, 10**9, True, kl, ku, ws, loop, counts, 0.0, 1.0, 1)
+status = bdf2.integrate(
+    state, 5.0, params, 1e-6, 1e-9, 10**9, True, kl, ku, ws, loop, counts, 0.0, 1.0, 1, model.affine_energy_and_closure
+)
 np.savez(sys.argv[1], state=state, counts=counts.view(np.int64), status=status)
 """
 
@@ -377,3 +381,39 @@ def test_the_jacobian_of_the_empty_cell_has_the_energy_rows_dependence_on_the_he
     energy_rows = (row % nf != 0) & (row >= 0) & (row < nf * n)
     change = np.abs(jacobians[0] - jacobians[1])[energy_rows].max()
     assert change < 1e-3 * np.abs(jacobians[1][energy_rows]).max()
+
+
+def test_constant_energy_rows_need_no_differenced_jacobian() -> None:
+    """glass-beads (constant jump law, tracking funnel: ``affine_energy_and_closure``) while its heap fills is
+    Newton-bound: with the energy and closure rows taken anew by differences, as for a nonlinear jump law,
+    Newton's slow iterations and its failures take whole Jacobians; kept constant, the loop takes one, at the
+    start, and the height rows (analytic) at the iterate instead.  Both solve the same steps to Newton's
+    tolerance, so the heights at t = 60 s agree to the local error control: each run's mean error is below
+    rtol of the mean height (test_the_transient_error_follows_the_tolerance), so their difference is below
+    2 rtol (measured 0.18 rtol; 1 432 steps either way, 636 Jacobians and 19 072 rate evaluations against 1 and
+    11 124)."""
+    from heapflow.numerics import bdf2
+    from heapflow.numerics.jacobian import HALF_BAND, band_limits
+
+    model = HeapModel.from_scene(load_scene("glass-beads", {"numerics.nx": 64}))
+    assert model.affine_energy_and_closure
+    params = model.compiled_params()
+    kl, ku = band_limits(model)
+    w, dx = float(model.source_flux), float(model.domain.dx)
+    rtol, atol = 1e-6, 1e-9
+    finals, counted = {}, {}
+    for constant in (False, True):
+        state = model.initial_state()
+        nf, n = state.shape
+        ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
+        loop, counts = bdf2.new_loop_state(0.0, 1e-6), bdf2.new_counts()
+        status = bdf2.integrate(
+            state, 60.0, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx, 1, constant
+        )
+        assert status == bdf2.OK
+        finals[constant], counted[constant] = state[0].copy(), {k: int(counts[k][0]) for k in bdf2.COUNTERS}
+    assert counted[True]["jacobians"] == 1
+    assert counted[False]["jacobians"] > 10 * counted[True]["jacobians"]  # the case needed them before
+    assert counted[True]["rhs_evaluations"] < counted[False]["rhs_evaluations"]
+    difference = np.mean(np.abs(finals[True] - finals[False])) / np.mean(finals[False])
+    assert difference < 2 * rtol

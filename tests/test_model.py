@@ -509,3 +509,39 @@ def test_landing_zone_march_is_the_zero_of_its_rate(case: str) -> None:
     e = model.energy.steady_march(s, e_in, dx)
     rate = model.energy.rate(e, s, e_in, dx)
     assert np.max(np.abs(rate)) < 1e-12 * model.energy.grain_speed / model.energy.jump_length * e_in
+
+
+@pytest.mark.parametrize("case", list(VARIANTS))
+def test_each_process_says_truly_whether_its_rates_are_affine(case: str) -> None:
+    """``HeapModel.affine_energy_and_closure`` (each process's ``affine_in_state``) is what lets bdf2 keep the
+    energy and closure rows of its Jacobian for the whole run, so it must be true exactly when those rates are
+    affine in the state.  Along a segment between two random states (the source cell below the funnel, as in a
+    run) the second difference ``f(a) + f(b) - 2 f((a + b)/2)`` of the compiled energy and closure rates is
+    then rounding alone: each rate is a sum of a few terms, each below ``S = v / min(delta, dx) (max|e, g| + Z0 +
+    delta max|s| + Gamma u)``, so four evaluations round to a few ``eps S`` (measured at most 0.3 eps S); the
+    bound is 16 eps S.  The energy jump law (``delta(e)``) is nonlinear: measured 1.6e12 to 1.9e13 eps S, so
+    anything above 1e6 eps S says so."""
+    from heapflow.model.compiled import evolution_rate
+
+    model = model_of(case)
+    params = model.compiled_params()
+    a, b = random_state(model, 1), random_state(model, 2)
+    a[0, 0] = b[0, 0] = 0.0  # the source cell below a fixed funnel (e_in = Z0 - h_0 has its kink above)
+    second = (
+        evolution_rate(a, 0.0, params) + evolution_rate(b, 0.0, params) - 2 * evolution_rate(0.5 * (a + b), 0.0, params)
+    )
+    delta, dx = model.energy.jump_length, model.domain.dx
+    slope = np.abs(np.diff(np.stack([a[0], b[0]]), axis=1)).max() / dx
+    scale = (model.energy.grain_speed / min(delta, dx)) * (
+        np.abs(np.stack([a[1:], b[1:]])).max()
+        + model.inflow.drop_height
+        + delta * slope
+        + model.closure.gamma * model.closure.trap_energy
+    )
+    ratio = np.abs(second[1:]).max() / (np.finfo(float).eps * scale)
+    if model.affine_energy_and_closure:
+        assert ratio <= 16
+    else:
+        assert ratio > 1e6
+    # the height rows hold the flow law's switches: never affine, and bdf2 takes them anew at every attempt
+    assert np.abs(second[0]).max() > 1e6 * np.finfo(float).eps * np.abs(evolution_rate(a, 0.0, params)[0]).max()

@@ -224,10 +224,11 @@ def open_loop() -> dict:
     ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
     loop, counts = bdf2.new_loop_state(0.0, 1e-6), bdf2.new_counts()
     w, dx = float(model.source_flux), float(model.domain.dx)
+    constant = model.affine_energy_and_closure  # as the engine passes it
     heights, drained = [state[0].copy()], [0.0]
     for t_end in SNAPSHOTS:
         status = bdf2.integrate(
-            state, float(t_end), params, 1e-6, 1e-9, 10**6, False, kl, ku, ws, loop, counts, w, dx, norms.RMS
+            state, float(t_end), params, 1e-6, 1e-9, 10**6, False, kl, ku, ws, loop, counts, w, dx, norms.RMS, constant
         )
         assert status == bdf2.OK
         heights.append(state[0].copy())
@@ -809,6 +810,9 @@ def watched_loop() -> dict:
     nf, n = model.initial_state().shape
     kl, ku = band_limits(model)
     w, dx = float(model.source_flux), float(model.domain.dx)
+    # the path of a nonlinear jump law (whole Jacobians in Newton's slow iterations), which every counter counts;
+    # the constant rows' path: tests/test_implicit.py::test_constant_energy_rows_need_no_differenced_jacobian
+    constant = False
     rtol, atol, t_end = 1e-3, 1e-6, 10.0
     ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
     context: dict = {}
@@ -865,12 +869,18 @@ def watched_loop() -> dict:
         ):
             patch.setattr(bdf2, name, spy)
         integrate = getattr(bdf2.integrate, "py_func", bdf2.integrate)
-        assert integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx, 1) == bdf2.OK
+        assert (
+            integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx, 1, constant)
+            == bdf2.OK
+        )
     watched = {name: int(counts[name][0]) for name in bdf2.COUNTERS}
     state = model.initial_state()
     ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
     loop, counts = bdf2.new_loop_state(0.0, 1e-6), bdf2.new_counts()
-    assert bdf2.integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx, 1) == bdf2.OK
+    assert (
+        bdf2.integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx, 1, constant)
+        == bdf2.OK
+    )
     return {
         "kl": kl,
         "ku": ku,
@@ -1078,6 +1088,7 @@ def rejecting_loop() -> dict:
     nf, n = model.initial_state().shape
     kl, ku = band_limits(model)
     w, dx = float(model.source_flux), float(model.domain.dx)
+    constant = model.affine_energy_and_closure  # as the engine passes it
     rtol, atol, t_end, first_step = 1e-3, 1e-6, 2.0, 0.3
     ws = bdf2.workspace(nf, n, min(HALF_BAND, nf * n - 1), kl, ku)
     compiled = {name: getattr(bdf2, name) for name in ("newton", "predict", "local_error")}
@@ -1122,7 +1133,9 @@ def rejecting_loop() -> dict:
         for name, spy in (("newton", newton), ("predict", predict), ("local_error", local_error)):
             patch.setattr(bdf2, name, spy)
         integrate = getattr(bdf2.integrate, "py_func", bdf2.integrate)
-        status = integrate(state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx, norms.RMS)
+        status = integrate(
+            state, t_end, params, rtol, atol, 10**6, True, kl, ku, ws, loop, counts, w, dx, norms.RMS, constant
+        )
         assert status == bdf2.OK
     return {
         "tried": np.array(tried),

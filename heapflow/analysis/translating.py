@@ -273,6 +273,7 @@ def _settled(scene: Scene, model: HeapModel, band: Band, speed: float) -> tuple[
             float(model.source_flux),
             float(model.domain.dx),
             norm_code(numerics.error_norm),
+            model.affine_energy_and_closure,
         )
         if status != OK:
             break

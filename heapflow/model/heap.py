@@ -149,6 +149,15 @@ class HeapModel:
         return tuple(p.name for p in self.processes)
 
     @property
+    def affine_energy_and_closure(self) -> bool:
+        """Whether the energy and closure rates (with the inflow energy they start from) are affine in the
+        state ``(h, e, g)``: then their rows of the Jacobian are the same at every state, and an implicit
+        solver needs only the height rows anew (the flow law's switches are there).  Each process says
+        so of itself (``affine_in_state``); tests/test_model.py checks every composition against the
+        differenced Jacobian at random states."""
+        return bool(self.energy.affine_in_state and self.closure.affine_in_state and self.inflow.affine_in_state)
+
+    @property
     def source_flux(self) -> float:
         """Area flux into the computed domain (m2/s): W, or W/2 for the mirrored half."""
         return self.source.flux

@@ -313,6 +313,9 @@ class EnergyRelaxation:
     jump_length: float
     grain_speed: float
     name: ClassVar[str] = "energy_relaxation"
+    #: its rate is affine in the state (h through the face slopes, e, g): its Jacobian rows are the same at
+    #: every state (:attr:`heapflow.model.HeapModel.affine_energy_and_closure`)
+    affine_in_state: ClassVar[bool] = True
 
     @property
     def params(self) -> EnergyRelaxationParams:
@@ -355,6 +358,9 @@ class SlopeClosure:
     jump_length: float
     grain_speed: float
     name: ClassVar[str] = "slope_closure"
+    #: its rate is affine in the state (h through the face slopes, e, g): its Jacobian rows are the same at
+    #: every state (:attr:`heapflow.model.HeapModel.affine_energy_and_closure`)
+    affine_in_state: ClassVar[bool] = True
 
     @property
     def params(self) -> SlopeClosureParams:
@@ -466,6 +472,12 @@ class EnergyJumpRelaxation:
     name: ClassVar[str] = "energy_relaxation_energy_jumps"
 
     @property
+    def affine_in_state(self) -> bool:
+        """Whether its rate is affine in the state: only with a constant jump length (``jump_growth = 0``);
+        ``delta(e)`` makes it nonlinear in e."""
+        return self.jump_growth == 0.0
+
+    @property
     def params(self) -> EnergyJumpRelaxationParams:
         return EnergyJumpRelaxationParams(
             float(self.restitution), float(self.jump_length), float(self.grain_speed), float(self.jump_growth)
@@ -517,6 +529,12 @@ class EnergyJumpClosure:
     grain_speed: float
     jump_growth: float
     name: ClassVar[str] = "slope_closure_energy_jumps"
+
+    @property
+    def affine_in_state(self) -> bool:
+        """Whether its rate is affine in the state: only with a constant jump length (``jump_growth = 0``);
+        ``delta(e)`` makes it nonlinear in e."""
+        return self.jump_growth == 0.0
 
     @property
     def params(self) -> EnergyJumpClosureParams:
@@ -618,6 +636,12 @@ class LandingZoneRelaxation:
     jump_growth: float
     radius: float
     name: ClassVar[str] = "energy_relaxation_landing_zone"
+
+    @property
+    def affine_in_state(self) -> bool:
+        """Whether its rate is affine in the state: only with a constant jump length (``jump_growth = 0``);
+        ``delta(e)`` makes it nonlinear in e."""
+        return self.jump_growth == 0.0
 
     @property
     def params(self) -> LandingZoneRelaxationParams:
@@ -826,6 +850,8 @@ class TrackingFunnel:
 
     drop_height: float
     name: ClassVar[str] = "tracking_funnel"
+    #: ``e_in = Z0`` is a constant: affine in the state
+    affine_in_state: ClassVar[bool] = True
 
     @property
     def params(self) -> TrackingFunnelParams:
@@ -845,6 +871,10 @@ class FixedFunnel:
 
     drop_height: float
     name: ClassVar[str] = "fixed_funnel"
+    #: ``e_in = Z0 - h_0`` is affine while the heap is below the funnel, which is the whole run (the run stops
+    #: where the heap reaches it, docs/stability.md "Other properties"; and a Newton failure takes a whole
+    #: new Jacobian anyway)
+    affine_in_state: ClassVar[bool] = True
 
     @property
     def params(self) -> FixedFunnelParams:

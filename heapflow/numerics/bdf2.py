@@ -324,7 +324,9 @@ def predict(h, h1, h2, history, ws):  # pragma: no cover - compiled
 
 
 @jit
-def newton(params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts, norm):  # pragma: no cover - compiled
+def newton(
+    params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts, norm, constant_rows
+):  # pragma: no cover - compiled
     """Solve ``R(z) = z - base - step_factor f(t, z) = 0`` from the predictor: ``(converged, iterations, not_finite)``.
 
     Damped Newton on the factors of ``I - step_factor J`` in ``ws``: from ``z = ws.zp`` each update
@@ -333,7 +335,9 @@ def newton(params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts,
     when Newton contracts slowly the Jacobian's height rows are taken anew at the iterate
     (analytically, :func:`heapflow.model.compiled.height_jacobian`: the flow law's switches are
     there) and, if it is slow again, the whole Jacobian; each is refactorised
-    (``loop.fresh`` follows).  The corrections are measured by
+    (``loop.fresh`` follows).  ``constant_rows``: the energy and closure rows do not change with the state
+    (:attr:`heapflow.model.HeapModel.affine_energy_and_closure`), so the height rows at the iterate make
+    the whole Jacobian there, and no differences are taken.  The corrections are measured by
     :func:`correction_norm` in the error norm ``norm``, the residual in the RMS norm.  On convergence
     ``ws.z`` holds the solution and ``ws.fz`` its rates.  ``not_finite``: the last update was NaN or Inf.
     """
@@ -414,12 +418,14 @@ def newton(params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts,
                 counts.newton_stalled += 1
                 return False, iteration, False
             deinterleave(z, work)
-            if heights_next:
+            if heights_next or constant_rows:
                 # the height rows at the present iterate (one pass, no differences): where a face
-                # switched between frozen and flowing since the Jacobian was taken, that is what changed
+                # switched between frozen and flowing since the Jacobian was taken, that is what changed;
+                # with constant energy and closure rows that is the whole Jacobian at z
                 height_jacobian(work, params, b, ws.jac, kl, ku)
                 counts.height_jacobians += 1
                 heights_next = False
+                at_iterate = constant_rows
             else:
                 # a new Jacobian at the present iterate
                 counts.rhs_evaluations += band(work, t, params, b, ws.jac, kl, ku)
@@ -553,7 +559,24 @@ def drained_next(h, h1, history, loop, step_factor, rate):  # pragma: no cover -
 
 
 @jit
-def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, loop_state, counters, inflow, dx, norm):
+def integrate(
+    state,
+    t_end,
+    params,
+    rtol,
+    atol,
+    max_steps,
+    closed,
+    kl,
+    ku,
+    ws,
+    loop_state,
+    counters,
+    inflow,
+    dx,
+    norm,
+    constant_rows,
+):
     """Step until ``t >= t_end``; write the state at ``t_end`` into ``state``; a code of :data:`STATUS`.
 
     ``params`` is the model's :class:`heapflow.model.compiled.ModelParams`, ``ws`` the
@@ -565,7 +588,8 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
     An open cell (``closed`` False) also integrates its outflow (:func:`edge_outflow`, with the
     source's area flux ``inflow`` and the cell size ``dx``) by the same formula
     (:func:`drained_next`): ``loop_state.drained_out`` is its value at ``t_end``.  ``norm``: the error
-    norm's code (:data:`heapflow.numerics.norms.NORMS`).
+    norm's code (:data:`heapflow.numerics.norms.NORMS`).  ``constant_rows``: the energy and closure rows of
+    the Jacobian are the same at every state (:func:`newton`; a failed step then takes no new differences).
     """
     loop = loop_state[0]
     counts = counters[0]
@@ -612,7 +636,7 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
         factor_shifted(ws.jac, b, step_factor, ws.ab, kl, ku, ws.ipiv)
         counts.factorisations += 1
         converged, iterations, newton_not_finite = newton(
-            params, t + h, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts, norm
+            params, t + h, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts, norm, constant_rows
         )
         counts.newton_iterations += iterations
         if converged:
@@ -622,7 +646,9 @@ def integrate(state, t_end, params, rtol, atol, max_steps, closed, kl, ku, ws, l
                 not_finite = True
             counts.newton_failures += 1
             tau = 0.25 * h
-            if not loop.fresh:
+            # a whole Jacobian at the step's start (the next attempt takes the height rows at its predictor,
+            # so with constant energy and closure rows there is nothing more to take)
+            if not loop.fresh and not constant_rows:
                 deinterleave(y, work)
                 counts.rhs_evaluations += band(work, t, params, b, ws.jac, kl, ku)
                 counts.jacobians += 1
