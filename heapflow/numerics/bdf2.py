@@ -19,7 +19,9 @@ loop (:func:`integrate`), derived in docs/model.md ("Time stepping"):
   above the diagonal in the interleaved ordering ``(h_c, e_c, g_c)``); every step attempt takes
   the height rows anew at its predictor, analytically
   (:func:`heapflow.model.compiled.height_jacobian`, one pass: the flow law's switches live
-  there) and factorises, while the energy and closure rows (smooth) are kept while Newton contracts;
+  there) and factorises, while the energy and closure rows (smooth) are kept while Newton contracts,
+  and for the whole run where their rates are affine in the state
+  (:attr:`heapflow.model.HeapModel.affine_energy_and_closure`: the constant jump law);
 * an Armijo line search on the scaled residual, so that Newton survives the switches,
   and when it contracts slowly the height rows at the iterate, then a whole new Jacobian
   there; where the search finds no
