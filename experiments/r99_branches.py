@@ -36,7 +36,7 @@ from heapflow.numerics.jacobian import HALF_BAND, band_limits, make_jacobian
 from heapflow.numerics.norms import norm_code
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _docs import write_between_markers
+from _docs import measured_at, write_between_markers
 
 DOC = Path(__file__).parent.parent / "docs" / "stability.md"
 BEGIN, END = "<!-- r99_branches begin -->", "<!-- r99_branches end -->"
@@ -185,10 +185,10 @@ def main() -> None:
     for label, extra in compared:
         lines.append(branch(label, extra))
         print(lines[-1], flush=True)
-    stamp = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
     text = "\n".join(
         [
-            f"`python experiments/r99_branches.py`, {stamp}: lead-beads, restitution 0.99, nx 200, the default solver; "
+            f"`python experiments/r99_branches.py` at {measured_at()}: lead-beads, restitution 0.99, nx 200, "
+            "the default solver; "
             "one run each on a shared 2-core machine (the walls indicative, the steps exact).",
             "",
             *rows,

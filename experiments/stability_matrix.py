@@ -32,7 +32,7 @@ import numpy as np
 from heapflow import RunError, SceneError, load_scene, open_output, run
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _docs import write_between_markers
+from _docs import measured_at, write_between_markers
 
 DOC = Path(__file__).resolve().parent.parent / "docs" / "stability.md"
 
@@ -132,7 +132,8 @@ def main() -> None:
     run_case({"numerics.nx": 20, "numerics.t_end": 1.0, **extra}, Path(tempfile.mkdtemp()))  # compile first
     command = " ".join(["python experiments/stability_matrix.py", *sys.argv[1:]])
     lines = [
-        f"Measured with `{command}` (wall times from one run on a 2-core machine shared with other jobs: indicative).",
+        f"Measured with `{command}` at {measured_at()} "
+        "(wall times from one run on a 2-core machine shared with other jobs: indicative).",
         "",
         "| case | outcome | t reached (s) | wall (s) | mass balance | speed / (W/width) - 1 | steady shape vs analytic "
         "| what it said |",
