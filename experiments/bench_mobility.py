@@ -7,7 +7,10 @@ or the quasi-static limit where D agrees with it: heapflow.engines.pde.solvers.a
 wall time to the default scene's, the steady shape's deviation from the closed form (deviation_from_analytic)
 and from the scene's own finite-mobility profile (deviation_from_finite_mobility).  A shared machine: the walls
 are indicative; each wall is the median of ``--repeat`` runs (3: one run of ~0.3 s varies by 20 % with the
-machine's load, as much as the ratios' distance from 1), and every run's wall is shown.
+machine's load, as much as the ratios' distance from 1), and every run's wall is shown.  The default scene runs
+interleaved with each row (default, row, default, row, ...), and a row's ratio is its median over the median
+of the default's runs beside it, so that a machine whose speed drifts over the minutes of the series (seen
+on 2026-12-24: the default 0.21 s at the start, 0.33 s ten minutes later) does not drift the ratios.
 
     python experiments/bench_mobility.py            # print the table
     python experiments/bench_mobility.py --write    # and write it into docs/performance.md
@@ -62,11 +65,22 @@ def short_stop(row: dict[str, Any]) -> str:
     return f"steady, t = {row['t']:.0f} s" if stop.startswith("steady") else stop[:60]
 
 
-def median_case(overrides: dict[str, Any], repeat: int) -> dict[str, Any]:
-    """``repeat`` runs of :func:`one_case`: the last run's results, the median wall and every wall."""
-    rows = [one_case(overrides) for _ in range(repeat)]
+def median_case(overrides: dict[str, Any], repeat: int, beside: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``repeat`` runs of :func:`one_case`: the last run's results, the median wall and every wall.
+
+    With ``beside``, a run of that case goes before each run of ``overrides`` (interleaved), and its median
+    wall is returned as ``"beside"``: the reference measured under the same load as the row.
+    """
+    rows, refs = [], []
+    for _ in range(repeat):
+        if beside is not None:
+            refs.append(one_case(beside)["wall"])
+        rows.append(one_case(overrides))
     walls = [r["wall"] for r in rows]
-    return {**rows[-1], "wall": statistics.median(walls), "walls": walls}
+    out = {**rows[-1], "wall": statistics.median(walls), "walls": walls}
+    if refs:
+        out["beside"] = statistics.median(refs)
+    return out
 
 
 def main() -> None:
@@ -83,22 +97,23 @@ def main() -> None:
     shown = " ".join(f"{w:.2f}" for w in default["walls"])
     lines = [
         f"Warm, one process (python experiments/bench_mobility.py --nx {args.nx} --repeat {args.repeat}); "
-        f'lead-beads, nx = {args.nx}, `numerics.solver = "auto"`; each wall the median of {args.repeat} runs; '
-        "a shared 2-core machine, so the walls are indicative.",
+        f'lead-beads, nx = {args.nx}, `numerics.solver = "auto"`; each wall the median of {args.repeat} runs, '
+        "each row's ratio to the default scene's runs interleaved with it; a shared 2-core machine, so the walls "
+        "are indicative.",
         "",
         f"the default scene (D = 1e-2): {default['wall']:.2f} s (runs: {shown}), {default['solver']}, "
         f"{default['stop']}",
         "",
-        "| D (m2/s) | auto picked | wall (s) | all walls (s) | / default scene's | deviation from closed form "
-        "| from finite-D profile | stop |",
-        "| ---: | --- | ---: | ---: | ---: | ---: | ---: | --- |",
+        "| D (m2/s) | auto picked | wall (s) | all walls (s) | default scene beside it (s) | / default scene's "
+        "| deviation from closed form | from finite-D profile | stop |",
+        "| ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for mobility in MOBILITIES:
-        row = median_case({**nx, "dynamics.mobility": mobility}, args.repeat)
+        row = median_case({**nx, "dynamics.mobility": mobility}, args.repeat, beside=nx)
         line = (
             f"| {mobility} | {row['solver']} | {row['wall']:.2f} | {' '.join(f'{w:.2f}' for w in row['walls'])} "
-            f"| {row['wall'] / default['wall']:.2f} | {row['analytic']:.3e} | {row['finite']:.3e} "
-            f"| {short_stop(row)} |"
+            f"| {row['beside']:.2f} | {row['wall'] / row['beside']:.2f} | {row['analytic']:.3e} "
+            f"| {row['finite']:.3e} | {short_stop(row)} |"
         )
         print(line, flush=True)
         lines.append(line)
