@@ -763,7 +763,8 @@ def test_oscillating_fit_reports_a_negative_fitted_wavelength_as_the_positive_on
     image of the fit's own start: the same curve, exact on a hand-written damped cosine, so it stays
     there, 9 points over 0.08 m), and the fit must still report the positive wavelength, the hand profile's
     phase and amplitude, and the same curve.  Error estimate: from an exact start only round-off moves:
-    measured 0 (A, theta_c) to 6.7e-16 (B) relative, as without the mirror; tolerance 2e-15.  On the curve:
+    measured 0 (A, theta_c) to 6.7e-16 (B) relative, as without the mirror; tolerance 2e-15 (the phase's is
+    below).  On the curve:
     the parameters' round-off times their terms (B 2e-3 m x 6.7e-16) plus half an ulp of the 0.03 m heights,
     about 3e-18 m (measured 0 at 8 points, 8.6e-20 m at one); tolerance 1e-17 m.  The mutant
     ``wavelength = ~wavelength`` is a TypeError on a float."""
@@ -787,7 +788,11 @@ def test_oscillating_fit_reports_a_negative_fitted_wavelength_as_the_positive_on
     expected = {"amplitude": 0.03, "theta_c": 0.5, "xi": xi, "wavelength": wavelength, "oscillation_amplitude": 2e-3}
     for name, value in expected.items():
         assert float(fit[name]) == pytest.approx(value, rel=2e-15, abs=0), name
-    assert float(fit["oscillation_phase"]) == pytest.approx(phase, rel=2e-15, abs=0)
+    # the phase is atan2(-s, c) of the linear coefficients c, s (size B): their round-off is that of the
+    # heights, eps max|y| (0.03 m), over B = 2e-3 m, so the phase's is a few eps max|y| / B = 3.3e-15 each
+    # (measured 0 on one machine, 4.2e-15 on another); tolerance 10 eps max|y| / B = 3.3e-14 rad
+    phase_tol = 10 * np.finfo(float).eps * float(np.abs(y).max()) / 2e-3
+    assert float(fit["oscillation_phase"]) == pytest.approx(phase, rel=0, abs=phase_tol)
     np.testing.assert_allclose(fitting.fitted_curve(fit, x), y, rtol=0, atol=1e-17)
 
 

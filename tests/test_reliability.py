@@ -52,11 +52,20 @@ def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> xr.Dataset:
 def test_killed_run_keeps_its_snapshots_and_resumes_to_the_same_state(
     cli, tmp_path: Path, how: signal.Signals, uninterrupted: xr.Dataset
 ) -> None:
-    proc = start_run(tmp_path, *KILLED)
     part = tmp_path / "run.nc.part"
-    wait_for_snapshots(part, 30, proc)
-    os.kill(proc.pid, how)
-    proc.communicate(timeout=60)
+    for _attempt in range(3):
+        proc = start_run(tmp_path, *KILLED)
+        wait_for_snapshots(part, 30, proc)
+        os.kill(proc.pid, how)
+        proc.communicate(timeout=60)
+        # exit status 0: the signal came after the run had finished (the ~600 records after the 30th take
+        # about 1.2 s; a poller starved by two busy workers can miss that, seen once in 2026-12-24's suite).
+        # That run proves nothing about a signal, so it is run again; a signal that lands gives -9 or the
+        # interrupt's status, never 0.
+        if proc.returncode != 0:
+            break
+        (tmp_path / "run.nc").unlink()
+    assert proc.returncode != 0, "the signal found the run finished three times"
     assert not (tmp_path / "run.nc").exists()  # never a half-written file under the final name
     with open_output(part) as cut:  # readable, whatever the signal (a record cut short by SIGKILL is left out)
         kept = cut.sizes["t"]
