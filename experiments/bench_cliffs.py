@@ -10,7 +10,8 @@ case (``--wall-limit``, s: a case over it is a row "over the limit", and the ser
   deviation from the closed form, the grid's error (from the finite-mobility closed form) and its
   observed order in dx;
 * the D series: ``dynamics.mobility`` = 1e-4 ... 1e4 m2/s at nx = 200 on lead-beads, with the ratio
-  of each wall time to the default scene's (issue 13 asks for at most 5).
+  of each wall time to the default scene's run just before it (issue 13 asks for at most 5; the default
+  runs again before each row, so that a drift of the machine's speed does not drift the ratios).
 
 ``--solvers`` picks the solvers (default ``bdf2,persistent-bdf``).  ``--write`` puts the tables into
 docs/performance.md between the bench_cliffs markers (the nx series and the D series each between
@@ -133,20 +134,27 @@ def d_table(solver: str, limit: float) -> list[str]:
     lines = [
         f"lead-beads, nx = 200, {solver}:",
         "",
-        "| D (m2/s) | wall (s) | / default scene's | steps | rejections | Newton failures | Jacobians / step | stop |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+        "| D (m2/s) | wall (s) | default scene beside it (s) | / default scene's | steps | rejections "
+        "| Newton failures | Jacobians / step | stop |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
-    default = one_case("lead-beads", {"numerics.solver": solver}, limit)
+    defaults = []
     for mobility in MOBILITIES:
+        # the default scene just before each row, its ratio's denominator: the machine's speed drifts over
+        # the minutes of a series (2026-12-24: by half), and a ratio should not
+        default = one_case("lead-beads", {"numerics.solver": solver}, limit)
+        defaults.append(default)
         row = one_case("lead-beads", {"numerics.solver": solver, "dynamics.mobility": mobility}, limit)
         over = "> " if row["stop"].startswith("over the limit") else ""  # the limit's ratio: a lower bound
         lines.append(
-            f"| {mobility:g} | {row['wall']:.2f} | {over}{row['wall'] / default['wall']:.1f} | {row.get('steps', '–')} "
+            f"| {mobility:g} | {row['wall']:.2f} | {default['wall']:.2f} | {over}{row['wall'] / default['wall']:.1f} "
+            f"| {row.get('steps', '–')} "
             f"| {row.get('error_rejections', '–')} | {row.get('newton_failures', '–')} "
             f"| {_per_step(row, 'jacobians')} | {_stop(row)} |"
         )
         print(lines[-1], flush=True)
-    return [f"the default scene (D = 1e-2): {default['wall']:.2f} s, {_stop(default)}", "", *lines]
+    walls = " ".join(f"{d['wall']:.2f}" for d in defaults)
+    return [f"the default scene (D = 1e-2), before each row: {walls} s, {_stop(defaults[-1])}", "", *lines]
 
 
 def main() -> None:

@@ -12,6 +12,10 @@ the height of the most active cell moves: in slips (stick-slip, a face switching
 flowing) or smoothly.
 
     python experiments/r99_branches.py [--write]   # about 6 minutes; --write: the tables into docs/stability.md
+    python experiments/r99_branches.py --grid 100,400 [--write]   # the phases' table at other nx (its own markers)
+
+``--grid``: does the expensive branch survive refinement of the grid?  The same perturbations at each nx
+given, their steps in the three phases (no branch comparison).
 
 Counters are exact; walls are from one run on a shared machine.
 """
@@ -40,6 +44,7 @@ from _docs import measured_at, write_between_markers
 
 DOC = Path(__file__).parent.parent / "docs" / "stability.md"
 BEGIN, END = "<!-- r99_branches begin -->", "<!-- r99_branches end -->"
+GRID_BEGIN, GRID_END = "<!-- r99_branches:grid begin -->", "<!-- r99_branches:grid end -->"
 R = 0.99
 #: The phases of the run (s): the crater up to the first, the burial up to the second, the floor after.
 CRATER_END, BURIAL_END = 8000.0, 10900.0
@@ -74,30 +79,32 @@ def _watch() -> None:
     bdf2_engine.BDF2Solver.make_stepper = make_stepper  # type: ignore[method-assign]
 
 
-def _overrides(extra: dict[str, Any]) -> dict[str, Any]:
-    over: dict[str, Any] = {"material.restitution": R, **extra}
+def _overrides(extra: dict[str, Any], nx: int = 200) -> dict[str, Any]:
+    over: dict[str, Any] = {"material.restitution": R, "numerics.nx": nx, **extra}
     if over.get("source.flux", 0) is None:
         over["source.flux"] = load_scene("lead-beads").source.flux * (1 + 1e-12)
     return over
 
 
-def phases() -> list[str]:
+def phases(nx: int = 200) -> list[str]:
+    """A row for each perturbation at ``nx``: its wall, its steps in the three phases and its stop."""
     rows = [
-        "| perturbation | wall (s) | steps | crater (t <= 8000 s) | burial (8000 to 10 900 s) | floor (after) "
-        "| ends at t (s) | stop reason |",
-        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+        f"{'| nx ' if nx != 200 else ''}| perturbation | wall (s) | steps | crater (t <= 8000 s) "
+        "| burial (8000 to 10 900 s) | floor (after) | ends at t (s) | stop reason |",
+        f"{'| ---: ' if nx != 200 else ''}| --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
     ]
     for label, extra in PERTURBATIONS:
         _LOG.clear()
         started = time.perf_counter()
-        ds = run(load_scene("lead-beads", _overrides(extra)), progress=False)
+        ds = run(load_scene("lead-beads", _overrides(extra, nx)), progress=False)
         wall = time.perf_counter() - started
         crater = max(s for t, s in _LOG if t <= CRATER_END)
         burial = max(s for t, s in _LOG if t <= BURIAL_END)
         total = _LOG[-1][1]
         reason = str(ds.attrs.get("stop_reason", "")).split(";")[0]
         rows.append(
-            f"| {label} | {wall:.1f} | {total} | {crater} | {burial - crater} | {total - burial} "
+            f"{f'| {nx} ' if nx != 200 else ''}| {label} | {wall:.1f} | {total} | {crater} | {burial - crater} "
+            f"| {total - burial} "
             f"| {float(ds.t[-1]):.0f} | {reason} |"
         )
         print(rows[-1], flush=True)
@@ -170,9 +177,27 @@ def main() -> None:
     parser.add_argument(
         "--branch", type=int, default=1, help="the perturbation (its row, from 0) compared at t = 9000 s"
     )
+    parser.add_argument("--grid", default="", help="comma-separated nx: only the phases' table at each")
     args = parser.parse_args()
     _watch()
     run(load_scene("lead-beads", {"numerics.nx": 40, "numerics.t_end": 50.0}), progress=False)  # compile
+    if args.grid:
+        grid: list[str] = []
+        for k, nx in enumerate(int(n) for n in args.grid.split(",")):
+            table = phases(nx)
+            grid.extend(table if k == 0 else table[2:])
+        text = "\n".join(
+            [
+                f"`python experiments/r99_branches.py --grid {args.grid}` at {measured_at()}: lead-beads, "
+                "restitution 0.99, the default solver; one run each (the walls indicative, the steps exact).",
+                "",
+                *grid,
+            ]
+        )
+        print(text)
+        if args.write:
+            write_between_markers(DOC, GRID_BEGIN, GRID_END, text)
+        return
     rows = phases()
     compared = [PERTURBATIONS[0], PERTURBATIONS[args.branch]]
     lines = [
