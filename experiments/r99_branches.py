@@ -13,6 +13,7 @@ flowing) or smoothly.
 
     python experiments/r99_branches.py [--write]   # about 6 minutes; --write: the tables into docs/stability.md
     python experiments/r99_branches.py --grid 100,400 [--write]   # the phases' table at other nx (its own markers)
+    python experiments/r99_branches.py --compare-nx 400 [--write]  # the two integrators' comparison there
 
 ``--grid``: does the expensive branch survive refinement of the grid?  The same perturbations at each nx
 given, their steps in the three phases (no branch comparison).
@@ -45,6 +46,7 @@ from _docs import measured_at, write_between_markers
 DOC = Path(__file__).parent.parent / "docs" / "stability.md"
 BEGIN, END = "<!-- r99_branches begin -->", "<!-- r99_branches end -->"
 GRID_BEGIN, GRID_END = "<!-- r99_branches:grid begin -->", "<!-- r99_branches:grid end -->"
+COMPARE_BEGIN, COMPARE_END = "<!-- r99_branches:compare begin -->", "<!-- r99_branches:compare end -->"
 R = 0.99
 #: The phases of the run (s): the crater up to the first, the burial up to the second, the floor after.
 CRATER_END, BURIAL_END = 8000.0, 10900.0
@@ -133,8 +135,8 @@ def _state_at(model: HeapModel, scene: Any, t_stop: float) -> tuple[np.ndarray, 
     return state, advance
 
 
-def branch(label: str, extra: dict[str, Any]) -> str:
-    scene = load_scene("lead-beads", _overrides(extra))
+def branch(label: str, extra: dict[str, Any], nx: int = 200) -> str:
+    scene = load_scene("lead-beads", _overrides(extra, nx))
     model = HeapModel.from_scene(scene)
     state, advance = _state_at(model, scene, BRANCH_T)
     start = state.copy()
@@ -178,6 +180,9 @@ def main() -> None:
         "--branch", type=int, default=1, help="the perturbation (its row, from 0) compared at t = 9000 s"
     )
     parser.add_argument("--grid", default="", help="comma-separated nx: only the phases' table at each")
+    parser.add_argument(
+        "--compare-nx", type=int, default=0, help="only the two integrators' comparison, at this nx (its own markers)"
+    )
     args = parser.parse_args()
     _watch()
     run(load_scene("lead-beads", {"numerics.nx": 40, "numerics.t_end": 50.0}), progress=False)  # compile
@@ -198,7 +203,6 @@ def main() -> None:
         if args.write:
             write_between_markers(DOC, GRID_BEGIN, GRID_END, text)
         return
-    rows = phases()
     compared = [PERTURBATIONS[0], PERTURBATIONS[args.branch]]
     lines = [
         "| from the state at t = 9000 s of | most active cell | its largest departure from a uniform rise (m) "
@@ -207,6 +211,23 @@ def main() -> None:
         "| scipy's rate evaluations |",
         "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]
+    if args.compare_nx:
+        for label, extra in compared:
+            lines.append(branch(label, extra, args.compare_nx))
+            print(lines[-1], flush=True)
+        text = "\n".join(
+            [
+                f"`python experiments/r99_branches.py --compare-nx {args.compare_nx} --branch {args.branch}` at "
+                f"{measured_at()}: lead-beads, restitution 0.99, nx {args.compare_nx}.",
+                "",
+                *lines,
+            ]
+        )
+        print(text)
+        if args.write:
+            write_between_markers(DOC, COMPARE_BEGIN, COMPARE_END, text)
+        return
+    rows = phases()
     for label, extra in compared:
         lines.append(branch(label, extra))
         print(lines[-1], flush=True)
