@@ -336,10 +336,15 @@ def test_every_time_stepper(solver: str, stepper_reference: xr.Dataset) -> None:
     (euler), 5.8e-9 (implicit), 4.9e-10 (adams-bashforth), 4.5e-10 (crank-nicolson); bound 3e-8."""
     scene = load_scene("lead-beads", {**STEPPER_CASE, "numerics.solver": solver})
     ds = run(scene)
-    # mass: each step's rounding moves the volume by up to about eps of it, and these runs take 100 to
-    # 400 steps: eps x 400 = 8.9e-14 (measured 7.7e-14 with py-pde's scipy stepper, 401 right-hand sides;
-    # 1e-15 to 2e-14 for the others); bound 3e-13
-    assert float(ds["mass_balance_error"]) < 3e-13
+    # mass: round-off only.  Each addition into the state rounds each cell by up to eps of the highest
+    # cell, so by up to eps nx of the volume (the heap's volume is at least max h dx); a stepper makes up
+    # to one such addition a right-hand side evaluation (a Newton correction, an explicit stage) and
+    # carries them without cancelling, so the worst case is eps nx R for R evaluations: 1.8e-12 for
+    # py-pde's scipy stepper (R = 401 at nx 20).  Measured 1.4e-16 (bdf2) to 7.4e-13 (scipy), whose
+    # value depends on the numba cache's specialisation of the rates: 7.7e-14, 1.9e-13 and 7.4e-13 with
+    # the same 401 evaluations (2026-12-24; the old bound, eps x 400 steps, failed on the last)
+    evaluations = int(ds.attrs["rhs_evaluations"])
+    assert float(ds["mass_balance_error"]) < np.finfo(float).eps * scene.numerics.nx * evaluations
     h, ref = ds["height"].isel(t=-1).values, stepper_reference["height"].isel(t=-1).values
     fixed_step = solver in ("euler", "adams-bashforth", "implicit", "crank-nicolson")
     relief = np.ptp(ref)
