@@ -153,8 +153,8 @@ class HeapModel:
         """Whether the energy and closure rates (with the inflow energy they start from) are affine in the
         state ``(h, e, g)``: then their rows of the Jacobian are the same at every state, and an implicit
         solver needs only the height rows anew (the flow law's switches are there).  Each process says
-        so of itself (``affine_in_state``); tests/test_model.py checks every composition against the
-        differenced Jacobian at random states."""
+        so of itself (``affine_in_state``); tests/test_model.py checks every composition by the second
+        difference of its compiled rates between random states."""
         return bool(self.energy.affine_in_state and self.closure.affine_in_state and self.inflow.affine_in_state)
 
     @property

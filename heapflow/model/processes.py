@@ -454,8 +454,20 @@ def jump_length(e: ArrayLike, delta0: float, beta: float) -> np.ndarray:
     return delta0 + beta * np.maximum(np.asarray(e, dtype=float), 0.0)
 
 
+class _JumpLengthOfEnergy:
+    """The processes whose jump length ``delta(e) = delta_0 + beta max(e, 0)`` grows with the energy."""
+
+    jump_growth: float
+
+    @property
+    def affine_in_state(self) -> bool:
+        """Whether its rate is affine in the state: only with a constant jump length (``jump_growth = 0``);
+        ``delta(e)`` makes it nonlinear in e."""
+        return self.jump_growth == 0.0
+
+
 @dataclass(frozen=True)
-class EnergyJumpRelaxation:
+class EnergyJumpRelaxation(_JumpLengthOfEnergy):
     r"""The dissipation law with a jump length that grows with the energy.
 
     Over one jump ``delta(e)`` the grain loses ``(1 - r) e`` and gains ``r`` times the
@@ -470,12 +482,6 @@ class EnergyJumpRelaxation:
     grain_speed: float
     jump_growth: float
     name: ClassVar[str] = "energy_relaxation_energy_jumps"
-
-    @property
-    def affine_in_state(self) -> bool:
-        """Whether its rate is affine in the state: only with a constant jump length (``jump_growth = 0``);
-        ``delta(e)`` makes it nonlinear in e."""
-        return self.jump_growth == 0.0
 
     @property
     def params(self) -> EnergyJumpRelaxationParams:
@@ -514,7 +520,7 @@ class EnergyJumpRelaxation:
 
 
 @dataclass(frozen=True)
-class EnergyJumpClosure:
+class EnergyJumpClosure(_JumpLengthOfEnergy):
     r"""The closure per jump of length ``delta(e)``: ``delta(e) dg/dxi = Gamma (u - e)`` when steady.
 
     ``dg/dt = v [ -dg/dxi + Gamma (u - e) / delta(e) ]``, ``g = 0`` at the source; g is the
@@ -529,12 +535,6 @@ class EnergyJumpClosure:
     grain_speed: float
     jump_growth: float
     name: ClassVar[str] = "slope_closure_energy_jumps"
-
-    @property
-    def affine_in_state(self) -> bool:
-        """Whether its rate is affine in the state: only with a constant jump length (``jump_growth = 0``);
-        ``delta(e)`` makes it nonlinear in e."""
-        return self.jump_growth == 0.0
 
     @property
     def params(self) -> EnergyJumpClosureParams:
@@ -614,7 +614,7 @@ def _landing_kernel(p, e, s, e_in, dx, out):  # pragma: no cover - compiled
 
 
 @dataclass(frozen=True)
-class LandingZoneRelaxation:
+class LandingZoneRelaxation(_JumpLengthOfEnergy):
     r"""The dissipation law with grains landing over the funnel's footprint ``0 <= xi < R``.
 
     The energy e is the flux-weighted energy of the flowing grains.  Grains land at the rate
@@ -636,12 +636,6 @@ class LandingZoneRelaxation:
     jump_growth: float
     radius: float
     name: ClassVar[str] = "energy_relaxation_landing_zone"
-
-    @property
-    def affine_in_state(self) -> bool:
-        """Whether its rate is affine in the state: only with a constant jump length (``jump_growth = 0``);
-        ``delta(e)`` makes it nonlinear in e."""
-        return self.jump_growth == 0.0
 
     @property
     def params(self) -> LandingZoneRelaxationParams:

@@ -94,7 +94,7 @@ class BDF2Solver(SolverBase):
         max_steps = self.max_steps if self.max_steps is not None else np.iinfo(np.int64).max
         closed = bool(model.edge.conserves_mass)
         inflow, dx = float(model.source_flux), float(model.domain.grid.dx)
-        constant_rows = bool(model.affine_energy_and_closure)  # Newton takes only the height rows anew
+        constant_rows = model.affine_energy_and_closure  # Newton takes only the height rows anew
         handed_t, handed_y = np.full(1, np.nan), np.full((nf, n), np.nan)
         live = {**ws._asdict(), "loop": loop, "counters": counters, "handed_t": handed_t, "handed_y": handed_y}
         if self._resume is not None and _fits(live, self._resume):
