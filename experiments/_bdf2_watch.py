@@ -6,10 +6,11 @@ from __future__ import annotations
 from typing import Any
 
 
-def watch_bdf2(counters: dict[str, Any]) -> None:
+def watch_bdf2(counters: dict[str, Any], log: list[tuple[float, dict[str, Any]]] | None = None) -> None:
     """From now on ``counters`` holds the ``info`` of the last bdf2 solver after each of its stepper calls
-    (so after a run, that run's counters).  Raises ImportError or AttributeError in a heapflow without
-    the bdf2 engine."""
+    (so after a run, that run's counters), and ``log``, if given, gets ``(t_end, a copy of info)`` appended
+    after each call that returns (the counters by each interrupt's time: r99_branches.py,
+    steps_by_phase.py).  Raises ImportError or AttributeError in a heapflow without the bdf2 engine."""
     import heapflow.engines.pde.bdf2 as bdf2_engine
 
     original = bdf2_engine.BDF2Solver.make_stepper
@@ -19,7 +20,10 @@ def watch_bdf2(counters: dict[str, Any]) -> None:
 
         def stepper(state_obj: Any, t_start: float, t_end: float) -> float:
             try:
-                return step(state_obj, t_start, t_end)
+                out = step(state_obj, t_start, t_end)
+                if log is not None:
+                    log.append((t_end, dict(self.info)))
+                return out
             finally:
                 counters.clear()
                 counters.update(self.info)

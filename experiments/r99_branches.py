@@ -32,7 +32,6 @@ from typing import Any
 import numpy as np
 from scipy.integrate import solve_ivp
 
-import heapflow.engines.pde.bdf2 as bdf2_engine
 from heapflow import load_scene, run
 from heapflow.model import HeapModel
 from heapflow.model.compiled import evolution_rate
@@ -41,6 +40,7 @@ from heapflow.numerics.jacobian import HALF_BAND, band_limits, make_jacobian
 from heapflow.numerics.norms import norm_code
 
 sys.path.insert(0, str(Path(__file__).parent))
+from _bdf2_watch import watch_bdf2
 from _docs import measured_at, write_between_markers
 
 DOC = Path(__file__).parent.parent / "docs" / "stability.md"
@@ -62,23 +62,8 @@ PERTURBATIONS: list[tuple[str, dict[str, Any]]] = [
     ("W x (1 + 1e-12)", {"source.flux": None}),
 ]
 
-_LOG: list[tuple[float, int]] = []  # (t_end of a stepper call, steps by then)
-
-
-def _watch() -> None:
-    original = bdf2_engine.BDF2Solver.make_stepper
-
-    def make_stepper(self: Any, state: Any, dt: float | None = None) -> Any:
-        step = original(self, state, dt)
-
-        def stepper(state_obj: Any, t_start: float, t_end: float) -> float:
-            out = step(state_obj, t_start, t_end)
-            _LOG.append((t_end, int(self.info["steps"])))
-            return out
-
-        return stepper
-
-    bdf2_engine.BDF2Solver.make_stepper = make_stepper  # type: ignore[method-assign]
+#: (t_end of a stepper call, bdf2's counters by then), filled by watch_bdf2
+_LOG: list[tuple[float, dict[str, Any]]] = []
 
 
 def _overrides(extra: dict[str, Any], nx: int = 200) -> dict[str, Any]:
@@ -100,9 +85,9 @@ def phases(nx: int = 200) -> list[str]:
         started = time.perf_counter()
         ds = run(load_scene("lead-beads", _overrides(extra, nx)), progress=False)
         wall = time.perf_counter() - started
-        crater = max(s for t, s in _LOG if t <= CRATER_END)
-        burial = max(s for t, s in _LOG if t <= BURIAL_END)
-        total = _LOG[-1][1]
+        crater = max(info["steps"] for t, info in _LOG if t <= CRATER_END)
+        burial = max(info["steps"] for t, info in _LOG if t <= BURIAL_END)
+        total = _LOG[-1][1]["steps"]
         reason = str(ds.attrs.get("stop_reason", "")).split(";")[0]
         rows.append(
             f"{f'| {nx} ' if nx != 200 else ''}| {label} | {wall:.1f} | {total} | {crater} | {burial - crater} "
@@ -184,7 +169,7 @@ def main() -> None:
         "--compare-nx", type=int, default=0, help="only the two integrators' comparison, at this nx (its own markers)"
     )
     args = parser.parse_args()
-    _watch()
+    watch_bdf2({}, _LOG)
     run(load_scene("lead-beads", {"numerics.nx": 40, "numerics.t_end": 50.0}), progress=False)  # compile
     if args.grid:
         grid: list[str] = []

@@ -19,10 +19,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import heapflow.engines.pde.bdf2 as bdf2_engine
 from heapflow import load_scene, run
 
 sys.path.insert(0, str(Path(__file__).parent))
+from _bdf2_watch import watch_bdf2
 from _docs import measured_at, write_between_markers
 
 DOC = Path(__file__).parent.parent / "docs" / "performance.md"
@@ -35,23 +35,8 @@ WINDOWS = {
     "glass-beads": (10.0, 50.0, 100.0, 150.0, 1e9),
 }
 
-_LOG: list[tuple[float, int, int]] = []  # (t_end of a stepper call, steps by then, Newton iterations by then)
-
-
-def _watch() -> None:
-    original = bdf2_engine.BDF2Solver.make_stepper
-
-    def make_stepper(self: Any, state: Any, dt: float | None = None) -> Any:
-        step = original(self, state, dt)
-
-        def stepper(state_obj: Any, t_start: float, t_end: float) -> float:
-            out = step(state_obj, t_start, t_end)
-            _LOG.append((t_end, int(self.info["steps"]), int(self.info["newton_iterations"])))
-            return out
-
-        return stepper
-
-    bdf2_engine.BDF2Solver.make_stepper = make_stepper  # type: ignore[method-assign]
+#: (t_end of a stepper call, bdf2's counters by then), filled by watch_bdf2
+_LOG: list[tuple[float, dict[str, Any]]] = []
 
 
 def windows(scene_name: str, nx: int) -> list[tuple[int, int]]:
@@ -60,8 +45,8 @@ def windows(scene_name: str, nx: int) -> list[tuple[int, int]]:
     run(load_scene(scene_name, {"numerics.nx": nx}), progress=False)
     out, steps0, its0 = [], 0, 0
     for edge in WINDOWS[scene_name]:
-        inside = [entry for entry in _LOG if entry[0] <= edge]
-        steps, its = (inside[-1][1], inside[-1][2]) if inside else (0, 0)
+        inside = [info for t, info in _LOG if t <= edge]
+        steps, its = (inside[-1]["steps"], inside[-1]["newton_iterations"]) if inside else (0, 0)
         out.append((steps - steps0, its - its0))
         steps0, its0 = steps, its
     return out
@@ -101,7 +86,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--write", action="store_true", help="the tables into docs/performance.md")
     args = parser.parse_args()
-    _watch()
+    watch_bdf2({}, _LOG)
     for name in WINDOWS:  # compile
         run(load_scene(name, {"numerics.nx": 40, "numerics.t_end": 20.0}), progress=False)
     text = "\n".join(
