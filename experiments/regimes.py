@@ -323,25 +323,24 @@ def main() -> None:
     parser.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "heapflow-regimes"))
     parser.add_argument("--cli", action="store_true", help="only the command-line runs, timed (issue 13's 60 s)")
     args = parser.parse_args()
+    from _docs import measured_at, write_between_markers
+
+    stamp = f"Measured with `python experiments/regimes.py{' --cli' if args.cli else ''}` at {measured_at()}.\n\n"
     if args.cli:
-        cli = CLI_HEAD + "\n" + "\n".join(cli_rows(args.only))
+        cli = stamp + CLI_HEAD + "\n" + "\n".join(cli_rows(args.only))
         print(cli)
         if args.write and not args.only:
-            from _docs import write_between_markers
-
             write_between_markers(DOC, "<!-- regimes:cli begin -->", "<!-- regimes:cli end -->", cli)
         return
     cache = Path(args.cache) / code_tag()
     cache.mkdir(parents=True, exist_ok=True)
     rows_user, rows_study, keep = study(cache, args.only)
-    user = USER_HEAD + "\n" + "\n".join(rows_user)
-    table = STUDY_HEAD + "\n" + "\n".join(rows_study)
+    user = stamp + USER_HEAD + "\n" + "\n".join(rows_user)
+    table = stamp + STUDY_HEAD + "\n" + "\n".join(rows_study)
     print(user, table, sep="\n\n")
     if not args.only:
         figures(keep)
     if args.write:
-        from _docs import write_between_markers
-
         write_between_markers(DOC, "<!-- regimes:user begin -->", "<!-- regimes:user end -->", user)
         write_between_markers(DOC, "<!-- regimes:study begin -->", "<!-- regimes:study end -->", table)
 
