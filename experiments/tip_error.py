@@ -31,10 +31,10 @@ from typing import Any
 
 import numpy as np
 
-import heapflow.engines.pde.bdf2 as bdf2_engine
 from heapflow import load_scene, run
 
 sys.path.insert(0, str(Path(__file__).parent))
+from _bdf2_watch import watch_bdf2
 from _docs import measured_at, write_between_markers
 
 DOC = Path(__file__).parent.parent / "docs" / "performance.md"
@@ -50,23 +50,9 @@ END = "<!-- tip_error: end -->"
 _SAMPLES: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
 
 
-def _watch() -> None:
-    """Record the local error of bdf2's last accepted step after each of its stepper calls."""
-    original = bdf2_engine.BDF2Solver.make_stepper
-
-    def make_stepper(self: Any, state: Any, dt: float | None = None) -> Any:
-        step = original(self, state, dt)
-
-        def stepper(state_obj: Any, t_start: float, t_end: float) -> float:
-            out = step(state_obj, t_start, t_end)
-            live = self._live
-            # after the loop's last accepted step its workspace's d is that step's local error
-            _SAMPLES.append((t_end, live["d"].copy(), live["y1"].copy(), live["y"].copy()))
-            return out
-
-        return stepper
-
-    bdf2_engine.BDF2Solver.make_stepper = make_stepper  # type: ignore[method-assign]
+def _sample(t_end: float, live: dict[str, Any]) -> None:
+    """After a bdf2 stepper call the workspace's ``d`` is the local error of its last accepted step."""
+    _SAMPLES.append((t_end, live["d"].copy(), live["y1"].copy(), live["y"].copy()))
 
 
 def transport(w: np.ndarray) -> float:
@@ -113,7 +99,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--write", action="store_true")
     args = parser.parse_args()
-    _watch()
+    watch_bdf2({}, on_call=_sample)
     lines = [
         f"`python experiments/tip_error.py` at {measured_at()}: the height field's local error of bdf2's last "
         "accepted step, sampled from 20 s to before the steady state, medians over the samples.",
