@@ -46,13 +46,15 @@ SCENES = {
 BEGIN = "<!-- tip_error: begin (written by experiments/tip_error.py --write) -->"
 END = "<!-- tip_error: end -->"
 
-#: (t_end of a stepper call, the last accepted step's local error, the state before it, the state after)
-_SAMPLES: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
+#: (t_end of a stepper call, the fields interleaved, the last accepted step's local error, the state before it,
+#: the state after)
+_SAMPLES: list[tuple[float, int, np.ndarray, np.ndarray, np.ndarray]] = []
 
 
 def _sample(t_end: float, live: dict[str, Any]) -> None:
     """After a bdf2 stepper call the workspace's ``d`` is the local error of its last accepted step."""
-    _SAMPLES.append((t_end, live["d"].copy(), live["y1"].copy(), live["y"].copy()))
+    nf = live["work"].shape[0]  # the workspace's state in the model's layout (nf, n)
+    _SAMPLES.append((t_end, nf, live["d"].copy(), live["y1"].copy(), live["y"].copy()))
 
 
 def transport(w: np.ndarray) -> float:
@@ -69,10 +71,9 @@ def sample_row(scene_name: str, nx: int, every: float, t_end: float) -> dict[str
     rtol, atol = scene.numerics.rtol, scene.numerics.atol
     run(scene, progress=False)
     share, height, units, kept, ratio = [], [], [], [], []
-    for t, d, y, z in _SAMPLES:
+    for t, nf, d, y, z in _SAMPLES:
         if t < 20.0:
             continue
-        nf = 3 if d.size % 3 == 0 else 1
         scale = atol + rtol * np.maximum(np.abs(y), np.abs(z))
         w = (d / scale)[::nf]  # the height field
         total = np.abs(w).sum()
