@@ -58,8 +58,8 @@ def heights(scene_name: str, nx: int, t_end: float, overrides: dict[str, Any]) -
 def errors(h: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """``max_x |h - h_ref| / relief_ref`` at each snapshot after the first (the empty cell)."""
     n = min(len(h), len(reference))
-    relief = reference[:n].max(axis=1) - reference[:n].min(axis=1)
-    return (np.abs(h[:n] - reference[:n]).max(axis=1) / relief)[1:]
+    h, reference = h[1:n], reference[1:n]  # the empty cell has no relief to divide by
+    return np.abs(h - reference).max(axis=1) / (reference.max(axis=1) - reference.min(axis=1))
 
 
 def table(scene_name: str, nx: int) -> list[str]:
