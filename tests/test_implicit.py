@@ -151,7 +151,20 @@ def test_newton_returns_converged_and_iterations() -> None:
     assert bdf2.predict(h, 0.0, 0.0, 0, ws) == h  # backward Euler: step_factor = h, the predictor explicit Euler
     factor_shifted(ws.jac, b, h, ws.ab, kl, ku, ws.ipiv)
     converged, iterations, not_finite = bdf2.newton(
-        params, h, h, ws, kl, ku, 1e-6, 1e-9, True, loop[0], counts[0], 1, model.affine_energy_and_closure
+        params,
+        h,
+        h,
+        ws,
+        kl,
+        ku,
+        1e-6,
+        1e-9,
+        True,
+        loop[0],
+        counts[0],
+        1,
+        model.affine_energy_and_closure,
+        bdf2.LEFTOVER_SHARE * bdf2.error_factor(h, 0.0, 0.0, 0),  # 0: the first step's estimate is filtered
     )
     assert converged and not not_finite and 1 <= iterations <= 3
     assert counts["rhs_evaluations"][0] >= iterations

@@ -38,6 +38,11 @@ def test_the_norms_are_their_formulas(sample: tuple[np.ndarray, np.ndarray, np.n
     assert norms.scaled_rms(v, y, z, RTOL, ATOL) == pytest.approx(np.sqrt(np.mean(r**2)), rel=1e-13)
     assert norms.scaled_volume(v, y, z, RTOL, ATOL) == pytest.approx(np.mean(np.abs(r)), rel=1e-13)
     assert norms.scaled_max(v, y, z, RTOL, ATOL) == pytest.approx(np.max(np.abs(r)), rel=1e-13)
+    share = 3.0
+    beside = np.abs(v) / np.maximum(_scale(y, z), share * np.abs(z - y))
+    assert norms.scaled_max_beside(v, y, z, z, y, share, RTOL, ATOL) == pytest.approx(np.max(beside), rel=1e-13)
+    assert np.max(beside) < np.max(np.abs(r))  # the allowance widened some cells
+    assert norms.scaled_max_beside(v, y, z, z, y, 0.0, RTOL, ATOL) == norms.scaled_max(v, y, z, RTOL, ATOL)
     for name, code in norms.NORMS.items():
         direct = norms.scaled_volume if name == "volume" else norms.scaled_rms
         assert norms.scaled_norm(v, y, z, RTOL, ATOL, code) == direct(v, y, z, RTOL, ATOL)
@@ -62,15 +67,49 @@ def test_the_volume_norm_counts_one_cell_by_its_share(sample: tuple[np.ndarray, 
 def test_newtons_correction_norm_bounds_every_cell_in_the_volume_norm(
     sample: tuple[np.ndarray, np.ndarray, np.ndarray],
 ) -> None:
-    """Volume: max(volume, NEWTON_TOL max), so a correction passes NEWTON_TOL only when its volume is below
-    NEWTON_TOL and no cell is above one tolerance unit.  One cell at 2 units of 300 has volume 0.0067, below
-    NEWTON_TOL = 0.03, and still fails; RMS: the RMS norm itself."""
+    """Volume: max(volume, NEWTON_TOL max_i |d_i| / w_i), so a correction passes NEWTON_TOL only when its
+    volume is below NEWTON_TOL and no cell is above its allowance ``w_i``: one tolerance unit where the
+    step's local error is small (``zp = z``, or the first step's ``lte_factor = 0``).  One cell at 2 units of
+    300 has volume 0.0067, below NEWTON_TOL = 0.03, and still fails; RMS: the RMS norm itself."""
     v, y, z = sample
     one = np.zeros(y.size)
     one[5] = 2.0 * _scale(y, z)[5]
     assert norms.scaled_volume(one, y, z, RTOL, ATOL) < bdf2.NEWTON_TOL
-    assert bdf2.correction_norm(one, y, z, RTOL, ATOL, norms.VOLUME) == pytest.approx(2.0 * bdf2.NEWTON_TOL)
-    assert bdf2.correction_norm(v, y, z, RTOL, ATOL, norms.RMS) == norms.scaled_rms(v, y, z, RTOL, ATOL)
+    for zp, factor in ((z, 0.5), (y, 0.0)):
+        assert bdf2.correction_norm(one, y, z, zp, factor, RTOL, ATOL, norms.VOLUME) == pytest.approx(
+            2.0 * bdf2.NEWTON_TOL, rel=1e-14
+        )
+    assert bdf2.correction_norm(v, y, z, y, 0.5, RTOL, ATOL, norms.RMS) == norms.scaled_rms(v, y, z, RTOL, ATOL)
+
+
+def test_newtons_allowance_in_a_cell_is_a_share_of_its_local_error(
+    sample: tuple[np.ndarray, np.ndarray, np.ndarray],
+) -> None:
+    """Where a cell's local error ``C (z - zp)`` is many tolerances (the tip of the thin layer: up to ``n``
+    tolerances in the volume norm), Newton's leftover there may be ``LEFTOVER_SHARE`` of it: a correction of
+    ``LEFTOVER_SHARE`` times that error, in that cell alone, is exactly at the bound ``NEWTON_TOL``; twice it
+    is twice the bound, and a cell whose error is within a tolerance keeps the bound of one unit."""
+    _, y, z = sample
+    sc = _scale(y, z)
+    c = 2.0 / 9.0  # C at constant steps
+    zp = z.copy()
+    zp[5] = z[5] - 50.0 * sc[5] / c  # the cell's local error: 50 tolerances
+    factor = bdf2.LEFTOVER_SHARE * c
+    one = np.zeros(y.size)
+    one[5] = bdf2.LEFTOVER_SHARE * 50.0 * sc[5]
+    assert norms.scaled_max(one, y, z, RTOL, ATOL) == pytest.approx(5.0, rel=1e-12)
+    assert norms.scaled_volume(one, y, z, RTOL, ATOL) < bdf2.NEWTON_TOL
+    assert bdf2.correction_norm(one, y, z, zp, factor, RTOL, ATOL, norms.VOLUME) == pytest.approx(
+        bdf2.NEWTON_TOL, rel=1e-12
+    )
+    assert bdf2.correction_norm(2.0 * one, y, z, zp, factor, RTOL, ATOL, norms.VOLUME) == pytest.approx(
+        2.0 * bdf2.NEWTON_TOL, rel=1e-12
+    )
+    other = np.zeros(y.size)
+    other[6] = 2.0 * sc[6]
+    assert bdf2.correction_norm(other, y, z, zp, factor, RTOL, ATOL, norms.VOLUME) == pytest.approx(
+        2.0 * bdf2.NEWTON_TOL, rel=1e-14
+    )
 
 
 def test_both_norms_reach_the_same_steady_shape() -> None:

@@ -34,7 +34,8 @@ loop (:func:`integrate`), derived in docs/model.md ("Time stepping"):
   (``2/9`` at constant steps), in the error norm ``numerics.error_norm`` of the cells' tolerances
   ``atol + rtol max(|y_n|, |z|)`` (:mod:`heapflow.numerics.norms`: the volume norm by default, in which
   the thin layer's tip does not set the step cell by cell, or the weighted RMS norm), and Newton's
-  corrections in the same norm (:func:`correction_norm`);
+  corrections in the same norm, with every cell's leftover below the larger of its tolerance and a tenth
+  of its own local error (:func:`correction_norm`);
   the step follows ``h_new = h min(2, 0.9 err^(-1/3))`` (BDF2 is zero-stable for step
   ratios below ``1 + sqrt 2``);
 * mass: in a closed cell every Newton update solves with a matrix whose height rows'
@@ -72,7 +73,7 @@ from ..model.compiled import evolution_rate, height_jacobian
 from ..model.jit import jit
 from .banded import band_solve, factor_shifted
 from .jacobian import band
-from .norms import VOLUME, scaled_max, scaled_norm, scaled_rms, scaled_volume
+from .norms import VOLUME, scaled_max_beside, scaled_norm, scaled_rms, scaled_volume
 
 __all__ = [
     "COUNTERS",
@@ -93,6 +94,8 @@ NEWTON_ITERATIONS = 25
 LINE_SEARCH_HALVINGS = 12
 #: Newton stops when its (estimated) remaining correction is below this, in the error norm.
 NEWTON_TOL = 0.03
+#: Newton's leftover in a cell may be this share of the cell's local error (:func:`correction_norm`).
+LEFTOVER_SHARE = 0.1
 
 #: Exit codes of the compiled loop.
 OK, STEP_TOO_SMALL, NOT_FINITE, MAX_STEPS = 0, 1, 2, 3
@@ -272,16 +275,20 @@ def parabola_weights(s, h1, h2):  # pragma: no cover - compiled
 
 
 @jit
-def correction_norm(d, y, z, rtol, atol, norm):  # pragma: no cover - compiled
+def correction_norm(d, y, z, zp, lte_factor, rtol, atol, norm):  # pragma: no cover - compiled
     """A Newton correction's size against :data:`NEWTON_TOL`, in the step's error norm.
 
-    RMS: ``scaled_rms(d)``.  Volume: ``max(scaled_volume(d), NEWTON_TOL scaled_max(d))``, so Newton
-    stops when its remaining correction is below ``NEWTON_TOL`` of the tolerance in volume and below
-    the tolerance in every cell (the volume norm alone would let one cell's leftover grow as ``n``).
+    RMS: ``scaled_rms(d)``.  Volume: ``max(scaled_volume(d), NEWTON_TOL max_i |d_i| / w_i)`` with
+    ``w_i = max(sc_i, lte_factor |z_i - zp_i|)``, so Newton stops when its remaining correction is below
+    ``NEWTON_TOL`` of the tolerance in volume and, in every cell, below the larger of that cell's tolerance
+    and ``LEFTOVER_SHARE`` of its local error (``lte_factor = LEFTOVER_SHARE C``, ``C (z - zp)`` the error
+    estimate of :func:`local_error`; 0 for the first step).  The volume norm alone would let one cell's
+    leftover grow as ``n``; a bound at the tolerance alone makes Newton resolve the tip of the thin layer,
+    whose local error the volume norm lets be ``n`` tolerances, to a fraction of its own error.
     """
     if norm == VOLUME:
         volume = scaled_volume(d, y, z, rtol, atol)
-        big = NEWTON_TOL * scaled_max(d, y, z, rtol, atol)
+        big = NEWTON_TOL * scaled_max_beside(d, y, z, z, zp, lte_factor, rtol, atol)
         if math.isnan(volume) or math.isnan(big):  # max() would drop a NaN
             return math.nan
         return max(volume, big)
@@ -327,7 +334,7 @@ def predict(h, h1, h2, history, ws):  # pragma: no cover - compiled
 
 @jit
 def newton(
-    params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts, norm, constant_rows
+    params, t, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts, norm, constant_rows, lte_factor
 ):  # pragma: no cover - compiled
     """Solve ``R(z) = z - base - step_factor f(t, z) = 0`` from the predictor: ``(converged, iterations, not_finite)``.
 
@@ -365,7 +372,7 @@ def newton(
         band_solve(ws.ab, kl, ku, ws.ipiv, d)
         if closed:
             keep_mass(d, res, nf)
-        dnorm = correction_norm(d, y, z, rtol, atol, norm)
+        dnorm = correction_norm(d, y, z, ws.zp, lte_factor, rtol, atol, norm)
         if not math.isfinite(dnorm):
             counts.newton_not_finite += 1
             return False, iteration, True
@@ -442,6 +449,17 @@ def newton(
 
 
 @jit
+def error_factor(h, h1, h2, history):  # pragma: no cover - compiled
+    """``C`` of the local error ``C (z - zp)`` (:func:`local_error`); 0 for the first step, whose estimate is not
+    the predictor's miss."""
+    if history >= 2:
+        return h * (h + h1) / ((2.0 * h + h1) * (h + h1 + h2))
+    if history == 1:
+        return h / (h + h1)
+    return 0.0
+
+
+@jit
 def local_error(h, h1, h2, history, ws, kl, ku, rtol, atol, norm):  # pragma: no cover - compiled
     """``(err, order)``: the step's local error in the error norm ``norm`` (:mod:`heapflow.numerics.norms`),
     from the predictor's miss.
@@ -453,12 +471,8 @@ def local_error(h, h1, h2, history, ws, kl, ku, rtol, atol, norm):  # pragma: no
     y, z, zp, d = ws.y, ws.z, ws.zp, ws.d
     m = y.size
     if history >= 1:
-        if history >= 2:
-            c = h * (h + h1) / ((2.0 * h + h1) * (h + h1 + h2))
-            order = 2
-        else:
-            c = h / (h + h1)
-            order = 1
+        c = error_factor(h, h1, h2, history)
+        order = 2 if history >= 2 else 1
         for i in range(m):
             d[i] = c * (z[i] - zp[i])
     else:
@@ -637,8 +651,9 @@ def integrate(
         counts.height_jacobians += 1
         factor_shifted(ws.jac, b, step_factor, ws.ab, kl, ku, ws.ipiv)
         counts.factorisations += 1
+        lte_factor = LEFTOVER_SHARE * error_factor(h, h1, h2, history)
         converged, iterations, newton_not_finite = newton(
-            params, t + h, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts, norm, constant_rows
+            params, t + h, step_factor, ws, kl, ku, rtol, atol, closed, loop, counts, norm, constant_rows, lte_factor
         )
         counts.newton_iterations += iterations
         if converged:

@@ -16,8 +16,9 @@ the cells are then summed in one of two norms:
 
 On an error spread over the heap (``|d_i| / sc_i`` the same everywhere) the two are equal; the volume
 norm is at most the RMS one (Cauchy-Schwarz) and lets one cell's error be ``sqrt(n)`` times larger.
-:func:`scaled_max` (``max_i |d_i| / sc_i``) bounds a Newton correction cell by cell besides
-(:mod:`heapflow.numerics.bdf2`).
+:func:`scaled_max` is ``max_i |d_i| / sc_i``; :func:`scaled_max_beside` measures each cell against the larger
+of its tolerance and a share of a difference there (a Newton correction cell by cell against the step's
+own local error, :func:`heapflow.numerics.bdf2.correction_norm`).
 """
 
 from __future__ import annotations
@@ -26,7 +27,17 @@ import math
 
 from ..model.jit import jit
 
-__all__ = ["NORMS", "RMS", "VOLUME", "norm_code", "scaled_max", "scaled_norm", "scaled_rms", "scaled_volume"]
+__all__ = [
+    "NORMS",
+    "RMS",
+    "VOLUME",
+    "norm_code",
+    "scaled_max",
+    "scaled_max_beside",
+    "scaled_norm",
+    "scaled_rms",
+    "scaled_volume",
+]
 
 #: The codes of the norms in the compiled loops.
 RMS, VOLUME = 0, 1
@@ -67,6 +78,21 @@ def scaled_max(v, y, z, rtol, atol):  # pragma: no cover - compiled
     big = 0.0
     for i in range(v.size):
         sc = atol + rtol * max(abs(y[i]), abs(z[i]))
+        term = abs(v[i]) / sc
+        if not term <= big:  # a larger term, or NaN
+            big = term
+            if math.isnan(term):
+                break
+    return big
+
+
+@jit
+def scaled_max_beside(v, y, z, a, b, share, rtol, atol):  # pragma: no cover - compiled
+    """``max(|v| / max(atol + rtol max(|y|, |z|), share |a - b|))``; NaN if any term is NaN.  With ``share = 0``
+    it is :func:`scaled_max`."""
+    big = 0.0
+    for i in range(v.size):
+        sc = max(atol + rtol * max(abs(y[i]), abs(z[i])), share * abs(a[i] - b[i]))
         term = abs(v[i]) / sc
         if not term <= big:  # a larger term, or NaN
             big = term
