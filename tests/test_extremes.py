@@ -353,13 +353,17 @@ def _members_written(n: int):
 
 
 class _StartingUp:
-    """While dask starts the cluster: ``seconds`` after the sweep was started (the first call)."""
+    """While dask starts the cluster: ``seconds`` after the sweep wrote its member store's manifest (its first
+    act once the scene is read; timed from the process's start, the signal fell before it on a machine whose
+    imports took 2.7 s, where the sweep's members began 1.9 s after the manifest: measured, nx = 20)."""
 
     def __init__(self, seconds: float) -> None:
         self.seconds, self.start = seconds, None
 
     def __call__(self, cwd: Path) -> bool:
         if self.start is None:
+            if not (cwd / "s.nc.members" / "sweep.json").exists():
+                return False
             self.start = time.monotonic()
         return time.monotonic() - self.start > self.seconds
 
@@ -373,13 +377,13 @@ def _final_write(cwd: Path) -> bool:
 @pytest.mark.parametrize(
     "when",
     [
-        lambda: _StartingUp(1.5),
-        lambda: _StartingUp(2.0),
+        lambda: _StartingUp(0.5),
+        lambda: _StartingUp(1.0),
         lambda: _members_written(1),
         lambda: _members_written(3),
         lambda: _final_write,
     ],
-    ids=["starting 1.5 s", "starting 2.0 s", "one member written", "three members written", "final write"],
+    ids=["starting 0.5 s", "starting 1.0 s", "one member written", "three members written", "final write"],
 )
 def test_ctrl_c_during_a_sweep_exits_at_once(tmp_path: Path, when, group: bool) -> None:
     """Ctrl-C is held while the members run and looked at every 0.05 s; then the local cluster's workers are
