@@ -128,6 +128,44 @@ def test_band_limits_hold_along_a_run(overrides: dict) -> None:
         np.testing.assert_array_equal(narrow, np.where(inside, full, 0.0))
 
 
+def test_the_differenced_rows_resolve_a_field_that_is_almost_zero() -> None:
+    """glass-beads' energy at t = 0 is 2e-18 m on the bare floor: differenced at that scale, the step (3e-29 m)
+    fell below the rates' rounding and the energy and closure rows' dependence on the energy came out 0
+    instead of -450 and -10 per second, in rows Newton keeps for the whole run (they are affine; a tight run
+    then stopped at a floor of 7e-8 W/width instead of translating).  Against central differences with a
+    step of 1e-4 of the largest field (exact for these affine rows up to rounding, 1e-11 of the entries), every
+    energy and closure entry on the band; bound 1e-3 of the largest entry: the differences' rounding is
+    ``eps / STEP`` = 1.5e-5 of the rates' scale (measured 6.3e-5 of the largest entry), the bug's error was 1."""
+    from heapflow.model.compiled import evolution_rate
+    from heapflow.numerics.jacobian import HALF_BAND, band, band_limits
+
+    model = HeapModel.from_scene(load_scene("glass-beads", {"numerics.nx": 40}))
+    params = model.compiled_params()
+    state = model.initial_state()
+    assert 0.0 < np.max(np.abs(state[1])) < 1e-15  # the energy field is almost zero here
+    nf, n = state.shape
+    m = nf * n
+    kl, ku = band_limits(model)
+    b = min(HALF_BAND, m - 1)
+    jac = np.zeros((2 * b + 1, m))
+    band(state, 0.0, params, b, jac, kl, ku)
+    step = 1e-4 * np.max(np.abs(state))
+    worst, largest = 0.0, 0.0
+    for j in range(m):
+        k, c = j % nf, j // nf
+        up, down = state.copy(), state.copy()
+        up[k, c] += step
+        down[k, c] -= step
+        column = (evolution_rate(up, 0.0, params) - evolution_rate(down, 0.0, params)) / (2.0 * step)
+        for i in range(max(0, j - ku), min(m - 1, j + kl) + 1):
+            if i % nf:  # the energy and closure rows (the height rows are analytic)
+                exact = column[i % nf, i // nf]
+                worst = max(worst, abs(jac[b + i - j, j] - exact))
+                largest = max(largest, abs(exact))
+    assert largest == pytest.approx(450.0, rel=1e-9)  # (v / delta)(delta / dx + (1 - r) / 2), the diagonal
+    assert worst <= 1e-3 * largest, worst / largest
+
+
 def test_newton_returns_converged_and_iterations() -> None:
     """Newton on one backward-Euler step from the initial state (the heap starting to grow): it converges
     in a few iterations, leaves the solution of z - y = h f(z) in the workspace and counts what it spent."""

@@ -8,11 +8,14 @@ The loop runs in numba, so a Jacobian of the default scene takes about a
 millisecond instead of scipy's ``num_jac`` overhead of several.
 
 Column ``j`` is perturbed by ``1e-3 sqrt(eps) max(|y_j|, max|field|)``: the field's
-scale keeps the step meaningful where the value itself is zero (a bare floor; a field zero
-everywhere, the empty cell's heights, takes the largest field's scale), and
+scale keeps the step meaningful where the value itself is zero (a bare floor; a field below
+:data:`SCALE_FLOOR` of the largest field everywhere, the empty cell's heights or glass-beads'
+energy on the bare floor, takes the largest field's scale), and
 the step is far below the usual ``sqrt(eps)`` because a flowing cell's excess slope
 lies inside the flow law's C1 ramp, where a larger step misjudged F' by several
-per cent (at D = 1 m2/s that made BDF 20 times slower than with scipy's ``num_jac``).
+per cent (at D = 1 m2/s that made BDF 20 times slower than with scipy's ``num_jac``;
+the height rows are analytic since, below, so the small step now only costs the
+energy and closure rows some accuracy, about 1e-5 of their entries).
 
 The height rows are then overwritten analytically
 (:func:`heapflow.model.compiled.height_jacobian`): there the flow law's ``F`` has its kink,
@@ -44,7 +47,7 @@ import scipy.sparse as sp
 from ..model.compiled import evolution_rate, height_jacobian
 from ..model.jit import jit
 
-__all__ = ["HALF_BAND", "STEP", "band", "band_limits", "jacobian_sparsity", "make_jacobian"]
+__all__ = ["HALF_BAND", "SCALE_FLOOR", "STEP", "band", "band_limits", "jacobian_sparsity", "make_jacobian"]
 
 #: Half bandwidth in the interleaved ordering: three fields, rates reach cells at most three apart.
 HALF_BAND = 3 * 3 + 2
@@ -55,6 +58,12 @@ HALF_BAND = 3 * 3 + 2
 #: several % of itself there.  1e-3 sqrt(eps) moves it by ~1e-4 of itself, while the
 #: rounding of the rates stays ~1e-5 of the entries (docs/stability.md).
 STEP = 1e-3 * math.sqrt(np.finfo(np.float64).eps)
+
+#: A field whose largest value is below this share of the largest field's is differenced at that field's
+#: scale: a difference's rounding is ``eps`` of the rates, which the largest field sets, so a step of
+#: ``STEP x`` the field's own scale ``s`` misjudges the entries by ``eps / STEP x largest / s``
+#: (``1.5e-5 largest / s``): at most 1.5e-3 above this floor.
+SCALE_FLOOR = 0.01
 
 
 @jit
@@ -75,14 +84,17 @@ def band(state, t, params, b, out, kl, ku):  # pragma: no cover - compiled
         for c in range(n):
             big = max(big, abs(state[k, c]))
         scale[k] = big
-    # a field that is zero everywhere (the empty cell's heights at t = 0) takes the largest field's scale
-    # (all three are lengths, m): with its own, 0, the step underflowed to 1e-30 STEP, which rounding
-    # swallowed, and the energy rows' dependence on the heights came out 0 instead of v r / dx
+    # a field below SCALE_FLOOR of the largest field's scale takes that scale (all three are lengths, m): the
+    # step must stand above the rates' rounding, which the largest field sets.  With its own scale, the empty
+    # cell's heights at t = 0 (0) underflowed the step to 1e-30 STEP, and the energy rows' dependence on the
+    # heights came out 0 instead of v r / dx; glass-beads' energy at t = 0 (2e-18 m on the bare floor) made
+    # it 3e-29 m, and the energy and closure rows' dependence on the energy came out 0 instead of -450 and
+    # -10 per second, in rows that Newton keeps for the whole run where they are affine (constant_rows)
     largest = 0.0
     for k in range(nf):
         largest = max(largest, scale[k])
     for k in range(nf):
-        if scale[k] == 0.0:
+        if scale[k] < SCALE_FLOOR * largest:
             scale[k] = largest
     colours = min(kl + ku + 1, m)  # columns this far apart share no row
     steps = np.empty(m)
