@@ -38,8 +38,11 @@ History of the reference: written by the code before the layered restructuring (
 case matched it bit for bit after the restructuring and after the workflow changes (30e4a37).  It
 was written anew when the funnel's landing zone changed the physics of scenes with a funnel
 radius (the glass-beads cases; every lead-beads and automaton case still matched the old
-reference bit for bit, and its values are kept in the new one).  Write it anew only for a
-deliberate change of the numbers, and say so in the commit.
+reference bit for bit, and its values are kept in the new one).  Written anew at 1c0f362
+(2026-12-24): issue 13's changes to bdf2 (its error norm, Newton's stop, the Jacobian's rows
+kept for the run) had moved every transient case's steps and last digits, deliberately, and
+the slow test had failed on it since; the steady, fit and automaton cases were unchanged.
+Write it anew only for a deliberate change of the numbers, and say so in the commit.
 """
 
 from __future__ import annotations

@@ -3,7 +3,8 @@
 The script recomputes 14 cases (pde runs of both built-in scenes and both funnels, the energy
 jump law, two other solvers, two automaton runs, a sweep on dask, the steady profile in every
 eigenvalue regime, three fits) and compares every number and attribute with
-experiments/trajectory_reference.nc, written before the restructuring; the bound is 1e-9 of
+experiments/trajectory_reference.nc, written before the restructuring and anew after issue 13's
+deliberate solver changes (1c0f362); the bound is 1e-9 of
 each variable's scale (the same machine gives bit-identical numbers: 0 is what it measures).
 About 30 s with an empty compile cache, so it runs in `tox -e slow`.
 """
