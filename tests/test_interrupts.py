@@ -61,14 +61,15 @@ def test_the_compiled_bdf2_loop_returns_to_python_every_chunk(monkeypatch: pytes
 @pytest.mark.slow
 @pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_stops_the_compiled_bdf2_loop_within_a_second(tmp_path: Path, how: signal.Signals) -> None:
-    """nx = 800 with one snapshot at the start and none until t_end: the whole run is one compiled call of
+    """nx = 3200 with one snapshot at the start and none until t_end: the whole run is one compiled call of
     several seconds (it used to be: the signal waited for it).  The scene's kernels are compiled first, by a
-    small run of the same composition, so that the signal finds the loop running, not the compiler."""
+    small run of the same composition, so that the signal finds the loop running, not the compiler.  (nx = 800
+    took about 8 s when this was written; since b860b4f it takes 1.4 s, and the signal found it finished.)"""
     run(load_scene("lead-beads", {"numerics.nx": 20, "numerics.t_end": 10.0}))  # compiles into the shared cache
-    one_call = ("--set", "numerics.nx=800", "--set", "output.interval=20000")
+    one_call = ("--set", "numerics.nx=3200", "--set", "output.interval=20000")
     proc = start(tmp_path, "run", "lead-beads", "-o", "r.nc", "--quiet", *one_call)
     wait_for_snapshots(tmp_path / "r.nc.part", 1, proc)
-    time.sleep(2.0)  # into the loop (the run takes about 8 s)
+    time.sleep(2.0)  # into the loop (the run takes 10 to 13 s, warm)
     assert proc.poll() is None, "the run ended before the signal: the test needs a longer one"
     seconds, err = latency(proc, how)
     assert seconds < 1.0

@@ -181,12 +181,13 @@ def test_killed_between_a_records_data_and_its_commit(tmp_path: Path, reference)
 
 def test_killed_while_a_solver_checkpoint_is_written(tmp_path: Path, reference) -> None:
     """The first checkpoint is written at the first snapshot, the next a second later: killed with the
-    second in its temporary, the first stays and the resume goes on from its record."""
-    died_at_its_fault_point(start(tmp_path, 400, fault="checkpoint-written@1"))
+    second in its temporary, the first stays and the resume goes on from its record.  nx = 1600, a run of
+    about 3 s (nx = 400 has taken under a second since b860b4f: it finished before a second checkpoint)."""
+    died_at_its_fault_point(start(tmp_path, 1600, fault="checkpoint-written@1"))
     assert (tmp_path / ".r.nc.checkpoint").is_file() and committed(tmp_path / "r.nc.part") > 1
     assert list(tmp_path.glob(".r.nc.*.part"))  # the second, never renamed
-    resumed(tmp_path, 400)
-    assert_same_result(tmp_path, reference(400))
+    resumed(tmp_path, 1600)
+    assert_same_result(tmp_path, reference(1600))
 
 
 def test_killed_while_abandon_updates_the_stop_reason(tmp_path: Path, reference) -> None:
