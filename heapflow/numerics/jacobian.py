@@ -14,7 +14,7 @@ energy on the bare floor, takes the largest field's scale), and
 the step is far below the usual ``sqrt(eps)`` because a flowing cell's excess slope
 lies inside the flow law's C1 ramp, where a larger step misjudged F' by several
 per cent (at D = 1 m2/s that made BDF 20 times slower than with scipy's ``num_jac``;
-the height rows are analytic since, below, so the small step now only costs the
+the height rows are now written analytically, below, so the small step only costs the
 energy and closure rows some accuracy, about 1e-5 of their entries).
 
 The height rows are then overwritten analytically
@@ -59,8 +59,8 @@ HALF_BAND = 3 * 3 + 2
 #: rounding of the rates stays ~1e-5 of the entries (docs/stability.md).
 STEP = 1e-3 * math.sqrt(np.finfo(np.float64).eps)
 
-#: A field whose largest value is below this share of the largest field's is differenced at that field's
-#: scale: a difference's rounding is ``eps`` of the rates, which the largest field sets, so a step of
+#: A field whose largest value is below this share of the largest field's is differenced at the largest
+#: field's scale: a difference's rounding is ``eps`` of the rates, which the largest field sets, so a step of
 #: ``STEP x`` the field's own scale ``s`` misjudges the entries by ``eps / STEP x largest / s``
 #: (``1.5e-5 largest / s``): at most 1.5e-3 above this floor.
 SCALE_FLOOR = 0.01

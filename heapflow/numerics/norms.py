@@ -74,22 +74,14 @@ def scaled_volume(v, y, z, rtol, atol):  # pragma: no cover - compiled
 
 @jit
 def scaled_max(v, y, z, rtol, atol):  # pragma: no cover - compiled
-    """``max(|v| / (atol + rtol max(|y|, |z|)))``; NaN if any term is NaN (as the sums are)."""
-    big = 0.0
-    for i in range(v.size):
-        sc = atol + rtol * max(abs(y[i]), abs(z[i]))
-        term = abs(v[i]) / sc
-        if not term <= big:  # a larger term, or NaN
-            big = term
-            if math.isnan(term):
-                break
-    return big
+    """``max(|v| / (atol + rtol max(|y|, |z|)))``; NaN if any term is NaN (as the sums are):
+    :func:`scaled_max_beside` with no share."""
+    return scaled_max_beside(v, y, z, y, y, 0.0, rtol, atol)
 
 
 @jit
 def scaled_max_beside(v, y, z, a, b, share, rtol, atol):  # pragma: no cover - compiled
-    """``max(|v| / max(atol + rtol max(|y|, |z|), share |a - b|))``; NaN if any term is NaN.  With ``share = 0``
-    it is :func:`scaled_max`."""
+    """``max(|v| / max(atol + rtol max(|y|, |z|), share |a - b|))``; NaN if any term is NaN."""
     big = 0.0
     for i in range(v.size):
         sc = max(atol + rtol * max(abs(y[i]), abs(z[i])), share * abs(a[i] - b[i]))
