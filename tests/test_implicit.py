@@ -121,8 +121,8 @@ def test_band_limits_hold_along_a_run(overrides: dict) -> None:
     offsets = np.arange(-b, b + 1)[:, None]
     for t, state in states:
         full, narrow = np.zeros((2 * b + 1, nf * n)), np.zeros((2 * b + 1, nf * n))
-        band(state, t, params, b, full, b, b)
-        band(state, t, params, b, narrow, kl, ku)
+        band(state, float(t), params, b, full, b, b)
+        band(state, float(t), params, b, narrow, kl, ku)
         inside = (offsets <= kl) & (offsets >= -ku)
         assert not np.any((full != 0) & ~inside), f"an entry outside the band at t = {t}"
         np.testing.assert_array_equal(narrow, np.where(inside, full, 0.0))

@@ -277,25 +277,65 @@ def test_energy_jump_steady_faces_converge_to_the_numerical_profile() -> None:
     assert np.all(np.abs(orders - 2) < 0.05), orders  # measured 1.997, 1.992
 
 
-def test_compiled_processes_dispatch_by_their_parameter_types() -> None:
-    """Each role's generic function picks the kernel of the parameters' type, in Python as in numba."""
+def test_every_composition_is_one_compiled_signature() -> None:
+    """The processes of a role share one parameter type and differ by its kind, so numba compiles the
+    right-hand side and the loops that have it inside once for every composition of processes."""
+    import numba
+
     from heapflow.model import processes
 
-    for case in ("lead", "glass-energy-jumps-open-fixed"):
-        model = model_of(case)
-        params = model.compiled_params()
-        for process, generic in (
-            (model.energy, processes.energy_rate),
-            (model.closure, processes.closure_rate),
-            (model.inflow, processes.inflow_energy),
-            (model.edge, processes.edge_flux),
-            (model.source, processes.cell_source),
-        ):
-            assert type(process.params) in generic.kernels
-        state = random_state(model)
-        h, e, g = state
-        assert processes.inflow_energy(params.inflow, h, 0.0) == model.inflow.inflow(h, 0.0)
-        np.testing.assert_array_equal(processes.referred_g(params.closure, e, g), model.closure.referred(e, g))
+    signatures = {str(numba.typeof(model_of(case).compiled_params())) for case in VARIANTS}
+    assert len(signatures) == 1, signatures
+    roles = {
+        processes.EnergyParams: (
+            processes.EnergyRelaxation(0.6, 1e-3, 0.1),
+            processes.EnergyJumpRelaxation(0.6, 1e-3, 0.1, 0.3),
+            processes.LandingZoneRelaxation(0.6, 1e-3, 0.1, 0.3, 0.01),
+        ),
+        processes.ClosureParams: (
+            processes.SlopeClosure(5.0, 1e-3, 1e-3, 0.1),
+            processes.EnergyJumpClosure(5.0, 1e-3, 1e-3, 0.1, 0.3),
+        ),
+        processes.InflowParams: (processes.TrackingFunnel(0.02), processes.FixedFunnel(0.02)),
+        processes.SourceParams: (processes.PointSource(1e-4), processes.DistributedSource(1e-4, 0.01)),
+        processes.EdgeParams: (
+            processes.Wall(),
+            processes.OpenEdge(processes.CriticalStateFlow(1.0, 1e-3, 1e-4, 2e-3)),
+        ),
+    }
+    for role, members in roles.items():
+        params = [member.params for member in members]
+        assert all(type(p) is role for p in params)
+        assert sorted(p.kind for p in params) == list(range(len(members)))  # each its own kind
+
+
+@pytest.mark.parametrize("case", ["lead", "lead-radius-energy-jumps", "glass-energy-jumps-open-fixed"])
+def test_compiled_roles_dispatch_by_the_kind_in_their_parameters(case: str) -> None:
+    """Each role's generic function runs the kernel of the process's kind, in Python as in numba: its
+    values are the numpy method's (the whole right-hand side is checked for every variant above)."""
+    from heapflow.model import processes
+
+    model = model_of(case)
+    params = model.compiled_params()
+    state = random_state(model)
+    h, e, g = state
+    n, dx = model.domain.n, model.domain.dx
+    assert processes.inflow_energy(params.inflow, h, 0.0) == model.inflow.inflow(h, 0.0)
+    np.testing.assert_array_equal(processes.referred_g(params.closure, e, g), model.closure.referred(e, g))
+    s, q_edge = model.face_slopes(h, model.closure.referred(e, g))
+    e_in = model.inflow.inflow(h, 0.0)
+    out = np.empty(n)
+    processes.energy_rate(params.energy, e, s, e_in, dx, out)
+    np.testing.assert_allclose(out, model.energy.rate(e, s, e_in, dx), rtol=1e-13, atol=1e-13 * np.abs(out).max())
+    processes.closure_rate(params.closure, e, g, e_in, dx, out)
+    np.testing.assert_allclose(out, model.closure.rate(e, g, e_in, dx), rtol=1e-13, atol=1e-13 * np.abs(out).max())
+    slopes = s.copy()
+    assert processes.edge_flux(params.edge, h, model.closure.referred(e, g), slopes, dx) == pytest.approx(
+        q_edge, rel=1e-13, abs=0.0
+    )
+    rate = np.zeros(n)
+    processes.cell_source(params.source, rate, params.weights)
+    np.testing.assert_allclose(rate, model.source.cell_rate(n, dx), rtol=1e-13, atol=0.0)
 
 
 def _compiled_module(path, name: str, monkeypatch):  # type: ignore[no-untyped-def]

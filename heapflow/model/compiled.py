@@ -3,10 +3,11 @@
 :func:`evolution_rate` is the same arithmetic as :meth:`heapflow.model.HeapModel.evolution_rate`
 (docs/model.md): face slopes, the flow law's fluxes, the energy and closure rates and the flux
 divergence, each through the generic function of its role in :mod:`heapflow.model.processes`.
-It takes the model's parameters as one :class:`ModelParams`, whose fields are the processes'
-own parameter types, so numba compiles one specialisation per composition of processes and
-caches each on disk (:mod:`heapflow.model.jit`); the compiled integrators of
-:mod:`heapflow.numerics` call it the same way, and are specialised and cached with it.
+It takes the model's parameters as one :class:`ModelParams`, whose fields are the parameter
+types of the processes' roles (each with the process's kind in it), the same types for every
+composition of processes: numba compiles it once and caches it on disk
+(:mod:`heapflow.model.jit`); the compiled integrators of :mod:`heapflow.numerics` call it the
+same way, and are compiled and cached with it.
 """
 
 from __future__ import annotations
@@ -36,8 +37,8 @@ __all__ = ["ModelParams", "evolution_rate", "height_jacobian", "make_evolution_r
 class ModelParams(NamedTuple):
     """A model's parameters for the compiled code: the grid and each process's own parameters.
 
-    The types of ``energy``, ``closure``, ``inflow``, ``source`` and ``edge`` choose the
-    processes (:mod:`heapflow.model.processes`).
+    The ``kind`` in ``energy``, ``closure``, ``inflow``, ``source`` and ``edge`` chooses the
+    processes (:mod:`heapflow.model.processes`), at run time: every composition has the same type.
     """
 
     dx: float
@@ -138,11 +139,12 @@ def make_evolution_rate(params: ModelParams) -> Any:
     """A numba-compiled ``rhs(state, t)``: :func:`evolution_rate` with ``params`` bound (py-pde's numba backend).
 
     A closure, compiled in each process (a fraction of a second: :func:`evolution_rate`
-    itself comes from the cache).
+    itself comes from the cache, compiled for C-contiguous states and float times, which the
+    closure hands it whatever py-pde's layout).
     """
 
     @nb.njit
     def rhs(state, t):  # pragma: no cover - compiled
-        return evolution_rate(state, t, params)
+        return evolution_rate(np.ascontiguousarray(state), float(t), params)
 
     return rhs

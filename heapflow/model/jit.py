@@ -16,10 +16,11 @@ each load and save; where it cannot be written, functions are compiled in memory
 process, as without a cache.
 
 The cache is numba's own index-and-data format (``numba.core.caching``) with a locator of
-heapflow's: the index of each function holds one entry per type signature, so a model's
-composition of processes, a signature of parameter types (:mod:`heapflow.model.compiled`),
-is compiled once and loaded after.  With ``NUMBA_DISABLE_JIT=1`` the functions stay plain
-Python (for coverage and debugging) and give the same numbers.
+heapflow's: the index of each function holds one entry per type signature, and every
+composition of processes is the same signature (the processes' kinds are values,
+:mod:`heapflow.model.processes`), so the loops are compiled once and loaded after.  With
+``NUMBA_DISABLE_JIT=1`` the functions stay plain Python (for coverage and debugging) and give
+the same numbers.
 """
 
 from __future__ import annotations

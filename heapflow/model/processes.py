@@ -31,14 +31,17 @@ Processes (docs/model.md derives them and their steady limit):
   the floor, ``h = 0``, and grains leave).
 
 Each process has a readable numpy method and a numba kernel with the same
-arithmetic, and its parameters as a :class:`typing.NamedTuple` of its own type
-(:attr:`params`, e.g. :class:`EnergyRelaxationParams`).  The compiled code calls a
-process through a generic function of its role (:func:`energy_rate`,
-:func:`closure_rate`, :func:`referred_g`, :func:`flow_fluxes`, :func:`inflow_energy`,
-:func:`edge_flux`, :func:`cell_source`), which numba resolves by the type of the
-parameters (``numba.extending.overload``): a model's composition of processes is a
-signature of parameter types, and the functions that call these are ordinary
-cached functions (:mod:`heapflow.model.jit`), specialised per signature.
+arithmetic.  Its parameters (:attr:`params`) are the NamedTuple of its role
+(:class:`EnergyParams`, :class:`ClosureParams`, :class:`CriticalStateFlowParams`,
+:class:`InflowParams`, :class:`SourceParams`, :class:`EdgeParams`), the same type
+for every process of the role, with the process's ``kind`` (e.g. :data:`LANDING_ZONE`)
+in it.  The compiled code calls a process through the generic function of its
+role (:func:`energy_rate`, :func:`closure_rate`, :func:`referred_g`,
+:func:`flow_fluxes`, :func:`inflow_energy`, :func:`edge_flux`, :func:`cell_source`),
+which picks the kernel by that kind at run time (a branch a right-hand side, against
+the cells' loops): every composition of processes is the same signature of parameter
+types, so the functions that call these, ordinary cached functions
+(:mod:`heapflow.model.jit`), are compiled once for all of them.
 :mod:`heapflow.model` assembles them.  The advection-relaxation
 terms are discretised upwind with their sources averaged over the face
 interval (trapezoidal rule), so the steady state is the trapezoidal rule
@@ -48,12 +51,10 @@ applied to the paper's ODEs: second order in ``dx``.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple
+from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
 import numpy as np
-from numba.extending import overload
 
 from .jit import jit
 
@@ -62,30 +63,35 @@ if TYPE_CHECKING:
 
 __all__ = [
     "ACTIVE_SLOPE",
+    "DISTRIBUTED_SOURCE",
+    "ENERGY_JUMPS",
+    "ENERGY_RELAXATION",
+    "FIXED_FUNNEL",
+    "JUMP_CLOSURE",
+    "LANDING_ZONE",
+    "OPEN_EDGE",
+    "POINT_SOURCE",
+    "SLOPE_CLOSURE",
+    "TRACKING_FUNNEL",
+    "WALL",
+    "ClosureParams",
     "CriticalStateFlow",
     "CriticalStateFlowParams",
     "DistributedSource",
-    "DistributedSourceParams",
+    "EdgeParams",
     "EnergyJumpClosure",
-    "EnergyJumpClosureParams",
     "EnergyJumpRelaxation",
-    "EnergyJumpRelaxationParams",
+    "EnergyParams",
     "EnergyRelaxation",
-    "EnergyRelaxationParams",
     "FixedFunnel",
-    "FixedFunnelParams",
+    "InflowParams",
     "LandingZoneRelaxation",
-    "LandingZoneRelaxationParams",
     "OpenEdge",
-    "OpenEdgeParams",
     "PointSource",
-    "PointSourceParams",
     "SlopeClosure",
-    "SlopeClosureParams",
+    "SourceParams",
     "TrackingFunnel",
-    "TrackingFunnelParams",
     "Wall",
-    "WallParams",
     "cell_source",
     "closure_rate",
     "edge_flux",
@@ -104,45 +110,44 @@ __all__ = [
 
 
 # --------------------------------------------------------------------------
-# the parameters of the compiled kernels: one NamedTuple type per process,
-# by which the generic functions at the end of this module dispatch
+# the parameters of the compiled kernels: one NamedTuple type per role, the
+# same for every process of that role, with the process's ``kind`` in it, by
+# which the generic functions at the end of this module dispatch at run time
+# (so every composition of processes is one signature, compiled once)
 # --------------------------------------------------------------------------
 
-
-class EnergyRelaxationParams(NamedTuple):
-    restitution: float
-    jump_length: float
-    grain_speed: float
-
-
-class SlopeClosureParams(NamedTuple):
-    gamma: float
-    trap_energy: float
-    jump_length: float
-    grain_speed: float
+#: ``EnergyParams.kind``: :class:`EnergyRelaxation`, :class:`EnergyJumpRelaxation`, :class:`LandingZoneRelaxation`
+ENERGY_RELAXATION, ENERGY_JUMPS, LANDING_ZONE = 0, 1, 2
+#: ``ClosureParams.kind``: :class:`SlopeClosure`, :class:`EnergyJumpClosure`
+SLOPE_CLOSURE, JUMP_CLOSURE = 0, 1
+#: ``InflowParams.kind``: :class:`TrackingFunnel`, :class:`FixedFunnel`
+TRACKING_FUNNEL, FIXED_FUNNEL = 0, 1
+#: ``SourceParams.kind``: :class:`PointSource`, :class:`DistributedSource`
+POINT_SOURCE, DISTRIBUTED_SOURCE = 0, 1
+#: ``EdgeParams.kind``: :class:`Wall`, :class:`OpenEdge`
+WALL, OPEN_EDGE = 0, 1
 
 
-class EnergyJumpRelaxationParams(NamedTuple):
-    restitution: float
-    jump_length: float  # delta_0
-    grain_speed: float
-    jump_growth: float  # beta
+class EnergyParams(NamedTuple):
+    """An energy law's parameters (a field the law does not use is 0)."""
 
-
-class EnergyJumpClosureParams(NamedTuple):
-    gamma: float
-    trap_energy: float
-    jump_length: float  # delta_0
-    grain_speed: float
-    jump_growth: float  # beta
-
-
-class LandingZoneRelaxationParams(NamedTuple):
+    kind: int  # ENERGY_RELAXATION, ENERGY_JUMPS or LANDING_ZONE
     restitution: float
     jump_length: float  # delta_0
     grain_speed: float
     jump_growth: float  # beta (0 for the constant jump law)
-    radius: float  # the funnel's footprint, 0 <= xi < radius
+    radius: float  # the funnel's footprint, 0 <= xi < radius (the landing zone's)
+
+
+class ClosureParams(NamedTuple):
+    """A closure's parameters (a field the closure does not use is 0)."""
+
+    kind: int  # SLOPE_CLOSURE or JUMP_CLOSURE
+    gamma: float
+    trap_energy: float
+    jump_length: float  # delta_0
+    grain_speed: float
+    jump_growth: float  # beta (0 for the constant jump law)
 
 
 class CriticalStateFlowParams(NamedTuple):
@@ -152,32 +157,23 @@ class CriticalStateFlowParams(NamedTuple):
     floor_layer: float
 
 
-class OpenEdgeParams(NamedTuple):
-    """The flow law's parameters, for the outflow over the open edge."""
+class EdgeParams(NamedTuple):
+    """A far edge's parameters: the flow law's, for the outflow over an open edge (0 for a wall)."""
 
+    kind: int  # WALL or OPEN_EDGE
     mobility: float
     jump_length: float
     smoothing: float
     floor_layer: float
 
 
-class WallParams(NamedTuple):
-    """A wall has no parameters."""
-
-
-class PointSourceParams(NamedTuple):
+class SourceParams(NamedTuple):
+    kind: int  # POINT_SOURCE or DISTRIBUTED_SOURCE
     flux: float
 
 
-class DistributedSourceParams(NamedTuple):
-    flux: float
-
-
-class TrackingFunnelParams(NamedTuple):
-    drop_height: float
-
-
-class FixedFunnelParams(NamedTuple):
+class InflowParams(NamedTuple):
+    kind: int  # TRACKING_FUNNEL or FIXED_FUNNEL
     drop_height: float
 
 
@@ -318,8 +314,10 @@ class EnergyRelaxation:
     affine_in_state: ClassVar[bool] = True
 
     @property
-    def params(self) -> EnergyRelaxationParams:
-        return EnergyRelaxationParams(float(self.restitution), float(self.jump_length), float(self.grain_speed))
+    def params(self) -> EnergyParams:
+        return EnergyParams(
+            ENERGY_RELAXATION, float(self.restitution), float(self.jump_length), float(self.grain_speed), 0.0, 0.0
+        )
 
     def rate(self, e: np.ndarray, s: np.ndarray, e_in: float, dx: float) -> np.ndarray:
         r, delta = self.restitution, self.jump_length
@@ -363,9 +361,14 @@ class SlopeClosure:
     affine_in_state: ClassVar[bool] = True
 
     @property
-    def params(self) -> SlopeClosureParams:
-        return SlopeClosureParams(
-            float(self.gamma), float(self.trap_energy), float(self.jump_length), float(self.grain_speed)
+    def params(self) -> ClosureParams:
+        return ClosureParams(
+            SLOPE_CLOSURE,
+            float(self.gamma),
+            float(self.trap_energy),
+            float(self.jump_length),
+            float(self.grain_speed),
+            0.0,
         )
 
     def rate(self, e: np.ndarray, g: np.ndarray, e_in: float, dx: float) -> np.ndarray:
@@ -484,9 +487,14 @@ class EnergyJumpRelaxation(_JumpLengthOfEnergy):
     name: ClassVar[str] = "energy_relaxation_energy_jumps"
 
     @property
-    def params(self) -> EnergyJumpRelaxationParams:
-        return EnergyJumpRelaxationParams(
-            float(self.restitution), float(self.jump_length), float(self.grain_speed), float(self.jump_growth)
+    def params(self) -> EnergyParams:
+        return EnergyParams(
+            ENERGY_JUMPS,
+            float(self.restitution),
+            float(self.jump_length),
+            float(self.grain_speed),
+            float(self.jump_growth),
+            0.0,
         )
 
     def source(self, e: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -537,8 +545,9 @@ class EnergyJumpClosure(_JumpLengthOfEnergy):
     name: ClassVar[str] = "slope_closure_energy_jumps"
 
     @property
-    def params(self) -> EnergyJumpClosureParams:
-        return EnergyJumpClosureParams(
+    def params(self) -> ClosureParams:
+        return ClosureParams(
+            JUMP_CLOSURE,
             float(self.gamma),
             float(self.trap_energy),
             float(self.jump_length),
@@ -638,8 +647,9 @@ class LandingZoneRelaxation(_JumpLengthOfEnergy):
     name: ClassVar[str] = "energy_relaxation_landing_zone"
 
     @property
-    def params(self) -> LandingZoneRelaxationParams:
-        return LandingZoneRelaxationParams(
+    def params(self) -> EnergyParams:
+        return EnergyParams(
+            LANDING_ZONE,
             float(self.restitution),
             float(self.jump_length),
             float(self.grain_speed),
@@ -785,8 +795,8 @@ class PointSource:
         return self.flux
 
     @property
-    def params(self) -> PointSourceParams:
-        return PointSourceParams(float(self.flux))
+    def params(self) -> SourceParams:
+        return SourceParams(POINT_SOURCE, float(self.flux))
 
     def weights(self, n: int, dx: float) -> np.ndarray:
         return np.zeros(0)
@@ -810,8 +820,8 @@ class DistributedSource:
     face_flux: ClassVar[float] = 0.0
 
     @property
-    def params(self) -> DistributedSourceParams:
-        return DistributedSourceParams(float(self.flux))
+    def params(self) -> SourceParams:
+        return SourceParams(DISTRIBUTED_SOURCE, float(self.flux))
 
     def weights(self, n: int, dx: float) -> np.ndarray:
         """Overlap of cell c with [0, radius], divided by radius * dx (sums to 1/dx)."""
@@ -848,8 +858,8 @@ class TrackingFunnel:
     affine_in_state: ClassVar[bool] = True
 
     @property
-    def params(self) -> TrackingFunnelParams:
-        return TrackingFunnelParams(float(self.drop_height))
+    def params(self) -> InflowParams:
+        return InflowParams(TRACKING_FUNNEL, float(self.drop_height))
 
     def inflow(self, h: np.ndarray, t: float) -> float:
         return self.drop_height
@@ -871,8 +881,8 @@ class FixedFunnel:
     affine_in_state: ClassVar[bool] = True
 
     @property
-    def params(self) -> FixedFunnelParams:
-        return FixedFunnelParams(float(self.drop_height))
+    def params(self) -> InflowParams:
+        return InflowParams(FIXED_FUNNEL, float(self.drop_height))
 
     def inflow(self, h: np.ndarray, t: float) -> float:
         return max(self.drop_height - float(h[0]), 0.0)
@@ -926,8 +936,8 @@ class Wall:
     conserves_mass: ClassVar[bool] = True
 
     @property
-    def params(self) -> WallParams:
-        return WallParams()
+    def params(self) -> EdgeParams:
+        return EdgeParams(WALL, 0.0, 0.0, 0.0, 0.0)
 
     def edge(self, h: np.ndarray, g: np.ndarray, s_inner: np.ndarray, dx: float) -> tuple[float, float]:
         """(slope, flux) on the edge face, given the slopes on faces 0 .. N-1."""
@@ -948,8 +958,8 @@ class OpenEdge:
     conserves_mass: ClassVar[bool] = False
 
     @property
-    def params(self) -> OpenEdgeParams:
-        return OpenEdgeParams(*self.flow.params)
+    def params(self) -> EdgeParams:
+        return EdgeParams(OPEN_EDGE, *self.flow.params)
 
     def edge(self, h: np.ndarray, g: np.ndarray, s_inner: np.ndarray, dx: float) -> tuple[float, float]:
         slope = 2 * float(h[-1]) / dx
@@ -958,89 +968,87 @@ class OpenEdge:
 
 
 # --------------------------------------------------------------------------
-# the roles, dispatched by the type of the parameters (in numba at compile
-# time, by overload; in Python by a look-up, for tests and debugging)
+# the roles, dispatched by the kind in the parameters (at run time, so that
+# every composition of processes is the same signature for numba)
 # --------------------------------------------------------------------------
 
 
-def _dispatching(table: dict[type, Any]) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
-    """Make ``generic(p, *args)`` call ``table[type(p)](p, *args)``, in Python and in numba."""
-
-    def decorate(generic: Callable[..., Any]) -> Callable[..., Any]:
-        def run(p: Any, *args: Any) -> Any:
-            return table[type(p)](p, *args)
-
-        run.__name__, run.__qualname__, run.__doc__ = generic.__name__, generic.__qualname__, generic.__doc__
-        run.kernels = table  # type: ignore[attr-defined]
-
-        @overload(run)
-        def _typed(p, *args):
-            kernel = table.get(getattr(p, "instance_class", type(None)))
-            if kernel is None:
-                return None
-
-            def implementation(p, *args):  # pragma: no cover - compiled
-                return kernel(p, *args)
-
-            return implementation
-
-        return run
-
-    return decorate
-
-
-@_dispatching(
-    {
-        EnergyRelaxationParams: _energy_kernel,
-        EnergyJumpRelaxationParams: _energy_jump_kernel,
-        LandingZoneRelaxationParams: _landing_kernel,
-    }
-)
-def energy_rate(p, e, s, e_in, dx, out):
+@jit
+def energy_rate(p, e, s, e_in, dx, out):  # pragma: no cover - compiled
     """``out <- de/dt`` on the faces, for face slopes ``s`` (faces 0..N) and the inflow energy ``e_in``."""
+    if p.kind == ENERGY_JUMPS:
+        _energy_jump_kernel(p, e, s, e_in, dx, out)
+    elif p.kind == LANDING_ZONE:
+        _landing_kernel(p, e, s, e_in, dx, out)
+    else:
+        _energy_kernel(p, e, s, e_in, dx, out)
 
 
-@_dispatching({SlopeClosureParams: _closure_kernel, EnergyJumpClosureParams: _closure_jump_kernel})
-def closure_rate(p, e, g, e_in, dx, out):
+@jit
+def closure_rate(p, e, g, e_in, dx, out):  # pragma: no cover - compiled
     """``out <- dg/dt`` on the faces."""
+    if p.kind == JUMP_CLOSURE:
+        _closure_jump_kernel(p, e, g, e_in, dx, out)
+    else:
+        _closure_kernel(p, e, g, e_in, dx, out)
 
 
-@_dispatching({SlopeClosureParams: _referred_identity, EnergyJumpClosureParams: _referred_jump_kernel})
-def referred_g(p, e, g):
+@jit
+def referred_g(p, e, g):  # pragma: no cover - compiled
     """g as the flow sees it (its critical slope is ``g / delta_0``), by the closure's parameters."""
+    if p.kind == JUMP_CLOSURE:
+        return _referred_jump_kernel(p, e, g)
+    return _referred_identity(p, e, g)
 
 
-@_dispatching({SlopeClosureParams: _referred_identity_slopes, EnergyJumpClosureParams: _referred_jump_slopes})
-def referred_g_slopes(p, e, g, by_g, by_e):
+@jit
+def referred_g_slopes(p, e, g, by_g, by_e):  # pragma: no cover - compiled
     """``by_g, by_e <-`` the derivatives of :func:`referred_g` by g and by e, face by face."""
+    if p.kind == JUMP_CLOSURE:
+        _referred_jump_slopes(p, e, g, by_g, by_e)
+    else:
+        _referred_identity_slopes(p, e, g, by_g, by_e)
 
 
-@_dispatching({CriticalStateFlowParams: _flow_kernel})
-def flow_fluxes(p, h, g, s, q):
+@jit
+def flow_fluxes(p, h, g, s, q):  # pragma: no cover - compiled
     """``q[1:N] <-`` the fluxes on the interior faces."""
+    _flow_kernel(p, h, g, s, q)
 
 
-@_dispatching({CriticalStateFlowParams: _flow_slopes_kernel})
-def flow_flux_slopes(p, h, g, s, dx, by_up, by_down, by_g):
+@jit
+def flow_flux_slopes(p, h, g, s, dx, by_up, by_down, by_g):  # pragma: no cover - compiled
     """The derivatives of :func:`flow_fluxes` on faces 1..N-1, by the upstream and downstream height and by g
     (as the flow sees it)."""
+    _flow_slopes_kernel(p, h, g, s, dx, by_up, by_down, by_g)
 
 
-@_dispatching({TrackingFunnelParams: _tracking_kernel, FixedFunnelParams: _fixed_kernel})
-def inflow_energy(p, h, t):
+@jit
+def inflow_energy(p, h, t):  # pragma: no cover - compiled
     """The energy ``e_in`` of the grains arriving at face 0."""
+    if p.kind == FIXED_FUNNEL:
+        return _fixed_kernel(p, h, t)
+    return _tracking_kernel(p, h, t)
 
 
-@_dispatching({WallParams: _wall_kernel, OpenEdgeParams: _open_kernel})
-def edge_flux(p, h, g, s, dx):
+@jit
+def edge_flux(p, h, g, s, dx):  # pragma: no cover - compiled
     """The flux through the far edge face N; sets the slope ``s[N]`` there."""
+    if p.kind == OPEN_EDGE:
+        return _open_kernel(p, h, g, s, dx)
+    return _wall_kernel(p, h, g, s, dx)
 
 
-@_dispatching({WallParams: _wall_slopes_kernel, OpenEdgeParams: _open_slopes_kernel})
-def edge_flux_slopes(p, h, g, s, dx):
+@jit
+def edge_flux_slopes(p, h, g, s, dx):  # pragma: no cover - compiled
     """``(dq_N/dh_{N-1}, dq_N/dg_{N-1})``: the derivatives of :func:`edge_flux`."""
+    if p.kind == OPEN_EDGE:
+        return _open_slopes_kernel(p, h, g, s, dx)
+    return _wall_slopes_kernel(p, h, g, s, dx)
 
 
-@_dispatching({PointSourceParams: _no_cell_source, DistributedSourceParams: _distributed_kernel})
-def cell_source(p, rate, weights):
+@jit
+def cell_source(p, rate, weights):  # pragma: no cover - compiled
     """``rate += `` the source's term in the cells' height rate."""
+    if p.kind == DISTRIBUTED_SOURCE:
+        _distributed_kernel(p, rate, weights)

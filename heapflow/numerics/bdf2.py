@@ -52,10 +52,10 @@ A profile translating rigidly, ``h = H(x) + v t`` with steady ``e`` and ``g``, h
 steady shape carries no time-discretisation error, and the steps grow to the output
 interval and beyond once the profile translates.
 
-The loop is an ordinary compiled function: numba specialises it (with the model's
-right-hand side and Jacobian inside) for the parameter types of each composition of
-processes, :class:`heapflow.model.compiled.ModelParams`, and caches each specialisation
-on disk (:mod:`heapflow.model.jit`).  Between calls it keeps its arrays in a
+The loop is an ordinary compiled function: numba compiles it (with the model's
+right-hand side and Jacobian inside) for the parameter types of
+:class:`heapflow.model.compiled.ModelParams`, the same for every composition of
+processes, and caches it on disk (:mod:`heapflow.model.jit`).  Between calls it keeps its arrays in a
 :class:`Workspace`, its scalars in a record of :data:`LOOP_STATE` and its counts in a
 record of :data:`COUNTS` (:func:`new_loop_state`, :func:`new_counts`); Newton's method
 is :func:`newton`.  With ``NUMBA_DISABLE_JIT=1`` it all runs as plain Python, with the

@@ -29,8 +29,8 @@ round-off residue there, which a Newton iteration would turn into a mass leak;
 the residue (where it is below ``1e-3`` of the column's size: an outflow is kept)
 is removed from the column's own height entry.
 
-:func:`band` computes it, compiled (specialised and cached per composition of the
-model's processes, like :func:`heapflow.model.compiled.evolution_rate`, which it calls);
+:func:`band` computes it, compiled (once for every composition of the model's processes,
+like :func:`heapflow.model.compiled.evolution_rate`, which it calls, and cached);
 :func:`make_jacobian` returns ``jac(t, y)`` in the layout py-pde's and scipy's
 integrators use (the state ``(h, e, g)`` flattened field by field), as a scipy
 CSC matrix with the fixed band pattern.

@@ -117,10 +117,13 @@ class BDF2Solver(SolverBase):
                 # first call, or the state was changed from outside: start afresh from it
                 loop[:] = new_loop_state(t_start, dt if dt else self.first_step, self.drained)
                 info["restarts"] += 1
+            # the loop works on a C-contiguous copy (py-pde's data is a view beside the ghost cells): the
+            # loop is compiled for that one layout, which heapflow's other callers hand it too
+            work = np.ascontiguousarray(data)
             while True:  # in chunks of CHUNK_STEPS: between them Python runs, and a Ctrl-C or SIGTERM is raised
                 budget = min(max_steps, int(counters["steps"][0]) + CHUNK_STEPS)
                 status = integrate(
-                    data,
+                    work,
                     float(t_end),
                     params,
                     self.rtol,
@@ -137,6 +140,7 @@ class BDF2Solver(SolverBase):
                     self._norm,
                     constant_rows,
                 )
+                data[...] = work  # before Python runs: the state and the loop's checkpoint agree
                 if not (status == MAX_STEPS and budget < max_steps):
                     break
             self.drained = float(loop["drained_out"][0])

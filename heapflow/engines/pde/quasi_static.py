@@ -94,10 +94,11 @@ class QuasiStaticSolver(SolverBase):
                 # first call, or the state was changed from outside (a resumed run): start afresh from it
                 loop[:] = new_loop(t_start, dt if dt else self.first_step, n)
                 info["restarts"] += 1
+            work = np.ascontiguousarray(data)  # one layout for the compiled loop (py-pde's data is a view)
             while True:
                 budget = min(max_steps, int(counters[0]) + CHUNK_STEPS)
                 status = advance(
-                    data,
+                    work,
                     float(t_end),
                     params,
                     self.rtol,
@@ -108,6 +109,7 @@ class QuasiStaticSolver(SolverBase):
                     counters,
                     self._norm,
                 )
+                data[...] = work
                 if not (status == MAX_STEPS and budget < max_steps):
                     break
             info.update({name: int(counters[k]) for k, name in enumerate(COUNTERS)})
