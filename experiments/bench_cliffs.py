@@ -13,12 +13,16 @@ case (``--wall-limit``, s: a case over it is a row "over the limit", and the ser
   of each wall time to the default scene's run just before it (issue 13 asks for at most 5; the default
   runs again before each row, so that a drift of the machine's speed does not drift the ratios).
 
+``--repeat K`` runs each case of the nx series K times in a row and reports the least wall (the
+counters are the same each time: the run is deterministic), so that a passing slowdown of a shared
+machine does not make one doubling's ratio; a case over the limit is not repeated.
 ``--solvers`` picks the solvers (default ``bdf2,persistent-bdf``).  ``--write`` puts the tables into
 docs/performance.md between the bench_cliffs markers (the nx series and the D series each between
 its own, so that either can be rewritten alone).  Timings on a shared machine are indicative; the
 counters do not depend on the load.
 
-    python experiments/bench_cliffs.py [--max-nx 12800] [--wall-limit 120] [--solvers bdf2,persistent-bdf] [--write]
+    python experiments/bench_cliffs.py [--max-nx 12800] [--wall-limit 120] [--solvers bdf2,persistent-bdf]
+        [--series nx,D] [--repeat 1] [--write]
 """
 
 from __future__ import annotations
@@ -97,7 +101,20 @@ def _stop(row: dict[str, Any]) -> str:
     return stop.split(";")[0][:70] + (f" (t = {row['t']:.0f} s)" if math.isfinite(row["t"]) else "")
 
 
-def nx_table(scene_name: str, solver: str, nxs: list[int], limit: float) -> list[str]:
+def best_of(scene_name: str, overrides: dict[str, Any], limit: float, repeat: int) -> dict[str, Any]:
+    """:func:`one_case` ``repeat`` times (once if it does not reach its steady state): the least wall."""
+    row = one_case(scene_name, overrides, limit)
+    for _ in range(repeat - 1):
+        if not row["stop"].startswith("steady"):
+            break
+        again = one_case(scene_name, overrides, limit)
+        if again.get("steps") != row.get("steps") or again["stop"] != row["stop"]:
+            raise RuntimeError(f"{scene_name} {overrides}: a repeat took another course ({again} against {row})")
+        row["wall"] = min(row["wall"], again["wall"])
+    return row
+
+
+def nx_table(scene_name: str, solver: str, nxs: list[int], limit: float, repeat: int = 1) -> list[str]:
     lines = [
         f"{scene_name}, {solver}:",
         "",
@@ -107,7 +124,7 @@ def nx_table(scene_name: str, solver: str, nxs: list[int], limit: float) -> list
     ]
     previous: dict[str, Any] | None = None
     for nx in nxs:
-        row = one_case(scene_name, {"numerics.nx": nx, "numerics.solver": solver}, limit)
+        row = best_of(scene_name, {"numerics.nx": nx, "numerics.solver": solver}, limit, repeat)
         ratio = f"{row['wall'] / previous['wall']:.2f}" if previous else ""
         # the observed order in dx of the grid's error (deviation_from_finite_mobility); where the scene has no
         # finite-mobility closed form (a funnel), of the deviation from the paper's (marked *)
@@ -163,6 +180,7 @@ def main() -> None:
     parser.add_argument("--wall-limit", type=float, default=120.0)
     parser.add_argument("--solvers", default="bdf2,persistent-bdf")
     parser.add_argument("--series", default="nx,D", help="nx, D or both")
+    parser.add_argument("--repeat", type=int, default=1, help="runs of each nx case, the least wall reported")
     parser.add_argument("--write", action="store_true")
     args = parser.parse_args()
     watch_bdf2(_COUNTERS)
@@ -177,8 +195,9 @@ def main() -> None:
     nxs = [200 * 2**k for k in range(8) if 200 * 2**k <= args.max_nx]
     header = [
         f"Warm, one process, wall limit {args.wall_limit:g} s a case (python experiments/bench_cliffs.py "
-        f"--max-nx {args.max_nx} --wall-limit {args.wall_limit:g} --solvers {args.solvers} --series {args.series}); "
-        "a shared 2-core machine, so the walls are indicative and the counters exact.",
+        f"--max-nx {args.max_nx} --wall-limit {args.wall_limit:g} --solvers {args.solvers} --series {args.series}"
+        + (f" --repeat {args.repeat}); each nx wall the least of {args.repeat} runs" if args.repeat > 1 else ")")
+        + "; a shared 2-core machine, so the walls are indicative and the counters exact.",
         "",
     ]
     nx_out: list[str] = []
@@ -186,7 +205,7 @@ def main() -> None:
     for solver in solvers:
         if "nx" in series:
             for scene_name in ("lead-beads", "glass-beads"):
-                nx_out += [*nx_table(scene_name, solver, nxs, args.wall_limit), ""]
+                nx_out += [*nx_table(scene_name, solver, nxs, args.wall_limit, args.repeat), ""]
         if "D" in series:
             d_out += [*d_table(solver, args.wall_limit), ""]
     for block, begin, end in ((nx_out, NX_BEGIN, NX_END), (d_out, BEGIN, END)):
