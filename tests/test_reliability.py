@@ -108,9 +108,11 @@ SLOW = ("--set", "output.interval=1")
 
 
 def test_a_partial_file_is_neither_clobbered_nor_resumed_for_another_scene(cli, tmp_path: Path) -> None:
-    # never steady (dh/dt is not uniform to 1e-14): the run goes on to t_end, so the signal cannot come after its
-    # end (once in CI the run finished first, exit 0, with records synced three times each)
-    proc = start_run(tmp_path, *SLOW, "--set", "numerics.steady_tol=1e-14")
+    # never steady (dh/dt is not uniform to 1e-14) and a record every 0.1 s: the run goes on for 11 880 records
+    # (16 s) before it stops at a floor, so the signal cannot come after its end (twice the run finished
+    # first, exit 0: once in CI with records synced three times each, and on 2026-12-25 with a record a
+    # second, 1 300 records in 1.8 s on a warm cache)
+    proc = start_run(tmp_path, "--set", "output.interval=0.1", "--set", "numerics.steady_tol=1e-14")
     wait_for_snapshots(tmp_path / "run.nc.part", 3, proc)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)

@@ -80,7 +80,9 @@ class PersistentBDF(SolverBase):
             params = model.compiled_params()
 
             def rhs(data: np.ndarray, t: float) -> Any:
-                return evolution_rate(data, t, params)
+                # float(t): scipy starts from the t_span handed in, an int at t = 0, which would be a
+                # signature of its own (compiled a second time)
+                return evolution_rate(data, float(t), params)
 
         else:
             rhs = self.backend.make_pde_rhs(self.pde, state)
