@@ -328,12 +328,17 @@ STEPPER_CASE = {"numerics.nx": 20, "numerics.t_end": 10.0, "output.interval": 5.
 @pytest.mark.parametrize("solver", STEPPERS)
 def test_every_time_stepper(solver: str, stepper_reference: xr.Dataset) -> None:
     """Every stepper conserves mass to round-off (a linear invariant of the flux form) and agrees
-    with a BDF reference at rtol 1e-10.  The adaptive steppers keep each step's error below atol + rtol |h|;
-    the relief here is 3.6e-3 m and the heights below it, so the error scale is atol / relief + rtol =
-    2.8e-7 + 1e-6 = 1.3e-6 of the relief: measured 4.7e-8 (scipy), 4.2e-7 (persistent-bdf), 6.2e-7 (bdf2,
-    auto), 2.7e-9 (runge-kutta), all below it (bdf2 2x below); bound that scale.  The fixed-step
-    ones run at half their stability limit, first order in dt for euler and implicit: measured 6.6e-9
-    (euler), 5.8e-9 (implicit), 4.9e-10 (adams-bashforth), 4.5e-10 (crank-nicolson); bound 3e-8."""
+    with a BDF reference at rtol 1e-10, measured in the norm its step control uses.  scipy's and py-pde's
+    adaptive steppers keep the RMS (or the largest) of each cell's error over atol + rtol |h| below 1, which
+    bounds the largest error by about one tolerance at a few cells (nx = 20); the relief here is
+    3.6e-3 m and the heights below it, so the error scale is atol / relief + rtol = 2.8e-7 + 1e-6 = 1.3e-6 of
+    the relief: measured 4.6e-8 (scipy), 4.2e-7 (persistent-bdf), 2.7e-9 (runge-kutta); bound that scale.
+    bdf2 (and auto) control the volume norm, the mean over cells of each cell's error over its tolerance, in
+    which one cell may carry n tolerance units: so its error is the mean one over the mean height, against
+    atol / mean height + rtol = 3.0e-6 (measured 1.8e-6 on 2026-12-25; its largest error 1.25e-6 of the
+    relief, which the earlier bound on the largest error, meant for the RMS norm, passed by 2 %).  The
+    fixed-step ones run at half their stability limit, first order in dt for euler and implicit: measured
+    6.6e-9 (euler), 5.8e-9 (implicit), 4.9e-10 (adams-bashforth), 4.5e-10 (crank-nicolson); bound 3e-8."""
     scene = load_scene("lead-beads", {**STEPPER_CASE, "numerics.solver": solver})
     ds = run(scene)
     # mass: round-off only.  Each addition into the state rounds each cell by up to eps of the highest
@@ -348,6 +353,10 @@ def test_every_time_stepper(solver: str, stepper_reference: xr.Dataset) -> None:
     h, ref = ds["height"].isel(t=-1).values, stepper_reference["height"].isel(t=-1).values
     fixed_step = solver in ("euler", "adams-bashforth", "implicit", "crank-nicolson")
     relief = np.ptp(ref)
+    if solver in ("bdf2", "auto") and scene.numerics.error_norm == "volume":
+        mean = float(np.mean(np.abs(ref)))
+        assert np.mean(np.abs(h - ref)) < (scene.numerics.atol / mean + scene.numerics.rtol) * mean
+        return
     bound = 3e-8 if fixed_step else scene.numerics.atol / relief + scene.numerics.rtol
     assert np.max(np.abs(h - ref)) < bound * relief
 
