@@ -360,8 +360,11 @@ def test_cli_sweep_bad_input_one_line_exit_2(cli, tmp_path: Path, args: tuple[st
 @pytest.mark.slow
 def test_cli_interrupted_sweep_keeps_finished_members_and_continues(cluster: str, tmp_path: Path) -> None:
     """Ctrl-C once the quick member is written: exit 130, its file kept; the same command again
-    reads it back instead of running it, and completes the sweep (about 25 s; `tox -e slow`)."""
-    args = ["sweep", "lead-beads", "--vary", "numerics.nx=20,200", "-o", "s.nc", "--scheduler", cluster, "--quiet"]
+    reads it back instead of running it, and completes the sweep (about 25 s; `tox -e slow`).  The other
+    member has 1600 cells (3.5 s warm), so the quick one's file is there for seconds before the sweep ends:
+    with 200 cells (0.3 s) a faster step control once finished the whole sweep, and removed its members'
+    folder, between two polls."""
+    args = ["sweep", "lead-beads", "--vary", "numerics.nx=20,1600", "-o", "s.nc", "--scheduler", cluster, "--quiet"]
     proc = subprocess.Popen([sys.executable, "-m", "heapflow", *args], cwd=tmp_path, stderr=subprocess.PIPE, text=True)
     first = tmp_path / "s.nc.members" / "member-000000.nc"
     deadline = time.monotonic() + 120
