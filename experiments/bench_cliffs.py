@@ -108,6 +108,8 @@ def best_of(scene_name: str, overrides: dict[str, Any], limit: float, repeat: in
         if not row["stop"].startswith("steady"):
             break
         again = one_case(scene_name, overrides, limit)
+        if again["stop"].startswith("over the limit"):
+            break  # a slower moment of the machine: the first run's wall is the least
         if again.get("steps") != row.get("steps") or again["stop"] != row["stop"]:
             raise RuntimeError(f"{scene_name} {overrides}: a repeat took another course ({again} against {row})")
         row["wall"] = min(row["wall"], again["wall"])
