@@ -194,3 +194,50 @@ def test_the_run_summary_reports_the_outflow(cli, tmp_path) -> None:
     line = next(line for line in proc.stdout.splitlines() if line.strip().startswith("outflow"))
     assert f"{left:.6g} m2 left over the open edges" in line and "inflow = outflow + storage to" in line
     assert "deviation " not in proc.stdout
+
+
+def test_an_open_cell_rising_uniformly_short_of_its_outflow_is_not_stopped() -> None:
+    """A uniform rise in an open cell while the outflow is below the inflow is the heap filling to its edges.
+
+    The tracker's steady checks are met (dh/dt uniform), but the state is not stationary: the run goes
+    on, and those checks do not count; once the level stands and the outflow is the inflow it stops as
+    stationary.  A stand-in model whose edge gives a chosen outflow.
+    """
+    from pde.trackers.base import FinishedSimulation
+
+    from heapflow.engines.pde.trackers import SteadyTranslationTracker
+
+    class Model:
+        source_flux = 1.0
+        outflow = 0.5
+
+        class domain:
+            length = 1.0
+            mirrored = False
+
+        class edge:
+            conserves_mass = False
+
+        class closure:
+            @staticmethod
+            def referred(e: np.ndarray, g: np.ndarray) -> np.ndarray:
+                return g
+
+        def face_slopes(self, h: np.ndarray, g: np.ndarray) -> tuple[None, float]:
+            return None, self.outflow
+
+    class Field:
+        def __init__(self, h: np.ndarray) -> None:
+            self.data = np.stack([h, 0 * h, 0 * h])
+
+    model = Model()
+    tracker = SteadyTranslationTracker(model, interrupts=1.0, tol=1e-4, confirm=3)  # type: ignore[arg-type]
+    h = np.linspace(1.0, 0.0, 6)
+    for k in range(6):  # rising at 0.5 W/width everywhere, half the inflow going out
+        tracker.handle(Field(h + 0.5 * k), float(k))
+    assert not tracker.reached and not tracker.stationary and tracker.speed == pytest.approx(0.5)
+    model.outflow = 1.0
+    with pytest.raises(FinishedSimulation, match="^stationary: outflow equals inflow"):
+        for k in range(6, 12):  # the level stands, all the inflow goes out
+            tracker.handle(Field(h + 2.5), float(k))
+    assert tracker.stationary and tracker.steady_time == 5.0  # the first check with the level standing: 5 to 6 s

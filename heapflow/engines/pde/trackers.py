@@ -398,11 +398,12 @@ class SteadyTranslationTracker(TrackerBase):
     ``tol * W_side / L`` (the closed cell's speed, also the scale for an open
     one).  ``steady_time`` is the first check of the run of steady ones.
 
-    Open edges: when the steady checks are confirmed, the state is *stationary* if also the
-    mean rate (the translation speed) is below ``tol`` of ``W_side / L`` and the outflow
+    Open edges: a check counts as steady only if also the mean rate (the translation speed) is
+    below ``tol`` of ``W_side / L``; when they are confirmed, the state is *stationary* if the outflow
     (:func:`cell_outflow`) equals the inflow ``W`` to ``tol``; the run then stops with
-    "stationary: outflow equals inflow (...)".  Otherwise (and always for walls) the stop
-    reason is the rigid translation's.
+    "stationary: outflow equals inflow (...)".  If not, the checks start again: an open cell
+    ends stationary, and a uniform rise short of it is the heap still filling to its edges.
+    Walls stop with the rigid translation's reason.
 
     :meth:`observe` may be called for a time before the tracker's own interrupt (the pde
     engine does, to put the progress of a snapshot on it): a time seen already changes nothing,
@@ -464,6 +465,11 @@ class SteadyTranslationTracker(TrackerBase):
                     f"{self.spread:.1e}, tolerance {self.tol:g}) for {self.confirm} intervals since "
                     f"t = {self.steady_time:g} s"
                 )
+            # An open cell ends stationary.  A uniform rise while the outflow is still short of the inflow
+            # (or the level still moving) is the heap filling up to its edges, not its end: count anew.
+            self.reached = False
+            self._streak = 0
+            self.steady_time = None
         if not self.reached and self.regime is not None and self.regime.final:
             raise FinishedSimulation(f"{self.regime.detail}; not steady (tolerance {self.tol:g})")
         if self.reached:
@@ -485,7 +491,8 @@ class SteadyTranslationTracker(TrackerBase):
             if np.isfinite(self.spread):
                 self._largest = max(self._largest, self.spread)
             self._classify(t, rate)
-            if self.spread < self.tol:
+            # an open cell's checks count only with the level standing too (it ends stationary)
+            if self.spread < self.tol and (not self.open or abs(self.speed) < self.tol):
                 self._streak += 1
                 if self._streak == 1:
                     self.steady_time = self._prev[0]
