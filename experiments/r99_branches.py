@@ -18,6 +18,13 @@ flowing) or smoothly.
 ``--grid``: does the expensive branch survive refinement of the grid?  The same perturbations at each nx
 given, their steps in the three phases (no branch comparison).
 
+``--scan K``: how often is the expensive branch taken?  The restitution perturbed by k 1e-12 of itself,
+k = -K ... K, each run only through the crater phase (to t = 8000 s, where the branches have parted:
+about 4 400 steps on the cheap one, 24 000 on the expensive one), and the share of runs whose crater
+takes more than twice the fewest steps of the scan (its own markers).
+
+    python experiments/r99_branches.py --scan 6 [--write]   # about 1 minute
+
 Counters are exact; walls are from one run on a shared machine.
 """
 
@@ -47,6 +54,7 @@ DOC = Path(__file__).parent.parent / "docs" / "stability.md"
 BEGIN, END = "<!-- r99_branches begin -->", "<!-- r99_branches end -->"
 GRID_BEGIN, GRID_END = "<!-- r99_branches:grid begin -->", "<!-- r99_branches:grid end -->"
 COMPARE_BEGIN, COMPARE_END = "<!-- r99_branches:compare begin -->", "<!-- r99_branches:compare end -->"
+SCAN_BEGIN, SCAN_END = "<!-- r99_branches:scan begin -->", "<!-- r99_branches:scan end -->"
 R = 0.99
 #: The phases of the run (s): the crater up to the first, the burial up to the second, the floor after.
 CRATER_END, BURIAL_END = 8000.0, 10900.0
@@ -96,6 +104,31 @@ def phases(nx: int = 200) -> list[str]:
         )
         print(rows[-1], flush=True)
     return rows
+
+
+def scan(k_max: int) -> list[str]:
+    """The crater phase's steps for r x (1 + k 1e-12), k = -k_max ... k_max, and the share on the expensive branch."""
+    steps: list[int] = []
+    walls: list[float] = []
+    for k in range(-k_max, k_max + 1):
+        _LOG.clear()
+        started = time.perf_counter()
+        over = _overrides({"material.restitution": R * (1 + k * 1e-12), "numerics.t_end": CRATER_END})
+        run(load_scene("lead-beads", over), progress=False)
+        walls.append(time.perf_counter() - started)
+        steps.append(int(_LOG[-1][1]["steps"]))
+        print(f"k = {k:+d}: {steps[-1]} steps, {walls[-1]:.1f} s", flush=True)
+    expensive = [n > 2 * min(steps) for n in steps]
+    return [
+        "| k (r x (1 + k 1e-12)) | " + " | ".join(f"{k:+d}" for k in range(-k_max, k_max + 1)) + " |",
+        "| --- |" + " ---: |" * len(steps),
+        "| crater steps (t <= 8000 s) | " + " | ".join(str(n) for n in steps) + " |",
+        "| wall (s) | " + " | ".join(f"{w:.1f}" for w in walls) + " |",
+        "",
+        f"On the expensive branch (more than twice the fewest steps, {min(steps)}): **{sum(expensive)} of "
+        f"{len(steps)}**; its crater phase takes {np.median([n for n, e in zip(steps, expensive) if e] or [0]):.0f} "
+        f"steps (median), the cheap one's {np.median([n for n, e in zip(steps, expensive) if not e]):.0f}.",
+    ]
 
 
 def _state_at(model: HeapModel, scene: Any, t_stop: float) -> tuple[np.ndarray, Any]:
@@ -168,9 +201,25 @@ def main() -> None:
     parser.add_argument(
         "--compare-nx", type=int, default=0, help="only the two integrators' comparison, at this nx (its own markers)"
     )
+    parser.add_argument(
+        "--scan", type=int, default=0, help="only the crater phase of r x (1 + k 1e-12), |k| <= SCAN (its own markers)"
+    )
     args = parser.parse_args()
     watch_bdf2({}, _LOG)
     run(load_scene("lead-beads", {"numerics.nx": 40, "numerics.t_end": 50.0}), progress=False)  # compile
+    if args.scan:
+        text = "\n".join(
+            [
+                f"`python experiments/r99_branches.py --scan {args.scan}` at {measured_at()}: lead-beads, "
+                "restitution 0.99, nx 200, the default solver, each run to t = 8000 s (the steps exact).",
+                "",
+                *scan(args.scan),
+            ]
+        )
+        print(text)
+        if args.write:
+            write_between_markers(DOC, SCAN_BEGIN, SCAN_END, text)
+        return
     if args.grid:
         grid: list[str] = []
         for k, nx in enumerate(int(n) for n in args.grid.split(",")):
