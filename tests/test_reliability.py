@@ -46,7 +46,8 @@ def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> xr.Dataset:
         # test_a_record_cut_short_does_not_count, the resume to the same state by the other two here
         pytest.param(signal.SIGTERM, marks=pytest.mark.slow),
         signal.SIGKILL,
-        signal.SIGINT,
+        # Ctrl-C's path is SIGTERM's (above); the fast run keeps SIGKILL, which no handler sees
+        pytest.param(signal.SIGINT, marks=pytest.mark.slow),
     ],
 )
 def test_killed_run_keeps_its_snapshots_and_resumes_to_the_same_state(

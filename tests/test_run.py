@@ -313,7 +313,7 @@ STEPPERS = [
     pytest.param("runge-kutta", marks=pytest.mark.slow),
     pytest.param("implicit", marks=pytest.mark.slow),
     pytest.param("crank-nicolson", marks=pytest.mark.slow),
-    "adams-bashforth",
+    pytest.param("adams-bashforth", marks=pytest.mark.slow),  # 6 s; euler keeps a fixed-step explicit one fast
 ]
 
 

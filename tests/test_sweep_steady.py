@@ -188,6 +188,7 @@ def test_an_unstable_member_is_done_and_says_so(cluster: str) -> None:
 # --------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # 4 s; the run sweep's two-worker CLI test stays in the fast run (test_sweep.py)
 def test_cli_steady_sweep_on_two_local_workers(cli, tmp_path: Path) -> None:
     proc = cli(
         "sweep", "lead-beads", "--vary", "source.drop_height=0.01:0.1:4", "--steady", "--workers", "2",
