@@ -119,6 +119,8 @@ def scan(k_max: int) -> list[str]:
         steps.append(int(_LOG[-1][1]["steps"]))
         print(f"k = {k:+d}: {steps[-1]} steps, {walls[-1]:.1f} s", flush=True)
     expensive = [n > 2 * min(steps) for n in steps]
+    dear = [n for n, e in zip(steps, expensive, strict=True) if e] or [0]
+    cheap = [n for n, e in zip(steps, expensive, strict=True) if not e]
     return [
         "| k (r x (1 + k 1e-12)) | " + " | ".join(f"{k:+d}" for k in range(-k_max, k_max + 1)) + " |",
         "| --- |" + " ---: |" * len(steps),
@@ -126,8 +128,8 @@ def scan(k_max: int) -> list[str]:
         "| wall (s) | " + " | ".join(f"{w:.1f}" for w in walls) + " |",
         "",
         f"On the expensive branch (more than twice the fewest steps, {min(steps)}): **{sum(expensive)} of "
-        f"{len(steps)}**; its crater phase takes {np.median([n for n, e in zip(steps, expensive) if e] or [0]):.0f} "
-        f"steps (median), the cheap one's {np.median([n for n, e in zip(steps, expensive) if not e]):.0f}.",
+        f"{len(steps)}**; its crater phase takes {np.median(dear):.0f} "
+        f"steps (median), the cheap one's {np.median(cheap):.0f}.",
     ]
 
 

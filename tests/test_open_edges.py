@@ -237,7 +237,7 @@ def test_an_open_cell_rising_uniformly_short_of_its_outflow_is_not_stopped() -> 
         tracker.handle(Field(h + 0.5 * k), float(k))
     assert not tracker.reached and not tracker.stationary and tracker.speed == pytest.approx(0.5)
     model.outflow = 1.0
-    with pytest.raises(FinishedSimulation, match="^stationary: outflow equals inflow"):
+    with pytest.raises(FinishedSimulation, match=r"^stationary: outflow equals inflow"):
         for k in range(6, 12):  # the level stands, all the inflow goes out
             tracker.handle(Field(h + 2.5), float(k))
     assert tracker.stationary and tracker.steady_time == 5.0  # the first check with the level standing: 5 to 6 s
