@@ -75,7 +75,7 @@ def test_whole_run_mass_balance_closes_to_round_off(position: str) -> None:
     assert float(ds["cumulative_outflow"][-1]) > 0.1 * w * t[-1]  # a good part of the poured mass left
 
 
-@pytest.mark.parametrize("error_norm", ["rms", "volume"])
+@pytest.mark.parametrize("error_norm", [pytest.param("rms", marks=pytest.mark.slow), "volume"])  # volume: the default
 def test_cumulative_outflow_is_the_integral_of_the_edge_flux(error_norm: str) -> None:
     """The stepper's integral is that of the model's edge flux (cell_outflow, from face_slopes): the
     trapezoidal integral of the outflow series converges to it as the snapshots get finer (measured to
