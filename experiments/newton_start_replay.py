@@ -17,7 +17,12 @@ source's) at each start that do not at the solution reached from it, or the othe
 sweep here is Python calling the whole rate function per cell (quadratic in the cells; only the
 iterations are the measure, not the walls).
 
+``--oracle``: the second start is the predictor itself, with the first matrix's height rows taken at the
+solution Newton reaches from the predictor (an oracle, not a method: the faces that flow there are in the
+matrix from the first update; the best any guess of them could do).
+
     python experiments/newton_start_replay.py [--nx 400] [--times 20,40,60,80,100,120] [--sweeps 1] [--symmetric]
+    python experiments/newton_start_replay.py --oracle [--nx 400] [--times ...]
 """
 
 from __future__ import annotations
@@ -94,6 +99,7 @@ def main() -> None:
     parser.add_argument("--times", default="20,40,60,80,100,120", help="comma-separated t (s) of the replayed steps")
     parser.add_argument("--sweeps", type=int, default=1)
     parser.add_argument("--symmetric", action="store_true", help="alternate downstream and upstream sweeps")
+    parser.add_argument("--oracle", action="store_true", help="no sweep: the first matrix at the solution")
     args = parser.parse_args()
     scene = load_scene("glass-beads", {"numerics.nx": args.nx})
     model = HeapModel.from_scene(scene)
@@ -124,7 +130,7 @@ def main() -> None:
             scale = atol + rtol * np.abs(ws.zp)
             residual = (ws.zp - ws.base - factor * rates(ws.zp, t + h, params, nf, n)) / scale
             evaluations = [0]
-            if start == "sweep":
+            if start == "sweep" and not args.oracle:
                 z = ws.zp.copy()
                 for k in range(args.sweeps):
                     order = range(n - 1, -1, -1) if (args.symmetric and k % 2) else range(n)
@@ -133,7 +139,7 @@ def main() -> None:
                 residual = (z - ws.base - factor * rates(z, t + h, params, nf, n)) / (atol + rtol * np.abs(z))
             start_faces = flowing(model, ws.zp)
             b = ws.jac.shape[0] // 2
-            bdf2.deinterleave(ws.zp, ws.work)
+            bdf2.deinterleave(results["predictor"][4] if start == "sweep" and args.oracle else ws.zp, ws.work)
             bdf2.height_jacobian(ws.work, params, b, ws.jac, kl, ku)
             bdf2.factor_shifted(ws.jac, b, factor, ws.ab, kl, ku, ws.ipiv)
             refreshes = int(counts["height_jacobians"]) + int(counts["jacobians"])
