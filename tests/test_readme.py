@@ -1,5 +1,6 @@
-"""The README's Python block runs as written: copied verbatim into a file, run twice in a row in an
-empty folder (the second run finds the first one's files there), exit status 0 both times."""
+"""The README's Python block runs as written: copied verbatim into a file and run in an empty folder,
+exit status 0 (the fast run); run twice in a row there, the second run finding the first one's files
+(marked slow: 16 s on 2 cores)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import re
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 README = Path(__file__).parents[1] / "README.md"
 
@@ -22,11 +25,11 @@ def test_the_readme_has_one_python_block_with_the_guard() -> None:
     assert 'if __name__ == "__main__":' in blocks[0]  # the sweep's spawned workers import the script
 
 
-def test_the_readme_python_block_runs_twice_as_written(tmp_path: Path) -> None:
+def run_the_block(tmp_path: Path, attempts: tuple[int, ...]) -> None:
     (block,) = python_blocks()
     script = tmp_path / "example.py"
     script.write_text(block, encoding="utf-8")
-    for attempt in (1, 2):
+    for attempt in attempts:
         proc = subprocess.run([sys.executable, "example.py"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, f"run {attempt}:\n{proc.stderr[-3000:]}"
         assert "Traceback" not in proc.stderr, f"run {attempt}:\n{proc.stderr[-3000:]}"
@@ -34,6 +37,15 @@ def test_the_readme_python_block_runs_twice_as_written(tmp_path: Path) -> None:
             assert (tmp_path / name).is_file(), f"run {attempt}: {name} not written"
         # nothing left behind: no partial run, no member store of a finished sweep
         assert not (tmp_path / "run.nc.part").exists() and not (tmp_path / "sweep.nc.members").exists()
+
+
+def test_the_readme_python_block_runs_as_written(tmp_path: Path) -> None:
+    run_the_block(tmp_path, (1,))
+
+
+@pytest.mark.slow
+def test_the_readme_python_block_runs_twice_as_written(tmp_path: Path) -> None:
+    run_the_block(tmp_path, (1, 2))
 
 
 def test_the_readme_base_example_is_a_scene(tmp_path: Path) -> None:
