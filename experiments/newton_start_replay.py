@@ -12,7 +12,8 @@ is replayed from bdf2's own arrays: its predictor, the height rows at the start,
 ``newton`` from the predictor (as the loop does) and from the predictor after ``--sweeps`` sweeps
 (downstream, or alternating with ``--symmetric``).  Printed a step: the residuals of the two starts
 (in tolerance units, the largest and the mean), Newton's iterations and height-row refreshes from
-each, how far the two solutions lie apart, and the faces that flow (a flux above 1e-3 of the
+each, how far the two solutions lie apart, the cells the step's solve moves by more than a
+tolerance unit from the predictor (the most a sweep needs to visit), and the faces that flow (a flux above 1e-3 of the
 source's) at each start that do not at the solution reached from it, or the other way round.  The
 sweep here is Python calling the whole rate function per cell (quadratic in the cells; only the
 iterations are the measure, not the walls).
@@ -127,6 +128,7 @@ def main() -> None:
             history, t = int(loop["history"]), float(loop["t"])
             nf, n = ws.work.shape
             factor = bdf2.predict(h, h1, h2, history, ws)
+            predicted = ws.zp.copy()
             scale = atol + rtol * np.abs(ws.zp)
             residual = (ws.zp - ws.base - factor * rates(ws.zp, t + h, params, nf, n)) / scale
             evaluations = [0]
@@ -151,10 +153,13 @@ def main() -> None:
             totals[start] += iterations
             end_faces = flowing(model, ws.z)
             wrong = (int(np.sum(start_faces & ~end_faces)), int(np.sum(~start_faces & end_faces)), int(end_faces.sum()))
-            results[start] = (ok, iterations, refreshes, evaluations[0], ws.z.copy(), residual, wrong)
-        (ok0, it0, rf0, _, z0, r0, w0) = results["predictor"]
-        (ok1, it1, rf1, ev1, z1, r1, w1) = results["sweep"]
+            results[start] = (ok, iterations, refreshes, evaluations[0], ws.z.copy(), residual, wrong, predicted)
+        (ok0, it0, rf0, _, z0, r0, w0, _) = results["predictor"]
+        (ok1, it1, rf1, ev1, z1, r1, w1, _) = results["sweep"]
         apart = float(np.max(np.abs(z0 - z1) / (atol + rtol * np.abs(z0))))
+        # the cells whose (h, e, g) the step's solve moves by more than a tolerance unit from the predictor
+        moved = np.abs(z0 - results["predictor"][7]) / (atol + rtol * np.abs(z0)) > 1.0
+        moving = int(np.sum(moved.reshape(-1, 3).any(axis=1)))
         print(
             f"t = {t_stop:g} s, h = {h:.3g} s: residual (tolerance units, largest / mean) predictor "
             f"{np.max(np.abs(r0)):.2g} / {np.mean(np.abs(r0)):.2g}, after the sweeps {np.max(np.abs(r1)):.2g} / "
@@ -162,7 +167,8 @@ def main() -> None:
             f"{'' if ok0 else ', failed'}), from the sweeps {it1} ({rf1}{'' if ok1 else ', failed'}; "
             f"{ev1} rate evaluations in the sweeps); solutions {apart:.2g} tolerance units apart; faces flowing at "
             f"the solution {w0[2]}, the predictor opens {w0[0]} more and misses {w0[1]}, the sweeps open {w1[0]} "
-            f"more and miss {w1[1]}",
+            f"more and miss {w1[1]}; cells the solve moves by more than a tolerance unit from the predictor "
+            f"{moving} of {z0.size // 3}",
             flush=True,
         )
     print(f"nx {args.nx}, {args.sweeps} sweep(s){' alternating' if args.symmetric else ''}: Newton iterations "
