@@ -402,7 +402,7 @@ class SteadyTranslationTracker(TrackerBase):
     below ``tol`` of ``W_side / L``; when they are confirmed, the state is *stationary* if the outflow
     (:func:`cell_outflow`) equals the inflow ``W`` to ``tol``; the run then stops with
     "stationary: outflow equals inflow (...)".  If not, the checks start again: an open cell
-    ends stationary, and a uniform rise short of it is the heap still filling to its edges.
+    ends stationary (a uniform rise short of it, the heap still filling to its edges, never counts).
     Walls stop with the rigid translation's reason.
 
     :meth:`observe` may be called for a time before the tracker's own interrupt (the pde
@@ -457,7 +457,7 @@ class SteadyTranslationTracker(TrackerBase):
         if self.reached and self.open:
             outflow, inflow = cell_outflow(self.model, field.data), cell_inflow(self.model)
             mismatch = abs(outflow - inflow) / inflow
-            if abs(self.speed) < self.tol and mismatch < self.tol:
+            if mismatch < self.tol:  # (the level stands: an open cell's checks count only then, observe)
                 self.stationary = True
                 raise FinishedSimulation(
                     f"stationary: outflow equals inflow (outflow {outflow:.6g} m2/s, inflow W = {inflow:.6g} m2/s, "
@@ -465,8 +465,8 @@ class SteadyTranslationTracker(TrackerBase):
                     f"{self.spread:.1e}, tolerance {self.tol:g}) for {self.confirm} intervals since "
                     f"t = {self.steady_time:g} s"
                 )
-            # An open cell ends stationary.  A uniform rise while the outflow is still short of the inflow
-            # (or the level still moving) is the heap filling up to its edges, not its end: count anew.
+            # An open cell ends stationary: a standing level whose outflow is not yet the inflow is a passing
+            # state (the mass balance does not let it last), not the end: count anew.
             self.reached = False
             self._streak = 0
             self.steady_time = None
