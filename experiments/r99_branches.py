@@ -193,6 +193,14 @@ def branch(label: str, extra: dict[str, Any], nx: int = 200) -> str:
     )
 
 
+def report(header: str, body: list[str], markers: tuple[str, str], write: bool) -> None:
+    """Print ``header``, a blank line and ``body``; with ``write``, put them between ``markers`` in the doc."""
+    text = "\n".join([header, "", *body])
+    print(text)
+    if write:
+        write_between_markers(DOC, *markers, text)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--write", action="store_true", help="the tables into docs/stability.md")
@@ -210,34 +218,26 @@ def main() -> None:
     watch_bdf2({}, _LOG)
     run(load_scene("lead-beads", {"numerics.nx": 40, "numerics.t_end": 50.0}), progress=False)  # compile
     if args.scan:
-        text = "\n".join(
-            [
-                f"`python experiments/r99_branches.py --scan {args.scan}` at {measured_at()}: lead-beads, "
-                "restitution 0.99, nx 200, the default solver, each run to t = 8000 s (the steps exact).",
-                "",
-                *scan(args.scan),
-            ]
+        report(
+            f"`python experiments/r99_branches.py --scan {args.scan}` at {measured_at()}: lead-beads, "
+            "restitution 0.99, nx 200, the default solver, each run to t = 8000 s (the steps exact).",
+            scan(args.scan),
+            (SCAN_BEGIN, SCAN_END),
+            args.write,
         )
-        print(text)
-        if args.write:
-            write_between_markers(DOC, SCAN_BEGIN, SCAN_END, text)
         return
     if args.grid:
         grid: list[str] = []
         for k, nx in enumerate(int(n) for n in args.grid.split(",")):
             table = phases(nx)
             grid.extend(table if k == 0 else table[2:])
-        text = "\n".join(
-            [
-                f"`python experiments/r99_branches.py --grid {args.grid}` at {measured_at()}: lead-beads, "
-                "restitution 0.99, the default solver; one run each (the walls indicative, the steps exact).",
-                "",
-                *grid,
-            ]
+        report(
+            f"`python experiments/r99_branches.py --grid {args.grid}` at {measured_at()}: lead-beads, "
+            "restitution 0.99, the default solver; one run each (the walls indicative, the steps exact).",
+            grid,
+            (GRID_BEGIN, GRID_END),
+            args.write,
         )
-        print(text)
-        if args.write:
-            write_between_markers(DOC, GRID_BEGIN, GRID_END, text)
         return
     compared = [PERTURBATIONS[0], PERTURBATIONS[args.branch]]
     lines = [
@@ -251,36 +251,25 @@ def main() -> None:
         for label, extra in compared:
             lines.append(branch(label, extra, args.compare_nx))
             print(lines[-1], flush=True)
-        text = "\n".join(
-            [
-                f"`python experiments/r99_branches.py --compare-nx {args.compare_nx} --branch {args.branch}` at "
-                f"{measured_at()}: lead-beads, restitution 0.99, nx {args.compare_nx}.",
-                "",
-                *lines,
-            ]
+        report(
+            f"`python experiments/r99_branches.py --compare-nx {args.compare_nx} --branch {args.branch}` at "
+            f"{measured_at()}: lead-beads, restitution 0.99, nx {args.compare_nx}.",
+            lines,
+            (COMPARE_BEGIN, COMPARE_END),
+            args.write,
         )
-        print(text)
-        if args.write:
-            write_between_markers(DOC, COMPARE_BEGIN, COMPARE_END, text)
         return
     rows = phases()
     for label, extra in compared:
         lines.append(branch(label, extra))
         print(lines[-1], flush=True)
-    text = "\n".join(
-        [
-            f"`python experiments/r99_branches.py` at {measured_at()}: lead-beads, restitution 0.99, nx 200, "
-            "the default solver; "
-            "one run each on a shared 2-core machine (the walls indicative, the steps exact).",
-            "",
-            *rows,
-            "",
-            *lines,
-        ]
+    report(
+        f"`python experiments/r99_branches.py` at {measured_at()}: lead-beads, restitution 0.99, nx 200, "
+        "the default solver; one run each on a shared 2-core machine (the walls indicative, the steps exact).",
+        [*rows, "", *lines],
+        (BEGIN, END),
+        args.write,
     )
-    print(text)
-    if args.write:
-        write_between_markers(DOC, BEGIN, END, text)
 
 
 if __name__ == "__main__":
