@@ -18,11 +18,16 @@ source's) at each start that do not at the solution reached from it, or the othe
 sweep here is Python calling the whole rate function per cell (quadratic in the cells; only the
 iterations are the measure, not the walls).
 
+``--compiled``: the sweep compiled (``experiments/_cell_sweep.py``, each cell's rates from its own stencil by
+:func:`heapflow.model.compiled.cell_rate`; the same cell solves, to a tenth of a tolerance unit, stopping once a
+sweep moves no cell by more than a tolerance unit), its rate evaluations counted in whole right-hand sides.
+
 ``--oracle``: the second start is the predictor itself, with the first matrix's height rows taken at the
 solution Newton reaches from the predictor (an oracle, not a method: the faces that flow there are in the
 matrix from the first update; the best any guess of them could do).
 
     python experiments/newton_start_replay.py [--nx 400] [--times 20,40,60,80,100,120] [--sweeps 1] [--symmetric]
+    python experiments/newton_start_replay.py --compiled --sweeps 8 [--nx 400]
     python experiments/newton_start_replay.py --oracle [--nx 400] [--times ...]
 """
 
@@ -43,6 +48,7 @@ from heapflow.numerics.jacobian import band_limits
 from heapflow.numerics.norms import norm_code
 
 sys.path.insert(0, str(Path(__file__).parent))
+import _cell_sweep
 from _bdf2_watch import watch_bdf2
 
 
@@ -100,6 +106,11 @@ def main() -> None:
     parser.add_argument("--times", default="20,40,60,80,100,120", help="comma-separated t (s) of the replayed steps")
     parser.add_argument("--sweeps", type=int, default=1)
     parser.add_argument("--symmetric", action="store_true", help="alternate downstream and upstream sweeps")
+    parser.add_argument(
+        "--compiled",
+        action="store_true",
+        help="the compiled sweep (experiments/_cell_sweep.py: one cell's rates from its stencil; stops early)",
+    )
     parser.add_argument("--oracle", action="store_true", help="no sweep: the first matrix at the solution")
     args = parser.parse_args()
     scene = load_scene("glass-beads", {"numerics.nx": args.nx})
@@ -116,6 +127,8 @@ def main() -> None:
 
     watch_bdf2({}, on_call=grab)
     totals = {"predictor": 0, "sweep": 0}
+    jac3 = np.empty((3, 3))
+    sweeps_done = 0
     for t_stop in (float(t) for t in args.times.split(",")):
         over = {"numerics.nx": args.nx, "numerics.t_end": t_stop, "numerics.steady_tol": 1e-15}
         run(load_scene("glass-beads", over), progress=False)
@@ -134,9 +147,14 @@ def main() -> None:
             evaluations = [0]
             if start == "sweep" and not args.oracle:
                 z = ws.zp.copy()
-                for k in range(args.sweeps):
-                    order = range(n - 1, -1, -1) if (args.symmetric and k % 2) else range(n)
-                    sweep(z, ws.base, factor, t + h, params, (rtol, atol), order, evaluations)
+                if args.compiled:  # evaluations of one cell's rates, counted in whole right-hand sides
+                    done, used = _cell_sweep.sweep(params, t + h, factor, z, ws.base, rtol, atol, args.sweeps, jac3)
+                    evaluations[0] += round(used / n)
+                    sweeps_done += done
+                else:
+                    for k in range(args.sweeps):
+                        order = range(n - 1, -1, -1) if (args.symmetric and k % 2) else range(n)
+                        sweep(z, ws.base, factor, t + h, params, (rtol, atol), order, evaluations)
                 ws.zp[:] = z
                 residual = (z - ws.base - factor * rates(z, t + h, params, nf, n)) / (atol + rtol * np.abs(z))
             start_faces = flowing(model, ws.zp)
@@ -171,7 +189,8 @@ def main() -> None:
             f"{moving} of {z0.size // 3}",
             flush=True,
         )
-    print(f"nx {args.nx}, {args.sweeps} sweep(s){' alternating' if args.symmetric else ''}: Newton iterations "
+    done = f" ({sweeps_done} done: they stop once none moves a cell by a tolerance unit)" if args.compiled else ""
+    print(f"nx {args.nx}, {args.sweeps} sweep(s){' alternating' if args.symmetric else ''}{done}: Newton iterations "
           f"from the predictor {totals['predictor']}, from the sweeps {totals['sweep']}")  # fmt: skip
 
 

@@ -585,3 +585,23 @@ def test_each_process_says_truly_whether_its_rates_are_affine(case: str) -> None
         assert ratio > 1e6
     # the height rows hold the flow law's switches: never affine, and bdf2 takes them anew at every attempt
     assert np.abs(second[0]).max() > 1e6 * np.finfo(float).eps * np.abs(evolution_rate(a, 0.0, params)[0]).max()
+
+
+@pytest.mark.parametrize("case", list(VARIANTS))
+def test_a_cells_rates_from_its_stencil_are_the_whole_right_hand_sides_bit_for_bit(case: str) -> None:
+    """``cell_rate`` (the Gauss-Seidel sweep's rates of one cell) repeats :func:`evolution_rate`'s
+    arithmetic face by face, so each cell's three rates are its entries there exactly, on rough
+    states that switch every branch, at every cell (the source's and the edge's included), and on
+    strided views of an interleaved state as the sweep hands them."""
+    from heapflow.model.compiled import cell_rate, evolution_rate
+
+    model = model_of(case)
+    params = model.compiled_params()
+    for seed in range(3):
+        state = random_state(model, seed)
+        for t in (0.0, 17.0):
+            whole = evolution_rate(state, t, params)
+            z = np.ascontiguousarray(state.T).reshape(-1)  # interleaved, as bdf2 holds it
+            h, e, g = z[0::3], z[1::3], z[2::3]
+            cells = np.array([cell_rate(h, e, g, t, params, c) for c in range(model.domain.n)]).T
+            np.testing.assert_array_equal(cells, whole)

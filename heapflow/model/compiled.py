@@ -19,19 +19,25 @@ import numpy as np
 
 from .jit import jit
 from .processes import (
+    DISTRIBUTED_SOURCE,
     cell_source,
     closure_rate,
+    closure_rate_at,
     edge_flux,
     edge_flux_slopes,
+    edge_slope_and_flux_at,
     energy_rate,
+    energy_rate_at,
+    flow_flux_at,
     flow_flux_slopes,
     flow_fluxes,
     inflow_energy,
     referred_g,
+    referred_g_at,
     referred_g_slopes,
 )
 
-__all__ = ["ModelParams", "evolution_rate", "height_jacobian", "make_evolution_rate"]
+__all__ = ["ModelParams", "cell_rate", "evolution_rate", "height_jacobian", "make_evolution_rate"]
 
 
 class ModelParams(NamedTuple):
@@ -78,6 +84,39 @@ def evolution_rate(state, t, params):  # pragma: no cover - compiled
         dh[c] = (q[c] - q[c + 1]) / dx
     cell_source(params.source, dh, params.weights)
     return out
+
+
+@jit
+def cell_rate(h, e, g, t, params, c):  # pragma: no cover - compiled
+    """``(dh_c/dt, de_c/dt, dg_c/dt)``: cell ``c``'s entries of :func:`evolution_rate`, from its stencil alone.
+
+    The same arithmetic, bit for bit (the roles at one face, :mod:`heapflow.model.processes`): the
+    height rate from the fluxes through faces ``c`` and ``c + 1`` (``q_0`` the source's, ``q_N`` the
+    edge's), the energy and closure rates on face ``c + 1`` from faces ``c`` and ``c + 1``.  It reads
+    cells ``c - 1 .. c + 1`` (at the wall ``c - 2`` too, for the extrapolated edge slope) and ``h_0`` for a
+    fixed funnel's inflow energy; ``h``, ``e``, ``g`` may be strided views (an interleaved state).
+    """
+    n = h.size
+    dx = params.dx
+    s_lo = 0.0 if c == 0 else (h[c - 1] - h[c]) / dx
+    g_here = referred_g_at(params.closure, e, g, c)
+    if c + 1 < n:
+        s_hi = (h[c] - h[c + 1]) / dx
+        q_hi = flow_flux_at(params.flow, h[c], g_here, s_hi)
+    else:
+        s_before = (h[c - 2] - h[c - 1]) / dx if c >= 2 else 0.0
+        s_hi, q_hi = edge_slope_and_flux_at(params.edge, h, g_here, s_lo, s_before, dx)
+    if c == 0:
+        q_lo = params.q0
+    else:
+        q_lo = flow_flux_at(params.flow, h[c - 1], referred_g_at(params.closure, e, g, c - 1), s_lo)
+    e_in = inflow_energy(params.inflow, h, t)
+    dh = (q_lo - q_hi) / dx
+    if params.source.kind == DISTRIBUTED_SOURCE:
+        dh += params.source.flux * params.weights[c]
+    de = energy_rate_at(params.energy, e, s_lo, s_hi, e_in, dx, c)
+    dg = closure_rate_at(params.closure, e, g, e_in, dx, c)
+    return dh, de, dg
 
 
 @jit

@@ -94,14 +94,19 @@ __all__ = [
     "Wall",
     "cell_source",
     "closure_rate",
+    "closure_rate_at",
     "edge_flux",
     "edge_flux_slopes",
+    "edge_slope_and_flux_at",
     "energy_rate",
+    "energy_rate_at",
+    "flow_flux_at",
     "flow_flux_slopes",
     "flow_fluxes",
     "footprint_share",
     "inflow_energy",
     "referred_g",
+    "referred_g_at",
     "referred_g_slopes",
     "smooth_ramp",
     "smooth_step",
@@ -1052,3 +1057,73 @@ def cell_source(p, rate, weights):  # pragma: no cover - compiled
     """``rate += `` the source's term in the cells' height rate."""
     if p.kind == DISTRIBUTED_SOURCE:
         _distributed_kernel(p, rate, weights)
+
+
+# --------------------------------------------------------------------------
+# the roles at one face: the same arithmetic as the array functions above, entry by entry
+# (heapflow.model.compiled.cell_rate, the rates of one cell for a nonlinear Gauss-Seidel
+# sweep; tests/test_model.py checks them equal to the whole right-hand side, bit for bit)
+# --------------------------------------------------------------------------
+
+
+@jit
+def energy_rate_at(p, e, s_lo, s_hi, e_in, dx, j):  # pragma: no cover - compiled
+    """``de/dt`` on face ``j + 1`` (entry ``j`` of :func:`energy_rate`), for the slopes ``s_lo = s_j`` and
+    ``s_hi = s_{j+1}`` on the faces either side of its interval."""
+    prev = e_in if j == 0 else e[j - 1]
+    cur = e[j]
+    if p.kind == ENERGY_RELAXATION:
+        r, delta, v = p.restitution, p.jump_length, p.grain_speed
+        rate = v / delta
+        return rate * (-delta * (cur - prev) / dx + 0.5 * ((r - 1.0) * (cur + prev) + r * delta * (s_hi + s_lo)))
+    r, delta0, v, beta = p.restitution, p.jump_length, p.grain_speed, p.jump_growth
+    src_prev = (r - 1.0) * prev / _jump(prev, delta0, beta) + r * s_lo
+    src = (r - 1.0) * cur / _jump(cur, delta0, beta) + r * s_hi
+    if p.kind == ENERGY_JUMPS:
+        return v * (-(cur - prev) / dx + 0.5 * (src + src_prev))
+    mix_prev = -0.5 * src_prev if j == 0 else (e_in - prev) / (j * dx)
+    mix = (e_in - cur) / ((j + 1) * dx)
+    return v * (-(cur - prev) / dx + 0.5 * (src + src_prev) + 0.5 * _share(j, dx, p.radius) * (mix + mix_prev))
+
+
+@jit
+def closure_rate_at(p, e, g, e_in, dx, j):  # pragma: no cover - compiled
+    """``dg/dt`` on face ``j + 1`` (entry ``j`` of :func:`closure_rate`)."""
+    e_prev = e_in if j == 0 else e[j - 1]
+    g_prev = 0.0 if j == 0 else g[j - 1]
+    if p.kind == JUMP_CLOSURE:
+        gam, u, delta0, v, beta = p.gamma, p.trap_energy, p.jump_length, p.grain_speed, p.jump_growth
+        src_prev = gam * (u - e_prev) / _jump(e_prev, delta0, beta)
+        src = gam * (u - e[j]) / _jump(e[j], delta0, beta)
+        return v * (-(g[j] - g_prev) / dx + 0.5 * (src + src_prev))
+    gam, u, delta, v = p.gamma, p.trap_energy, p.jump_length, p.grain_speed
+    rate = v / delta
+    return rate * (-delta * (g[j] - g_prev) / dx + 0.5 * gam * (2.0 * u - e[j] - e_prev))
+
+
+@jit
+def referred_g_at(p, e, g, j):  # pragma: no cover - compiled
+    """Entry ``j`` of :func:`referred_g`: g on face ``j + 1`` as the flow sees it."""
+    if p.kind == JUMP_CLOSURE:
+        return g[j] * p.jump_length / _jump(e[j], p.jump_length, p.jump_growth)
+    return g[j]
+
+
+@jit
+def flow_flux_at(p, h_up, g_flow, s):  # pragma: no cover - compiled
+    """The flux :func:`flow_fluxes` gives an interior face of slope ``s``, upstream height ``h_up`` and
+    ``g_flow`` (g on the face as the flow sees it)."""
+    return p.mobility * _ramp(s - g_flow / p.jump_length, p.smoothing) * _step(h_up, p.floor_layer)
+
+
+@jit
+def edge_slope_and_flux_at(p, h, g_flow, s_last, s_before, dx):  # pragma: no cover - compiled
+    """``(s_N, q_N)`` of :func:`edge_flux`, from the slopes ``s_last = s_{N-1}`` and ``s_before = s_{N-2}``
+    and ``g_flow`` on face N (entry N - 1)."""
+    n = h.size
+    if p.kind == OPEN_EDGE:
+        s = 2.0 * h[n - 1] / dx
+        return s, p.mobility * _ramp(s - g_flow / p.jump_length, p.smoothing) * _step(h[n - 1], p.floor_layer)
+    if n >= 3:
+        return 2.0 * s_last - s_before, 0.0
+    return s_last, 0.0
