@@ -13,6 +13,10 @@ case (``--wall-limit``, s: a case over it is a row "over the limit", and the ser
   of each wall time to the default scene's run just before it (issue 13 asks for at most 5; the default
   runs again before each row, so that a drift of the machine's speed does not drift the ratios).
 
+* the atol series: ``numerics.atol`` = 1e-9 (the scenes'), 1e-8, ... 1e-5 m on lead-beads at nx = 200 up
+  to ``--max-nx`` (at most 1600), bdf2 (its counters): does loosening the absolute tolerance, as a user
+  who needs no nanometres would, make a run cheaper at every nx?  (It does not: 2026-12-25.)
+
 ``--repeat K`` runs each case of the nx series K times in a row and reports the least wall (the
 counters are the same each time: the run is deterministic), so that a passing slowdown of a shared
 machine does not make one doubling's ratio; a case over the limit is not repeated.
@@ -23,6 +27,7 @@ counters do not depend on the load.
 
     python experiments/bench_cliffs.py [--max-nx 12800] [--wall-limit 120] [--solvers bdf2,persistent-bdf]
         [--series nx,D] [--repeat 1] [--write]
+    python experiments/bench_cliffs.py --series atol --solvers bdf2 --max-nx 1600 [--write]
 """
 
 from __future__ import annotations
@@ -48,6 +53,10 @@ END = "<!-- bench_cliffs: end -->"
 NX_BEGIN = "<!-- bench_cliffs nx: begin (written by experiments/bench_cliffs.py --series nx --write) -->"
 NX_END = "<!-- bench_cliffs nx: end -->"
 MOBILITIES = (1e-4, 1e-2, 1.0, 50.0, 1e4)
+#: The atol series has its own block too.
+ATOL_BEGIN = "<!-- bench_cliffs atol: begin (written by experiments/bench_cliffs.py --series atol --write) -->"
+ATOL_END = "<!-- bench_cliffs atol: end -->"
+ATOLS = (1e-9, 1e-8, 1e-7, 1e-6, 1e-5)
 
 #: bdf2's counters at the end of the last run (read from its solver by a wrapped make_stepper).
 _COUNTERS: dict[str, Any] = {}
@@ -176,12 +185,37 @@ def d_table(solver: str, limit: float) -> list[str]:
     return [f"the default scene (D = 1e-2), before each row: {walls} s, {_stop(defaults[-1])}", "", *lines]
 
 
+def atol_table(solver: str, nxs: list[int], limit: float) -> list[str]:
+    lines = [
+        f"lead-beads, {solver}:",
+        "",
+        "| atol (m) | nx | wall (s) | ratio | steps | rejections | Newton failures | Newton it / step "
+        "| deviation / relief | stop |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
+    for atol in ATOLS:
+        previous: dict[str, Any] | None = None
+        for nx in nxs:
+            row = one_case("lead-beads", {"numerics.nx": nx, "numerics.solver": solver, "numerics.atol": atol}, limit)
+            ratio = f"{row['wall'] / previous['wall']:.2f}" if previous else ""
+            lines.append(
+                f"| {atol:g} | {nx} | {row['wall']:.2f} | {ratio} | {row.get('steps', '–')} "
+                f"| {row.get('error_rejections', '–')} | {row.get('newton_failures', '–')} "
+                f"| {_per_step(row, 'newton_iterations')} | {row['deviation']:.3e} | {_stop(row)} |"
+            )
+            print(lines[-1], flush=True)
+            previous = row
+            if row["stop"].startswith("over the limit"):
+                break
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--max-nx", type=int, default=12800)
     parser.add_argument("--wall-limit", type=float, default=120.0)
     parser.add_argument("--solvers", default="bdf2,persistent-bdf")
-    parser.add_argument("--series", default="nx,D", help="nx, D or both")
+    parser.add_argument("--series", default="nx,D", help="nx, D, atol, comma-separated")
     parser.add_argument("--repeat", type=int, default=1, help="runs of each nx case, the least wall reported")
     parser.add_argument("--write", action="store_true")
     args = parser.parse_args()
@@ -204,13 +238,16 @@ def main() -> None:
     ]
     nx_out: list[str] = []
     d_out: list[str] = []
+    atol_out: list[str] = []
     for solver in solvers:
+        if "atol" in series:
+            atol_out += [*atol_table(solver, [nx for nx in nxs if nx <= 1600], args.wall_limit), ""]
         if "nx" in series:
             for scene_name in ("lead-beads", "glass-beads"):
                 nx_out += [*nx_table(scene_name, solver, nxs, args.wall_limit, args.repeat), ""]
         if "D" in series:
             d_out += [*d_table(solver, args.wall_limit), ""]
-    for block, begin, end in ((nx_out, NX_BEGIN, NX_END), (d_out, BEGIN, END)):
+    for block, begin, end in ((nx_out, NX_BEGIN, NX_END), (d_out, BEGIN, END), (atol_out, ATOL_BEGIN, ATOL_END)):
         if not block:
             continue
         text = "\n".join(header + block).rstrip()
