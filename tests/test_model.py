@@ -605,3 +605,23 @@ def test_a_cells_rates_from_its_stencil_are_the_whole_right_hand_sides_bit_for_b
             h, e, g = z[0::3], z[1::3], z[2::3]
             cells = np.array([cell_rate(h, e, g, t, params, c) for c in range(model.domain.n)]).T
             np.testing.assert_array_equal(cells, whole)
+
+
+@pytest.mark.parametrize("nx", [4, 6])
+@pytest.mark.parametrize("case", ["lead", "glass-energy-jumps-open-fixed"])
+def test_a_cells_rates_on_the_smallest_grids_are_the_whole_right_hand_sides(case: str, nx: int) -> None:
+    """On the smallest grids (a centre pour of 4 or 6 cells computes 2 or 3) every cell is beside the
+    source or the edge, and below 3 cells the wall's slope is the last face's, not extrapolated:
+    ``cell_rate`` still equals ``evolution_rate`` exactly."""
+    from heapflow.model.compiled import cell_rate, evolution_rate
+
+    name, overrides = VARIANTS[case]
+    model = HeapModel.from_scene(load_scene(name, {**overrides, "numerics.nx": nx}))
+    params = model.compiled_params()
+    state = random_state(model, seed=nx)
+    whole = evolution_rate(state, 3.0, params)
+    z = np.ascontiguousarray(state.T).reshape(-1)
+    n = model.domain.n
+    assert n <= 6
+    cells = np.array([cell_rate(z[0::3], z[1::3], z[2::3], 3.0, params, c) for c in range(n)]).T
+    np.testing.assert_array_equal(cells, whole)
