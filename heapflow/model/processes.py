@@ -439,11 +439,15 @@ def _closure_jump_kernel(p, e, g, e_in, dx, out):  # pragma: no cover - compiled
 
 
 @jit
+def _referred_jump_at(p, e, g, j):  # pragma: no cover - compiled
+    return g[j] * p.jump_length / _jump(e[j], p.jump_length, p.jump_growth)
+
+
+@jit
 def _referred_jump_kernel(p, e, g):  # pragma: no cover - compiled
-    delta0, beta = p.jump_length, p.jump_growth
     out = np.empty_like(g)
     for j in range(g.size):
-        out[j] = g[j] * delta0 / _jump(e[j], delta0, beta)
+        out[j] = _referred_jump_at(p, e, g, j)
     return out
 
 
@@ -718,10 +722,16 @@ class LandingZoneRelaxation(_JumpLengthOfEnergy):
 
 
 @jit
+def flow_flux_at(p, h_up, g_flow, s):  # pragma: no cover - compiled
+    """The flux of one interior face of slope ``s``, upstream height ``h_up`` and ``g_flow`` (g on the face
+    as the flow sees it): ``D F(s - g_flow/delta) phi(h_up)``."""
+    return p.mobility * _ramp(s - g_flow / p.jump_length, p.smoothing) * _step(h_up, p.floor_layer)
+
+
+@jit
 def _flow_kernel(p, h, g, s, q):  # pragma: no cover - compiled
-    mobility, delta, eps, floor = p.mobility, p.jump_length, p.smoothing, p.floor_layer
     for f in range(1, h.size):
-        q[f] = mobility * _ramp(s[f] - g[f - 1] / delta, eps) * _step(h[f - 1], floor)
+        q[f] = flow_flux_at(p, h[f - 1], g[f - 1], s[f])
 
 
 @jit
@@ -899,20 +909,33 @@ class FixedFunnel:
 
 
 @jit
+def _wall_at(p, h, g_flow, s_last, s_before, dx):  # pragma: no cover - compiled
+    """``(s_N, q_N)`` at a wall: the slope extrapolated from ``s_{N-1}``, ``s_{N-2}`` (from 3 cells), no flux."""
+    if h.size >= 3:
+        return 2.0 * s_last - s_before, 0.0
+    return s_last, 0.0
+
+
+@jit
+def _open_at(p, h, g_flow, s_last, s_before, dx):  # pragma: no cover - compiled
+    """``(s_N, q_N)`` over an open edge, ``g_flow`` g on face N as the flow sees it."""
+    n = h.size
+    s = 2.0 * h[n - 1] / dx
+    return s, p.mobility * _ramp(s - g_flow / p.jump_length, p.smoothing) * _step(h[n - 1], p.floor_layer)
+
+
+@jit
 def _wall_kernel(p, h, g, s, dx):  # pragma: no cover - compiled
     n = h.size
-    if n >= 3:
-        s[n] = 2.0 * s[n - 1] - s[n - 2]
-    else:
-        s[n] = s[n - 1]
-    return 0.0
+    s[n], q = _wall_at(p, h, g[n - 1], s[n - 1], s[n - 2] if n >= 2 else 0.0, dx)
+    return q
 
 
 @jit
 def _open_kernel(p, h, g, s, dx):  # pragma: no cover - compiled
     n = h.size
-    s[n] = 2.0 * h[n - 1] / dx
-    return p.mobility * _ramp(s[n] - g[n - 1] / p.jump_length, p.smoothing) * _step(h[n - 1], p.floor_layer)
+    s[n], q = _open_at(p, h, g[n - 1], s[n - 1], s[n - 2] if n >= 2 else 0.0, dx)
+    return q
 
 
 @jit
@@ -1060,9 +1083,11 @@ def cell_source(p, rate, weights):  # pragma: no cover - compiled
 
 
 # --------------------------------------------------------------------------
-# the roles at one face: the same arithmetic as the array functions above, entry by entry
-# (heapflow.model.compiled.cell_rate, the rates of one cell for a nonlinear Gauss-Seidel
-# sweep; tests/test_model.py checks them equal to the whole right-hand side, bit for bit)
+# the roles at one face (heapflow.model.compiled.cell_rate, the rates of one cell): the flow, the
+# referred g and the edge call the face functions their array kernels loop over; the energy and
+# closure laws repeat their kernels' arithmetic entry by entry (the kernels carry each face's source
+# on to the next instead of computing it twice); tests/test_model.py checks them all equal to the
+# whole right-hand side, bit for bit
 # --------------------------------------------------------------------------
 
 
@@ -1105,25 +1130,14 @@ def closure_rate_at(p, e, g, e_in, dx, j):  # pragma: no cover - compiled
 def referred_g_at(p, e, g, j):  # pragma: no cover - compiled
     """Entry ``j`` of :func:`referred_g`: g on face ``j + 1`` as the flow sees it."""
     if p.kind == JUMP_CLOSURE:
-        return g[j] * p.jump_length / _jump(e[j], p.jump_length, p.jump_growth)
+        return _referred_jump_at(p, e, g, j)
     return g[j]
-
-
-@jit
-def flow_flux_at(p, h_up, g_flow, s):  # pragma: no cover - compiled
-    """The flux :func:`flow_fluxes` gives an interior face of slope ``s``, upstream height ``h_up`` and
-    ``g_flow`` (g on the face as the flow sees it)."""
-    return p.mobility * _ramp(s - g_flow / p.jump_length, p.smoothing) * _step(h_up, p.floor_layer)
 
 
 @jit
 def edge_slope_and_flux_at(p, h, g_flow, s_last, s_before, dx):  # pragma: no cover - compiled
     """``(s_N, q_N)`` of :func:`edge_flux`, from the slopes ``s_last = s_{N-1}`` and ``s_before = s_{N-2}``
     and ``g_flow`` on face N (entry N - 1)."""
-    n = h.size
     if p.kind == OPEN_EDGE:
-        s = 2.0 * h[n - 1] / dx
-        return s, p.mobility * _ramp(s - g_flow / p.jump_length, p.smoothing) * _step(h[n - 1], p.floor_layer)
-    if n >= 3:
-        return 2.0 * s_last - s_before, 0.0
-    return s_last, 0.0
+        return _open_at(p, h, g_flow, s_last, s_before, dx)
+    return _wall_at(p, h, g_flow, s_last, s_before, dx)
