@@ -56,17 +56,18 @@ DIFFERENCE_STEP = 1.5e-8
 
 
 @jit
+def _units(d0, d1, d2, x0, x1, x2, rtol, atol):  # pragma: no cover - compiled
+    """The largest of ``|d_k|`` in tolerance units ``atol + rtol |x_k|``."""
+    return max(abs(d0) / (atol + rtol * abs(x0)), abs(d1) / (atol + rtol * abs(x1)), abs(d2) / (atol + rtol * abs(x2)))
+
+
+@jit
 def _scaled_residual(z, base, i, step_factor, f0, f1, f2, rtol, atol):  # pragma: no cover - compiled
     """``(r0, r1, r2, largest)``: cell ``i // 3``'s three residuals and the largest in tolerance units."""
     r0 = z[i] - base[i] - step_factor * f0
     r1 = z[i + 1] - base[i + 1] - step_factor * f1
     r2 = z[i + 2] - base[i + 2] - step_factor * f2
-    largest = max(
-        abs(r0) / (atol + rtol * abs(z[i])),
-        abs(r1) / (atol + rtol * abs(z[i + 1])),
-        abs(r2) / (atol + rtol * abs(z[i + 2])),
-    )
-    return r0, r1, r2, largest
+    return r0, r1, r2, _units(r0, r1, r2, z[i], z[i + 1], z[i + 2], rtol, atol)
 
 
 @jit
@@ -129,12 +130,7 @@ def solve_cell(params, t, step_factor, z, base, c, rtol, atol, jac):  # pragma: 
             break
         if rn < CELL_TOL:
             break
-    moved = max(
-        abs(z[i] - x0) / (atol + rtol * abs(x0)),
-        abs(z[i + 1] - x1) / (atol + rtol * abs(x1)),
-        abs(z[i + 2] - x2) / (atol + rtol * abs(x2)),
-    )
-    return moved, evaluations
+    return _units(z[i] - x0, z[i + 1] - x1, z[i + 2] - x2, x0, x1, x2, rtol, atol), evaluations
 
 
 @jit
