@@ -16,6 +16,10 @@ case (``--wall-limit``, s: a case over it is a row "over the limit", and the ser
 * the atol series: ``numerics.atol`` = 1e-9 (the scenes'), 1e-8, ... 1e-5 m on lead-beads at nx = 200 up
   to ``--max-nx`` (at most 1600), bdf2 (its counters): does loosening the absolute tolerance, as a user
   who needs no nanometres would, make a run cheaper at every nx?  (It does not: 2026-12-25.)
+* the smoothing series: ``numerics.flux_smoothing`` (the width of the flow law's C1 ramp in slope) =
+  1e-5, 1e-4 (the scenes'), 1e-3, 1e-2 on lead-beads and glass-beads at nx = 200 up to ``--max-nx`` (at
+  most 800), with the steps' and the Newton iterations' growth a doubling: can a regularisation tied to
+  the grid (issue 13's list) take the growth out?
 
 ``--repeat K`` runs each case of the nx series K times in a row and reports the least wall (the
 counters are the same each time: the run is deterministic), so that a passing slowdown of a shared
@@ -28,6 +32,7 @@ counters do not depend on the load.
     python experiments/bench_cliffs.py [--max-nx 12800] [--wall-limit 120] [--solvers bdf2,persistent-bdf]
         [--series nx,D] [--repeat 1] [--write]
     python experiments/bench_cliffs.py --series atol --solvers bdf2 --max-nx 1600 [--write]
+    python experiments/bench_cliffs.py --series smoothing --solvers bdf2 --max-nx 800 [--write]
 """
 
 from __future__ import annotations
@@ -57,6 +62,12 @@ MOBILITIES = (1e-4, 1e-2, 1.0, 50.0, 1e4)
 ATOL_BEGIN = "<!-- bench_cliffs atol: begin (written by experiments/bench_cliffs.py --series atol --write) -->"
 ATOL_END = "<!-- bench_cliffs atol: end -->"
 ATOLS = (1e-9, 1e-8, 1e-7, 1e-6, 1e-5)
+#: And the flow law's ramp (``numerics.flux_smoothing``, the scenes' 1e-4 in slope) over three decades.
+SMOOTHING_BEGIN = (
+    "<!-- bench_cliffs smoothing: begin (written by experiments/bench_cliffs.py --series smoothing --write) -->"
+)
+SMOOTHING_END = "<!-- bench_cliffs smoothing: end -->"
+SMOOTHINGS = (1e-5, 1e-4, 1e-3, 1e-2)
 
 #: bdf2's counters at the end of the last run (read from its solver by a wrapped make_stepper).
 _COUNTERS: dict[str, Any] = {}
@@ -185,22 +196,42 @@ def d_table(solver: str, limit: float) -> list[str]:
     return [f"the default scene (D = 1e-2), before each row: {walls} s, {_stop(defaults[-1])}", "", *lines]
 
 
-def atol_table(solver: str, nxs: list[int], limit: float) -> list[str]:
+def setting_table(
+    scene_name: str,
+    key: str,
+    label: str,
+    values: tuple[float, ...],
+    solver: str,
+    nxs: list[int],
+    limit: float,
+    growth: bool = False,
+) -> list[str]:
+    """One scene at each value of ``key`` (its column headed ``label``) and each nx: a row a case, the wall's
+    ratio to the previous nx's; ``growth``: also the steps' and the Newton iterations' ratios."""
     lines = [
-        f"lead-beads, {solver}:",
+        f"{scene_name}, {solver}:",
         "",
-        "| atol (m) | nx | wall (s) | ratio | steps | rejections | Newton failures | Newton it / step "
-        "| deviation / relief | stop |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+        f"| {label} | nx | wall (s) | ratio | steps | "
+        + ("x steps / x Newton it | " if growth else "")
+        + "rejections | Newton failures | Newton it / step | deviation / relief | stop |",
+        "| ---: | ---: | ---: | ---: | ---: | " + ("---: | " if growth else "") + "---: | ---: | ---: | ---: | --- |",
     ]
-    for atol in ATOLS:
+    for value in values:
         previous: dict[str, Any] | None = None
         for nx in nxs:
-            row = one_case("lead-beads", {"numerics.nx": nx, "numerics.solver": solver, "numerics.atol": atol}, limit)
+            row = one_case(scene_name, {"numerics.nx": nx, "numerics.solver": solver, key: value}, limit)
             ratio = f"{row['wall'] / previous['wall']:.2f}" if previous else ""
+            grown = ""
+            if growth:
+                grown = " |"
+                if previous and "steps" in row and "steps" in previous:
+                    grown = (
+                        f" x{row['steps'] / previous['steps']:.2f} / "
+                        f"x{row['newton_iterations'] / previous['newton_iterations']:.2f} |"
+                    )
             lines.append(
-                f"| {atol:g} | {nx} | {row['wall']:.2f} | {ratio} | {row.get('steps', '–')} "
-                f"| {row.get('error_rejections', '–')} | {row.get('newton_failures', '–')} "
+                f"| {value:g} | {nx} | {row['wall']:.2f} | {ratio} | {row.get('steps', '–')} |{grown} "
+                f"{row.get('error_rejections', '–')} | {row.get('newton_failures', '–')} "
                 f"| {_per_step(row, 'newton_iterations')} | {row['deviation']:.3e} | {_stop(row)} |"
             )
             print(lines[-1], flush=True)
@@ -215,7 +246,7 @@ def main() -> None:
     parser.add_argument("--max-nx", type=int, default=12800)
     parser.add_argument("--wall-limit", type=float, default=120.0)
     parser.add_argument("--solvers", default="bdf2,persistent-bdf")
-    parser.add_argument("--series", default="nx,D", help="nx, D, atol, comma-separated")
+    parser.add_argument("--series", default="nx,D", help="nx, D, atol, smoothing, comma-separated")
     parser.add_argument("--repeat", type=int, default=1, help="runs of each nx case, the least wall reported")
     parser.add_argument("--write", action="store_true")
     args = parser.parse_args()
@@ -224,7 +255,7 @@ def main() -> None:
     series = args.series.split(",")
     # warm-up: compile every composition of processes a table runs (glass-beads' is not lead-beads': its
     # first run would otherwise count ~5 s of compilation, or loading numba's cache)
-    scenes = ("lead-beads", "glass-beads") if "nx" in series else ("lead-beads",)
+    scenes = ("lead-beads", "glass-beads") if {"nx", "smoothing"} & set(series) else ("lead-beads",)
     for solver in solvers:
         for scene_name in scenes:
             one_case(scene_name, {"numerics.solver": solver, "numerics.t_end": 1.0}, 600.0)
@@ -239,15 +270,42 @@ def main() -> None:
     nx_out: list[str] = []
     d_out: list[str] = []
     atol_out: list[str] = []
+    smoothing_out: list[str] = []
     for solver in solvers:
         if "atol" in series:
-            atol_out += [*atol_table(solver, [nx for nx in nxs if nx <= 1600], args.wall_limit), ""]
+            small = [nx for nx in nxs if nx <= 1600]
+            atol_out += [
+                *setting_table("lead-beads", "numerics.atol", "atol (m)", ATOLS, solver, small, args.wall_limit),
+                "",
+            ]
+        if "smoothing" in series:
+            for scene_name in ("lead-beads", "glass-beads"):
+                small = [nx for nx in nxs if nx <= 800]
+                smoothing_out += [
+                    *setting_table(
+                        scene_name,
+                        "numerics.flux_smoothing",
+                        "flux_smoothing",
+                        SMOOTHINGS,
+                        solver,
+                        small,
+                        args.wall_limit,
+                        growth=True,
+                    ),
+                    "",
+                ]
         if "nx" in series:
             for scene_name in ("lead-beads", "glass-beads"):
                 nx_out += [*nx_table(scene_name, solver, nxs, args.wall_limit, args.repeat), ""]
         if "D" in series:
             d_out += [*d_table(solver, args.wall_limit), ""]
-    for block, begin, end in ((nx_out, NX_BEGIN, NX_END), (d_out, BEGIN, END), (atol_out, ATOL_BEGIN, ATOL_END)):
+    blocks = (
+        (nx_out, NX_BEGIN, NX_END),
+        (d_out, BEGIN, END),
+        (atol_out, ATOL_BEGIN, ATOL_END),
+        (smoothing_out, SMOOTHING_BEGIN, SMOOTHING_END),
+    )
+    for block, begin, end in blocks:
         if not block:
             continue
         text = "\n".join(header + block).rstrip()
