@@ -20,11 +20,13 @@ t = 340 s, output every 0.02 s (bdf2's dense output; it does not move the steps)
   * the height's oscillation amplitude ``a`` (the rms of the detrended ``h``, times sqrt 2);
   * ``a`` in that cell's tolerance units ``atol + rtol h``;
 * bdf2's accepted steps in the window, and those steps per filling period;
+* the peak and the amplitude again from scipy's BDF (``numerics.solver = "persistent-bdf"``), an independent
+  integrator with its own steps and error control: the oscillation is the semi-discrete solution's, not bdf2's;
 * BDF2's local error on that oscillation at the window's mean step ``h_step``: ``(2/9) a (2 pi f
   h_step)^3``, in the cell's tolerance units.  It is about one unit where the bulk alone would set
   the step.
 
-    python experiments/toe_sawtooth.py [--write]   # about 1 minute; --write: the table into docs/performance.md
+    python experiments/toe_sawtooth.py [--write]   # about 1.5 minutes; --write: the table into docs/performance.md
                                                    # and the figure experiments/toe_sawtooth.png
 
 The counters and the spectra are exact (they do not depend on the machine's load).
@@ -34,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -75,10 +78,16 @@ def _detrended(t: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v - np.polyval(np.polyfit(tc, v, 3), tc)
 
 
-def measure(nx: int) -> dict[str, Any]:
-    """One run's toe, bulk oscillation and steps in the window (module docstring)."""
+def measure(nx: int, solver: str = "bdf2") -> dict[str, Any]:
+    """One run's toe, bulk oscillation and (bdf2's) steps in the window (module docstring)."""
     _LOG.clear()
-    scene = load_scene("lead-beads", {"numerics.nx": nx, "numerics.t_end": T_TO, "output.interval": OUTPUT_INTERVAL})
+    settings = {
+        "numerics.nx": nx,
+        "numerics.t_end": T_TO,
+        "output.interval": OUTPUT_INTERVAL,
+        "numerics.solver": solver,
+    }
+    scene = load_scene("lead-beads", settings)
     data = run(scene, progress=False)
     rtol, atol, delta = scene.numerics.rtol, scene.numerics.atol, scene.material.jump_length
     t_all, x = data.t.values, data.x.values
@@ -97,7 +106,7 @@ def measure(nx: int) -> dict[str, Any]:
     amplitude = float(np.sqrt(2.0) * _detrended(t, h[:, k]).std())
     scale = atol + rtol * float(np.abs(h[:, k]).mean())
     steps = _steps_by(T_TO) - _steps_by(T_FROM)
-    h_step = (T_TO - T_FROM) / steps
+    h_step = (T_TO - T_FROM) / steps if steps else math.nan
     return {
         "nx": nx,
         "dx": dx,
@@ -121,15 +130,17 @@ def table(rows: list[dict[str, Any]]) -> list[str]:
         f"2 cm inside the right rim's toe (at {rows[0]['toe'] * 100:.2f} cm at nx {rows[0]['nx']}):",
         "",
         "| nx | toe speed (mm/s) | filling frequency (Hz) | bulk dh/dt's peak / filling | bulk amplitude (m) | "
-        "in tolerance units | steps | steps a filling | bulk's BDF2 error at the mean step (units) |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "in tolerance units | steps | steps a filling | bulk's BDF2 error at the mean step (units) | "
+        "persistent-bdf: peak / filling, amplitude (m) |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for row in rows:
+        other = row["persistent-bdf"]
         lines.append(
             f"| {row['nx']} | {abs(row['v_toe']) * 1e3:.4f} | {row['f_fill']:.3f} | "
             f"{row['f_peak'] / row['f_fill']:.2f} | "
             f"{row['amplitude']:.2e} | {row['units']:.2f} | {row['steps']} | {row['per_period']:.1f} | "
-            f"{row['bulk_error']:.3f} |"
+            f"{row['bulk_error']:.3f} | {other['f_peak'] / other['f_fill']:.2f}, {other['amplitude']:.2e} |"
         )
     grow = [f"{b['amplitude'] / a['amplitude']:.2f}" for a, b in itertools.pairwise(rows)]
     steps = [f"{b['steps'] / a['steps']:.2f}" for a, b in itertools.pairwise(rows)]
@@ -174,6 +185,7 @@ def main() -> None:
     rows = []
     for nx in NXS:
         rows.append(measure(nx))
+        rows[-1]["persistent-bdf"] = measure(nx, "persistent-bdf")  # an independent integrator, its own steps
         print(f"nx {nx}: {rows[-1]['steps']} steps in the window", flush=True)
     text = "\n".join(
         [f"`python experiments/toe_sawtooth.py` at {measured_at()} (counters and spectra, exact).", "", *table(rows)]
