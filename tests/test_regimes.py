@@ -15,6 +15,7 @@ import pytest
 from heapflow import load_scene, run
 from heapflow.engines.pde.engine import steady_fill_time
 from heapflow.engines.pde.trackers import (
+    ATOL_FLOOR_SHARE,
     MIN_WINDOW,
     SteadyTranslationTracker,
     classify_regime,
@@ -106,6 +107,43 @@ def test_a_residual_that_neither_falls_nor_repeats_is_at_a_floor():
     r = 4e-3 * np.exp(0.3 * rng.standard_normal(T.size))
     regime = classify_regime(*_series(r), tol=1e-6, t_end=2e4)
     assert regime is not None and regime.name == "at a floor" and regime.final
+
+
+@pytest.mark.parametrize("over", [0.5, 0.99, 1.01, 100.0])
+def test_a_floor_of_the_size_atol_allows_says_so_and_how_to_tell(over):
+    """The floor's median against ``ATOL_FLOOR_SHARE`` times the residual atol allows one step: within it,
+    the stop reason gives the ratio and the test (a smaller atol); beyond it, or with no atol, nothing."""
+    rng = np.random.default_rng(6)
+    r = 4e-3 * np.exp(0.3 * rng.standard_normal(T.size))
+    median = float(np.median(r))  # the window is the whole series (no idle cells)
+    atol_floor = median / (over * ATOL_FLOOR_SHARE)
+    regime = classify_regime(*_series(r), tol=1e-6, t_end=2e4, atol_floor=atol_floor)
+    assert regime is not None and regime.name == "at a floor"
+    named = "times the residual numerics.atol allows one step" in regime.detail
+    assert named == (over <= 1.0)
+    if named:
+        ratio = float(regime.detail.split("; the floor is ")[1].split(" times")[0])
+        assert ratio == pytest.approx(over * ATOL_FLOOR_SHARE, rel=5e-2)  # printed to 2 digits
+        assert "a smaller numerics.atol" in regime.detail
+    bare = classify_regime(*_series(r), tol=1e-6, t_end=2e4)
+    assert bare is not None and "numerics.atol" not in bare.detail
+
+
+def test_the_tracker_scales_atol_by_its_interval_and_the_cells_speed():
+    """``atol / (interval W_side / L)``: an error of atol in one cell over one check, in W/width; 0 without atol."""
+    model = HeapModel.from_scene(load_scene("lead-beads", {"numerics.nx": 40}))
+    scale = model.source_flux / model.domain.length
+    tracker = SteadyTranslationTracker(model, INTERVAL, 1e-6, atol=1e-5)
+    assert tracker.atol_floor == pytest.approx(1e-5 / (INTERVAL * scale), rel=1e-15)
+    assert SteadyTranslationTracker(model, INTERVAL, 1e-6).atol_floor == 0.0
+
+
+def test_a_loose_atols_floor_is_named_as_the_time_steppings():
+    """lead-beads at atol = 1e-5 m, nx 200 (docs/stability.md, "Absolute tolerance"): where every tighter
+    atol ends steady, this one stops at a floor within a few times the residual atol allows a step."""
+    ds = run(load_scene("lead-beads", {"numerics.nx": 200, "numerics.atol": 1e-5}), progress=False)
+    reason = str(ds.attrs["stop_reason"])
+    assert reason.startswith("at a floor") and "a smaller numerics.atol" in reason
 
 
 def test_filling_is_named_with_the_time_to_cover_and_never_stops_the_run():

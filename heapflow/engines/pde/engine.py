@@ -29,7 +29,7 @@ from ...model.validity import LAB_SCALE, extreme_key
 from ...scene import OutputSize, SceneError
 from ..base import Emit, EngineError, Outcome, Progress, ResumeError, Snapshot, SteadyWindow
 from .pde import HeapPDE
-from .solvers import auto_solver_note, check_explicit_step, chosen_solver, make_solver
+from .solvers import ATOL_SOLVERS, auto_solver_note, check_explicit_step, chosen_solver, make_solver
 from .trackers import FunnelTracker, SnapshotTracker, SteadyTranslationTracker, cell_outflow
 
 if TYPE_CHECKING:
@@ -222,6 +222,7 @@ class PDEEngine:
             scene.numerics.steady_tol,
             t_end=self.t_end,
             t_fill=steady_fill_time(scene, model),
+            atol=scene.numerics.atol if scene.numerics.solver in ATOL_SOLVERS else 0.0,
         )
         self.window: int = self.steady.confirm + 1
         # the way to the steady state, with t_end as the ceiling (see snapshot())

@@ -319,6 +319,11 @@ if set(SOLVER_FACTORIES) != set(SOLVERS):  # pragma: no cover - a declaration er
     )
 
 
+#: The solvers that control each step's local error against ``numerics.atol`` (and rtol); py-pde's own
+#: steppers do not (a fixed step, or runge-kutta's tolerance alone).
+ATOL_SOLVERS: frozenset[Solver] = frozenset({"auto", "scipy", "scipy-sparse", "persistent-bdf", "bdf2", "quasi-static"})
+
+
 def make_solver(pde: HeapPDE, model: HeapModel, scene: Scene) -> tuple[Any, float | None]:
     """The py-pde solver for the scene, and the initial step to hand to the controller."""
     return SOLVER_FACTORIES[scene.numerics.solver](pde, model, scene)

@@ -157,6 +157,14 @@ REOPENINGS = 3
 #: and the run is steady at 1270 s).
 REOPEN_SHARE = 0.1
 REOPEN_CELLS = 3
+#: A floor within this many times the residual that ``numerics.atol`` allows one step over a check
+#: interval (``atol / (interval W_side / L)``, :class:`SteadyTranslationTracker`) is named as one of the time
+#: stepping's size.  Measured (docs/stability.md, "Absolute tolerance"): lead-beads at atol = 1e-5 m stops
+#: at floors of 1.2 to 8.5 times it, while the heap's own floors at the scenes' 1e-9 m (restitution 0.99,
+#: gamma = 1) are 1 100 to 13 500 times it.  At a looser atol the heap's floor can come within the share
+#: too (gamma = 1's 0.0063 W/width is 3 times what atol = 1e-6 m allows), so the stop reason names the
+#: test (a smaller atol), not a verdict.
+ATOL_FLOOR_SHARE = 30.0
 #: Two gaps between reopenings that agree to this share make a period.
 PERIOD_AGREEMENT = 0.1
 #: Peaks of the residual this many times its median are bursts (avalanches): an intermittent state.
@@ -279,6 +287,7 @@ def classify_regime(
     t_end: float,
     t_fill: float = 0.0,
     reopened: Sequence[float] = (),
+    atol_floor: float = 0.0,
 ) -> Regime | None:
     """Name the state of a run from its checks: times ``t``, residuals ``r`` (``max|dh/dt - mean|`` over
     W/width), mean speeds ``speed`` (over W/width) and idle cells ``bare`` (rising at less than a hundredth
@@ -304,6 +313,9 @@ def classify_regime(
       :data:`DECAY_FACTOR` with R^2 >= :data:`DECAY_R2`, or its fit reaches ``tol`` before ``t_end``;
       final when its ``eta > t_end``), else *intermittent* (peaks :data:`BURST_FACTOR` times the
       median, at least 3) or *at a floor*, both final: their trend does not reach ``tol`` by ``t_end``.
+      ``atol_floor`` (W/width; 0: not known) is the residual one step's absolute tolerance leaves over a
+      check interval: a floor within :data:`ATOL_FLOOR_SHARE` times it says so, and how to tell it from
+      the heap's (a smaller ``numerics.atol``).
     """
     t = np.asarray(t, dtype=float)
     r = np.asarray(r, dtype=float)
@@ -387,6 +399,12 @@ def classify_regime(
         f"{float(np.max(rw)):.2g}) {since}, neither falling (x{trend.drop:.2g} on its fit) nor repeating; "
         f"mean speed {mean_speed:.6g} W/width"
     )
+    if 0.0 < atol_floor and median <= ATOL_FLOOR_SHARE * atol_floor:
+        detail += (
+            f"; the floor is {median / atol_floor:.2g} times the residual numerics.atol allows one step over a "
+            f"check interval ({atol_floor:.2g} W/width), of the time stepping's size: a run with a smaller "
+            "numerics.atol tells whether it is the heap's (a larger numerics.steady_tol accepts it)"
+        )
     return Regime("at a floor", detail, math.inf, final=True)
 
 
@@ -397,6 +415,10 @@ class SteadyTranslationTracker(TrackerBase):
     cells; the state counts as steady when ``max |rate - mean(rate)|`` is below
     ``tol * W_side / L`` (the closed cell's speed, also the scale for an open
     one).  ``steady_time`` is the first check of the run of steady ones.
+
+    ``atol``: the solver's ``numerics.atol`` (0 for one without it): an error of atol in one cell over a
+    check interval is a residual of ``atol / (interval W_side / L)``, and a floor near it is named as the
+    time stepping's (:func:`classify_regime`).
 
     Open edges: a check counts as steady only if also the mean rate (the translation speed) is
     below ``tol`` of ``W_side / L``; when they are confirmed, the state is *stationary* if the outflow
@@ -428,6 +450,7 @@ class SteadyTranslationTracker(TrackerBase):
         confirm: int = 3,
         t_end: float = math.inf,
         t_fill: float = 0.0,
+        atol: float = 0.0,
     ) -> None:
         super().__init__(interrupts=interrupts)
         self.t_end = t_end
@@ -437,6 +460,8 @@ class SteadyTranslationTracker(TrackerBase):
         self.reopened: list[float] = []  # times at which a crater reopened (classify_regime)
         self._opened_at = 0  # the check of the last reopening (none counts in the first MIN_WINDOW: the start)
         self.scale = model.source_flux / model.domain.length
+        # the residual (W/width) an error of atol in one cell makes over a check interval; 0: a solver without atol
+        self.atol_floor = atol / (float(interrupts) * self.scale) if atol > 0 else 0.0
         self.model = model
         edge = getattr(model, "edge", None)  # (a stand-in model without one: walls)
         self.open = edge is not None and not edge.conserves_mass
@@ -526,7 +551,15 @@ class SteadyTranslationTracker(TrackerBase):
             return
         window = np.array(self._series[-MAX_WINDOW:], dtype=float)
         self.regime = classify_regime(
-            window[:, 0], window[:, 1], window[:, 2], window[:, 3], self.tol, self.t_end, self.t_fill, self.reopened
+            window[:, 0],
+            window[:, 1],
+            window[:, 2],
+            window[:, 3],
+            self.tol,
+            self.t_end,
+            self.t_fill,
+            self.reopened,
+            self.atol_floor,
         )
 
     def status(self) -> str:
