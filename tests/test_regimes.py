@@ -241,3 +241,183 @@ def test_the_complex_regime_ends_early_naming_its_state():
     if not reason.startswith("steady"):
         # a closed cell rises at W/width on average whatever its state: the mass balance holds to 1e-13
         assert "mean speed 1 W/width" in reason
+
+
+# -- tests written for the mutation survivors of heapflow/engines/pde/trackers.py (docs/mutation.md) ----------
+
+
+def test_a_trend_says_whether_it_falls():
+    """``Trend.describe``: a falling fit names its law, a flat or rising one says it does not fall."""
+    falls = residual_trend(T, 0.3 * T**-0.5, 1e-4)
+    assert falls.kind == "power law" and falls.describe() == "falls as t^-0.5"
+    rises = residual_trend(T, 1e-6 * T**0.5, 1e-4)
+    assert rises.kind == "power law" and rises.rate == pytest.approx(0.5) and rises.describe() == "does not fall"
+    grows = residual_trend(T, 1e-6 * np.exp(T / 300.0), 1e-4)
+    assert grows.kind == "exponential" and grows.describe() == "does not fall" and math.isinf(grows.eta)
+    assert residual_trend(T[:2], np.array([1e-3, 5e-4]), 1e-4).describe() == "too few checks to fit"
+
+
+def test_a_trend_leaves_out_zero_and_unphysical_checks():
+    """``ln r`` needs ``r > 0`` and the power law ``ln t`` needs ``t > 0``: checks without them are left out,
+    and the fit is that of the others; fewer than 3 left, or all at one time, is no fit."""
+    r = 0.1 * np.exp(-T / 500.0)
+    clean = residual_trend(T, r, 1e-6)
+    dirty_r = r.copy()
+    dirty_r[[3, 30]] = [0.0, -1e-3]
+    dirty = residual_trend(T, dirty_r, 1e-6)
+    keep = np.ones(T.size, dtype=bool)
+    keep[[3, 30]] = False
+    assert dirty.rate == pytest.approx(residual_trend(T[keep], r[keep], 1e-6).rate, rel=1e-12)
+    assert dirty.rate == pytest.approx(clean.rate, rel=1e-9)  # exact data: the same line
+    with_negative_t = residual_trend(np.concatenate(([-20.0, -10.0], T)), np.concatenate(([1.0, 1.0], r)), 1e-6)
+    assert with_negative_t.rate == pytest.approx(clean.rate, rel=1e-12)
+    assert residual_trend(T[:2], r[:2], 1e-6).kind == "none"
+    assert residual_trend(np.full(5, 100.0), r[:5], 1e-6).kind == "none"
+
+
+def test_a_trends_fit_statistics_are_those_of_its_line():
+    """R^2 and the drop against a direct least-squares line: R^2 = 1 - SS_res / SS_tot of ``ln r``, the drop
+    the fitted ``r`` at the window's start over its end; a constant residual has R^2 = 0 and drop 1."""
+    rng = np.random.default_rng(8)
+    y = np.log(0.1) - T / 400.0 + 0.2 * rng.standard_normal(T.size)
+    trend = residual_trend(T, np.exp(y), 1e-6)
+    slope, icept = np.polyfit(T, y, 1)
+    fitted = icept + slope * T
+    assert trend.kind == "exponential"
+    assert trend.r2 == pytest.approx(1 - np.sum((y - fitted) ** 2) / np.sum((y - y.mean()) ** 2), rel=1e-12)
+    assert trend.drop == pytest.approx(math.exp(-slope * (T[-1] - T[0])), rel=1e-9)
+    flat = residual_trend(T, np.full(T.size, 3e-3), 1e-6)
+    assert flat.r2 == 0.0 and flat.drop == pytest.approx(1.0) and math.isinf(flat.eta)
+
+
+def test_the_periods_correlation_is_pearsons_on_the_overlap():
+    """An independent computation: the detrended log residual against itself one period later
+    (np.corrcoef on the overlap) equals the correlation residual_period reports."""
+    rng = np.random.default_rng(9)
+    period = 70.0
+    r = 1e-3 * np.exp(0.05 * np.sin(2 * np.pi * T / period) + 0.002 * rng.standard_normal(T.size))
+    found = residual_period(T, r)  # a small cycle: log-amplitude 0.05, its sum of squares over the overlap < 1
+    assert found is not None and found[0] == pytest.approx(period)
+    y = np.log(r)
+    y = y - np.polyval(np.polyfit(T, y, 1), T)
+    k = round(period / INTERVAL)
+    assert found[1] == pytest.approx(float(np.corrcoef(y[:-k], y[k:])[0, 1]), rel=1e-9)
+
+
+def test_a_smooth_drift_has_no_period():
+    """A random walk of the log residual is correlated at one check's lag, and at every lag less; the first
+    lag looked at is two checks, so it has no period (a lag of one check would name every smooth series)."""
+    rng = np.random.default_rng(10)
+    r = 1e-3 * np.exp(np.cumsum(0.05 * rng.standard_normal(T.size)))
+    assert residual_period(T, r) is None
+
+
+def test_a_crater_cycle_is_timed_by_its_last_two_gaps():
+    """Four reopenings: the first gap differs, the last two agree, so the cycle is periodic with the last gap
+    (the period printed), and with the last two disagreeing intermittent, however the first two compare."""
+    r = np.full(T.size, 1e-3)
+    t0 = T[0]
+    periodic = classify_regime(*_series(r), tol=1e-6, t_end=2e4, reopened=[t0 + 10, t0 + 100, t0 + 300, t0 + 500])
+    assert periodic is not None and periodic.name == "periodic"
+    assert "reopens every 200 s" in periodic.detail
+    irregular = classify_regime(*_series(r), tol=1e-6, t_end=2e4, reopened=[t0 + 10, t0 + 210, t0 + 410, t0 + 500])
+    assert irregular is not None and irregular.name == "intermittent"
+
+
+def test_a_filling_that_does_not_progress_gives_no_time():
+    """Idle cells that grow in number (a crater widening, slowly) or stay put: no time to cover them."""
+    for bare in (10 + 0.05 * np.arange(T.size), np.full(T.size, 10.0)):
+        regime = classify_regime(*_series(np.full(T.size, 20.0), bare=bare), tol=1e-6, t_end=5e4)
+        assert regime is not None and regime.name == "filling" and math.isinf(regime.eta)
+
+
+def test_the_window_starts_after_the_last_idle_check_and_its_numbers_are_the_windows():
+    """After the crater is covered the state is named on the checks since (the first one with no idle cell):
+    "since t = ...", the periods counted over that window, the bursts' spacing and the mean speed of it."""
+    covered = 12  # checks 0 .. 11 have idle cells
+    bare = np.where(np.arange(T.size) < covered, 4, 0)
+    since = T[covered]
+    speed = np.where(np.arange(T.size) < covered, 7.0, 1.0)  # the filling's checks do not count
+    r = 1e-3 * np.exp(0.8 * np.sin(2 * np.pi * T / 60.0))
+    periodic = classify_regime(T, r, speed, bare, tol=1e-6, t_end=2e4)
+    assert periodic is not None and periodic.name == "periodic"
+    assert f"since t = {since:g} s" in periodic.detail
+    assert f"over {(T[-1] - since) / 60.0:.0f} periods" in periodic.detail
+    assert "mean speed 1 W/width" in periodic.detail
+    rng = np.random.default_rng(5)
+    r = 1e-3 * np.exp(0.2 * rng.standard_normal(T.size))
+    r[[20, 29, 41, 52]] = 0.05
+    bursts = classify_regime(T, r, speed, bare, tol=1e-6, t_end=2e4)
+    assert bursts is not None and bursts.name == "intermittent" and "4 bursts" in bursts.detail
+    assert f"one every {(T[-1] - since) / 4:.3g} s on average" in bursts.detail
+
+
+def _tracker(tol=1e-6, confirm=3):
+    scene = load_scene("lead-beads", {"numerics.nx": 40})
+    model = HeapModel.from_scene(scene)
+    return model, SteadyTranslationTracker(model, INTERVAL, tol, confirm=confirm, t_end=1e5)
+
+
+def test_the_tracker_is_steady_after_confirm_uniform_checks_from_the_first_of_them():
+    """``observe``: dh/dt uniform to ``tol`` at ``confirm`` checks in a row is steady, and ``steady_time`` is
+    the check before the first of them (where the uniform rise began); one uneven check starts the count anew."""
+    model, tracker = _tracker()
+    c = model.source_flux / model.domain.length
+    x = np.arange(model.domain.n) / model.domain.n
+    ripple = 1e-4 * np.cos(2 * np.pi * x)
+    # the ripple's weight at each check: a check's rise is uneven where it changes (t = 10 to 40 s and 70 s)
+    weight = [0, 1, 0, 1, 0, 0, 0, 1, 1, 1, 1, 1]
+    reached = [tracker.observe(k * INTERVAL, c * k * INTERVAL + w * ripple) for k, w in enumerate(weight)]
+    # uniform at 50 and 60 s (two in a row), uneven at 70 s, uniform at 80, 90, 100 s: steady at 100 s, the
+    # uniform rise since t = 70 s
+    assert reached.index(True) == 10
+    assert tracker.reached and tracker.steady_time == 70.0
+    assert tracker.fraction() == 1.0
+
+
+def test_the_trackers_progress_is_the_spreads_log_fall_then_the_confirmations():
+    """``fraction``: ``SPREAD_SHARE`` of the way is the spread's fall, on a log scale, from the largest seen
+    to ``tol``; the rest the steady checks in a row."""
+    model, tracker = _tracker(tol=1e-6)
+    c = model.source_flux / model.domain.length
+    x = np.arange(model.domain.n) / model.domain.n
+    bump = np.cos(2 * np.pi * x)
+    h = np.zeros(model.domain.n)
+    tracker.observe(0.0, h)
+    for k, spread in enumerate((1e-2, 1e-4)):  # the spread of the rise over each interval, in W/width
+        amp = spread * c * INTERVAL  # a cosine over whole periods: mean 0, max |rate - mean| = amp / INTERVAL
+        h = h + c * INTERVAL + amp * bump
+        tracker.observe((k + 1) * INTERVAL, h)
+    assert tracker.spread == pytest.approx(1e-4, rel=1e-6)
+    share = SteadyTranslationTracker.SPREAD_SHARE
+    assert tracker.fraction() == pytest.approx(share * math.log(1e-2 / 1e-4) / math.log(1e-2 / 1e-6), rel=1e-6)
+    h = h + c * INTERVAL  # uniform: one steady check of three
+    tracker.observe(3 * INTERVAL, h)
+    assert tracker.fraction() == pytest.approx(share + (1 - share) / 3, rel=1e-9)
+
+
+def test_a_reopening_needs_a_tenth_of_the_cells_and_three_at_least():
+    """``_classify``: cells falling idle between two checks count as a reopening when they are a tenth of
+    the cells or more and at least ``REOPEN_CELLS``; after the first ``MIN_WINDOW`` checks only."""
+    model, tracker = _tracker()
+    n = model.domain.n
+    c = model.source_flux / model.domain.length
+    h = np.zeros(n)
+    t = 0.0
+    tracker.observe(t, h)
+
+    def rise(idle):
+        nonlocal h, t
+        step = np.full(n, c * INTERVAL)
+        step[:idle] = 0.0
+        h = h + step
+        t += INTERVAL
+        tracker.observe(t, h)
+
+    for _ in range(MIN_WINDOW + 1):
+        rise(0)
+    rise(max(int(0.1 * n), 3) - 1)  # one cell short: no reopening
+    assert tracker.reopened == []
+    rise(0)
+    rise(max(int(np.ceil(0.1 * n)), 3))
+    assert tracker.reopened == [t]

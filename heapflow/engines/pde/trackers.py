@@ -207,11 +207,14 @@ def residual_trend(t: np.ndarray, r: np.ndarray, tol: float) -> Trend:
         return Trend("none", 0.0, 0.0, 1.0, math.inf)
     best: Trend | None = None
     either = math.inf
+    # a constant residual is a flat line that explains nothing (a fit's round-off would give it a slope of
+    # 1e-19 and R^2 = 1)
+    flat = bool(np.ptp(y) == 0.0)
     for kind, x in (("exponential", t), ("power law", np.log(t))):
-        slope, icept = np.polyfit(x, y, 1)
+        slope, icept = (0.0, float(y[0])) if flat else np.polyfit(x, y, 1)
         fitted = icept + slope * x
         total = float(np.sum((y - y.mean()) ** 2))
-        r2 = 1.0 - float(np.sum((y - fitted) ** 2)) / total if total > 0 else 0.0
+        r2 = 1.0 - float(np.sum((y - fitted) ** 2)) / total if total > 0 and not flat else 0.0
         drop = math.exp(float(fitted[0] - fitted[-1]))
         log_r1 = float(fitted[-1])
         eta = math.inf
