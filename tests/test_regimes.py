@@ -334,7 +334,7 @@ def test_a_filling_that_does_not_progress_gives_no_time():
 def test_the_window_starts_after_the_last_idle_check_and_its_numbers_are_the_windows():
     """After the crater is covered the state is named on the checks since (the first one with no idle cell):
     "since t = ...", the periods counted over that window, the bursts' spacing and the mean speed of it."""
-    covered = 12  # checks 0 .. 11 have idle cells
+    covered = 14  # checks 0 .. 13 have idle cells: the window is 150 to 600 s, 7.5 periods (7.33 from 160 s)
     bare = np.where(np.arange(T.size) < covered, 4, 0)
     since = T[covered]
     speed = np.where(np.arange(T.size) < covered, 7.0, 1.0)  # the filling's checks do not count
@@ -346,14 +346,14 @@ def test_the_window_starts_after_the_last_idle_check_and_its_numbers_are_the_win
     assert "mean speed 1 W/width" in periodic.detail
     rng = np.random.default_rng(5)
     r = 1e-3 * np.exp(0.2 * rng.standard_normal(T.size))
-    r[[20, 29, 41, 52]] = 0.05
+    r[[20, 29, 41, 52]] = 0.05  # (and none before the window: a burst in the filling does not count)
     bursts = classify_regime(T, r, speed, bare, tol=1e-6, t_end=2e4)
     assert bursts is not None and bursts.name == "intermittent" and "4 bursts" in bursts.detail
     assert f"one every {(T[-1] - since) / 4:.3g} s on average" in bursts.detail
 
 
-def _tracker(tol=1e-6, confirm=3):
-    scene = load_scene("lead-beads", {"numerics.nx": 40})
+def _tracker(tol=1e-6, confirm=3, nx=40, boundary="walls"):
+    scene = load_scene("lead-beads", {"numerics.nx": nx, "cell.boundary": boundary})
     model = HeapModel.from_scene(scene)
     return model, SteadyTranslationTracker(model, INTERVAL, tol, confirm=confirm, t_end=1e5)
 
@@ -399,7 +399,7 @@ def test_the_trackers_progress_is_the_spreads_log_fall_then_the_confirmations():
 def test_a_reopening_needs_a_tenth_of_the_cells_and_three_at_least():
     """``_classify``: cells falling idle between two checks count as a reopening when they are a tenth of
     the cells or more and at least ``REOPEN_CELLS``; after the first ``MIN_WINDOW`` checks only."""
-    model, tracker = _tracker()
+    model, tracker = _tracker(nx=100)  # 50 computed cells: a tenth is 5, above REOPEN_CELLS
     n = model.domain.n
     c = model.source_flux / model.domain.length
     h = np.zeros(n)
@@ -416,8 +416,89 @@ def test_a_reopening_needs_a_tenth_of_the_cells_and_three_at_least():
 
     for _ in range(MIN_WINDOW + 1):
         rise(0)
-    rise(max(int(0.1 * n), 3) - 1)  # one cell short: no reopening
+    rise(4)  # one cell short of a tenth: no reopening
     assert tracker.reopened == []
     rise(0)
-    rise(max(int(np.ceil(0.1 * n)), 3))
+    rise(5)
     assert tracker.reopened == [t]
+    # on a coarse grid a tenth is under REOPEN_CELLS: 2 cells of 20 are no reopening, 3 are
+    model, tracker = _tracker(nx=40)
+    n = model.domain.n
+    h, t = np.zeros(n), 0.0
+    tracker.observe(t, h)
+    for _ in range(MIN_WINDOW + 1):
+        rise(0)
+    rise(2)
+    assert tracker.reopened == []
+    rise(0)
+    rise(3)
+    assert tracker.reopened == [t]
+
+
+def test_the_state_is_named_anew_once_the_crater_is_covered():
+    """``_classify`` names the state at once (not at its every-fifth check) when the last idle cell rises:
+    a filling that is over is not shown as filling while the checks after it gather."""
+    model, tracker = _tracker()
+    n = model.domain.n
+    c = model.source_flux / model.domain.length
+    x = np.arange(n) / n
+    h = np.zeros(n)
+    tracker.observe(0.0, h)
+    for k in range(1, MIN_WINDOW + 7):
+        step = np.full(n, c * INTERVAL) + 1e-3 * c * INTERVAL * np.cos(2 * np.pi * x)  # uneven: not steady
+        step[:2] = 0.0  # two idle cells
+        h = h + step
+        tracker.observe(k * INTERVAL, h)
+    assert tracker.regime is not None and tracker.regime.name == "filling"
+    h = h + np.full(n, c * INTERVAL) + 1e-3 * c * INTERVAL * np.cos(2 * np.pi * x)  # every cell rises
+    tracker.observe((MIN_WINDOW + 7) * INTERVAL, h)
+    assert tracker.regime is None  # too few checks since the covering to name a state yet
+
+
+def test_an_open_cell_short_of_its_outflow_counts_its_checks_anew():
+    """An open cell whose level stands for ``confirm`` checks but whose outflow is not the inflow is not
+    stopped: the count starts again from zero, and the next ``confirm`` standing checks are steady again."""
+    from types import SimpleNamespace
+
+    model, tracker = _tracker(boundary="open")
+    n = model.domain.n
+    state = np.zeros((3, n))  # a bare floor: no outflow, while W pours in
+    for k in range(tracker.confirm + 1):
+        tracker.observe(k * INTERVAL, state[0])
+    assert tracker.reached
+    tracker.handle(SimpleNamespace(data=state), tracker.confirm * INTERVAL)  # not stationary: goes on
+    assert not tracker.reached and not tracker.stationary
+    k = tracker.confirm
+    for _ in range(tracker.confirm - 1):
+        k += 1
+        assert not tracker.observe(k * INTERVAL, state[0])
+    assert tracker.observe((k + 1) * INTERVAL, state[0])
+
+
+def test_the_state_is_named_at_every_fifth_check_between_events(monkeypatch):
+    """Between reopenings and coverings the window's analysis runs at every ``CLASSIFY_EVERY``-th check
+    (a few ms each on a full window), not at every check."""
+    import heapflow.engines.pde.trackers as trackers
+
+    calls: list[tuple[int, bool]] = []  # (checks in the window, a state named)
+    real = trackers.classify_regime
+
+    def counting(*args, **kwargs):
+        regime = real(*args, **kwargs)
+        calls.append((len(args[0]), regime is not None))
+        return regime
+
+    monkeypatch.setattr(trackers, "classify_regime", counting)
+    model, tracker = _tracker()
+    n = model.domain.n
+    c = model.source_flux / model.domain.length
+    x = np.arange(n) / n
+    h = np.zeros(n)
+    tracker.observe(0.0, h)
+    for k in range(1, 3 * MIN_WINDOW):
+        h = h + c * INTERVAL * (1.0 + 1e-3 * np.cos(2 * np.pi * x))  # uneven, every cell rising: a floor
+        tracker.observe(k * INTERVAL, h)
+    assert tracker.regime is not None and tracker.regime.name == "at a floor"
+    first = next(i for i, (_, found) in enumerate(calls) if found)
+    after = [m for m, _ in calls[first + 1 :]]  # once the state has a name
+    assert len(after) >= 5 and all(m % SteadyTranslationTracker.CLASSIFY_EVERY == 0 for m in after)
