@@ -257,6 +257,13 @@ def test_a_trend_says_whether_it_falls():
     assert residual_trend(T[:2], np.array([1e-3, 5e-4]), 1e-4).describe() == "too few checks to fit"
 
 
+def test_a_power_law_that_barely_falls_reaches_the_tolerance_at_infinity():
+    """``t1 (r1/tol)^(1/-rate)`` overflows a float for a rate near 0: the time is infinite, not an error (the
+    tracker runs at every check of a run)."""
+    trend = residual_trend(T, 1e-2 * T**-1e-4, 1e-12)
+    assert trend.kind == "power law" and trend.rate < 0 and math.isinf(trend.eta)
+
+
 def test_a_trend_leaves_out_zero_and_unphysical_checks():
     """``ln r`` needs ``r > 0`` and the power law ``ln t`` needs ``t > 0``: checks without them are left out,
     and the fit is that of the others; fewer than 3 left, or all at one time, is no fit."""
@@ -272,6 +279,13 @@ def test_a_trend_leaves_out_zero_and_unphysical_checks():
     with_negative_t = residual_trend(np.concatenate(([-20.0, -10.0], T)), np.concatenate(([1.0, 1.0], r)), 1e-6)
     assert with_negative_t.rate == pytest.approx(clean.rate, rel=1e-12)
     assert residual_trend(T[:2], r[:2], 1e-6).kind == "none"
+    three = residual_trend(T[:3], r[:3], 1e-6)  # three checks are enough for a line
+    assert three.kind == "exponential" and three.rate == pytest.approx(-1 / 500.0, rel=1e-9)
+    early = np.concatenate(([0.5], T))  # a check at t = 0.5 s counts (off the line here, so it moves the fit)
+    early_r = np.concatenate(([1.0], r))
+    with_early = residual_trend(early, early_r, 1e-6)
+    x = early if with_early.kind == "exponential" else np.log(early)
+    assert with_early.rate == pytest.approx(np.polyfit(x, np.log(early_r), 1)[0], rel=1e-12)
     assert residual_trend(np.full(5, 100.0), r[:5], 1e-6).kind == "none"
 
 
@@ -304,6 +318,13 @@ def test_the_periods_correlation_is_pearsons_on_the_overlap():
     assert found[1] == pytest.approx(float(np.corrcoef(y[:-k], y[k:])[0, 1]), rel=1e-9)
 
 
+def test_a_residual_that_alternates_has_a_period_of_two_checks():
+    """The shortest period looked at is two checks (high, low, high, ...), the fundamental, not its double."""
+    r = 1e-3 * np.exp(0.5 * (-1.0) ** np.arange(T.size))
+    found = residual_period(T, r)
+    assert found is not None and found[0] == pytest.approx(2 * INTERVAL)
+
+
 def test_a_smooth_drift_has_no_period():
     """A random walk of the log residual is correlated at one check's lag, and at every lag less; the first
     lag looked at is two checks, so it has no period (a lag of one check would name every smooth series)."""
@@ -317,7 +338,8 @@ def test_a_crater_cycle_is_timed_by_its_last_two_gaps():
     (the period printed), and with the last two disagreeing intermittent, however the first two compare."""
     r = np.full(T.size, 1e-3)
     t0 = T[0]
-    periodic = classify_regime(*_series(r), tol=1e-6, t_end=2e4, reopened=[t0 + 10, t0 + 100, t0 + 300, t0 + 500])
+    # gaps 90, 50, 190, 200 s: the last two agree to 5 % (within PERIOD_AGREEMENT), no earlier pair does
+    periodic = classify_regime(*_series(r), tol=1e-6, t_end=2e4, reopened=list(t0 + np.array([10, 100, 150, 340, 540])))
     assert periodic is not None and periodic.name == "periodic"
     assert "reopens every 200 s" in periodic.detail
     irregular = classify_regime(*_series(r), tol=1e-6, t_end=2e4, reopened=[t0 + 10, t0 + 210, t0 + 410, t0 + 500])
@@ -502,3 +524,25 @@ def test_the_state_is_named_at_every_fifth_check_between_events(monkeypatch):
     first = next(i for i, (_, found) in enumerate(calls) if found)
     after = [m for m, _ in calls[first + 1 :]]  # once the state has a name
     assert len(after) >= 5 and all(m % SteadyTranslationTracker.CLASSIFY_EVERY == 0 for m in after)
+
+
+def test_a_reopening_names_the_state_at_once():
+    """The third reopening makes a cycle (periodic or intermittent): the tracker names it at that check,
+    not at its next every-fifth one."""
+    model, tracker = _tracker(nx=100)
+    n = model.domain.n
+    c = model.source_flux / model.domain.length
+    x = np.arange(n) / n
+    h, t = np.zeros(n), 0.0
+    tracker.observe(t, h)
+    idle_at = {MIN_WINDOW + 2, 2 * MIN_WINDOW + 5, 3 * MIN_WINDOW + 9}  # avalanches: 10 of 50 cells stop
+    for k in range(1, 3 * MIN_WINDOW + 10):
+        step = c * INTERVAL * (1.0 + 1e-3 * np.cos(2 * np.pi * x))
+        if k in idle_at:
+            step[:10] = 0.0
+        h, t = h + step, t + INTERVAL
+        tracker.observe(t, h)
+        if k in idle_at:
+            assert tracker.reopened[-1] == t
+    assert len(tracker.reopened) == 3
+    assert tracker.regime is not None and tracker.regime.name in ("periodic", "intermittent")

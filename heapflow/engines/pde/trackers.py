@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -165,6 +166,8 @@ REOPEN_CELLS = 3
 #: too (gamma = 1's 0.0063 W/width is 3 times what atol = 1e-6 m allows), so the stop reason names the
 #: test (a smaller atol), not a verdict.
 ATOL_FLOOR_SHARE = 30.0
+#: ``ln`` of the largest float: a time to the tolerance beyond it is infinite.
+LOG_FLOAT_MAX = math.log(sys.float_info.max)
 #: Two gaps between reopenings that agree to this share make a period.
 PERIOD_AGREEMENT = 0.1
 #: Peaks of the residual this many times its median are bursts (avalanches): an intermittent state.
@@ -222,7 +225,9 @@ def residual_trend(t: np.ndarray, r: np.ndarray, tol: float) -> Trend:
             if kind == "exponential":
                 eta = float(t[-1]) + max(log_r1 - math.log(tol), 0.0) / -slope
             else:
-                eta = float(t[-1]) * math.exp(max(log_r1 - math.log(tol), 0.0) / -slope)
+                # t1 (r1/tol)^(1/-rate), in logs: a power law that barely falls reaches tol beyond any float
+                log_ratio = math.log(float(t[-1])) + max(log_r1 - math.log(tol), 0.0) / -slope
+                eta = math.exp(log_ratio) if log_ratio < LOG_FLOAT_MAX else math.inf
         trend = Trend(kind, float(slope), r2, drop, float(eta))
         either = min(either, float(eta))
         if best is None or trend.r2 > best.r2:
