@@ -16,8 +16,10 @@ from heapflow import load_scene, run
 from heapflow.engines.pde.engine import steady_fill_time
 from heapflow.engines.pde.trackers import (
     ATOL_FLOOR_SHARE,
+    MAX_WINDOW,
     MIN_WINDOW,
     SteadyTranslationTracker,
+    cell_outflow,
     classify_regime,
     residual_period,
     residual_trend,
@@ -416,6 +418,14 @@ def test_the_trackers_progress_is_the_spreads_log_fall_then_the_confirmations():
     h = h + c * INTERVAL  # uniform: one steady check of three
     tracker.observe(3 * INTERVAL, h)
     assert tracker.fraction() == pytest.approx(share + (1 - share) / 3, rel=1e-9)
+    # the spread's fall is most of the way, not all of it: under 1 until the confirmations
+    assert 0.5 < share < 1.0
+    steps = [tracker.fraction()]
+    for k in (4, 5):
+        h = h + c * INTERVAL
+        tracker.observe(k * INTERVAL, h)
+        steps.append(tracker.fraction())
+    assert steps[0] < steps[1] < 1.0 == steps[2]
 
 
 def test_a_reopening_needs_a_tenth_of_the_cells_and_three_at_least():
@@ -468,7 +478,7 @@ def test_the_state_is_named_anew_once_the_crater_is_covered():
     tracker.observe(0.0, h)
     for k in range(1, MIN_WINDOW + 7):
         step = np.full(n, c * INTERVAL) + 1e-3 * c * INTERVAL * np.cos(2 * np.pi * x)  # uneven: not steady
-        step[:2] = 0.0  # two idle cells
+        step[:1] = 0.0  # one idle cell (the last of a crater)
         h = h + step
         tracker.observe(k * INTERVAL, h)
     assert tracker.regime is not None and tracker.regime.name == "filling"
@@ -546,3 +556,34 @@ def test_a_reopening_names_the_state_at_once():
             assert tracker.reopened[-1] == t
     assert len(tracker.reopened) == 3
     assert tracker.regime is not None and tracker.regime.name in ("periodic", "intermittent")
+    # every check rises at W/width on average but the three avalanches' (10 idle cells of 50: 0.8 of it, to
+    # the 1e-3 ripple on the cells that rise)
+    speeds = np.array([sp for _, _, sp, _ in tracker._series])
+    assert speeds.min() == pytest.approx(0.8, rel=1e-3) and speeds.max() == pytest.approx(1.0, rel=1e-9)
+    assert f"mean speed {np.mean(speeds[-MAX_WINDOW:]):.6g} W/width" in tracker.regime.detail
+
+
+@pytest.mark.parametrize("position", ["center", "side"])
+def test_the_outflow_is_what_the_volume_balance_says_leaves(position):
+    """``cell_outflow`` from the state against the balance of the right-hand side: the computed cells gain
+    ``W_side - q_edge`` (a centre pour loses ``2 q_edge`` over both edges), with an energy-dependent jump
+    length, under which the edge's g as the flow sees it depends on e as well as g."""
+    scene = load_scene(
+        "lead-beads",
+        {
+            "numerics.nx": 40,
+            "cell.boundary": "open",
+            "source.position": position,
+            "material.jump_law": "energy",
+            "material.jump_growth": 0.5,
+        },
+    )
+    model = HeapModel.from_scene(scene)
+    n, dx = model.domain.n, model.domain.dx
+    x = (np.arange(n) + 0.5) / n
+    state = np.stack((0.02 * (1.2 - x), 0.01 * (1.0 + x), 2e-3 * (1.0 - x)))  # steep at the edge: it flows
+    gain = float(model.evolution_rate(state)[0].sum()) * dx
+    q_edge = model.source_flux - gain
+    assert q_edge > 0.1 * model.source_flux
+    mirrored = 2.0 if model.domain.mirrored else 1.0
+    assert cell_outflow(model, state) == pytest.approx(mirrored * q_edge, rel=1e-9)
