@@ -52,6 +52,11 @@ def test_noise_and_a_constant_have_no_period():
     rng = np.random.default_rng(4)
     assert residual_period(T, 1e-3 * np.exp(0.3 * rng.standard_normal(T.size))) is None
     assert residual_period(T, np.full(T.size, 2e-3)) is None
+    # a cycle with one non-positive check (no log residual there) has no period either
+    cycle = 1e-3 * np.exp(0.8 * np.sin(2 * np.pi * T / 60.0))
+    assert residual_period(T, cycle) is not None
+    cycle[17] = -1e-3
+    assert residual_period(T, cycle) is None
 
 
 def test_exponential_decay_gives_its_rate_and_the_time_to_tolerance():
@@ -254,6 +259,10 @@ def test_a_trend_says_whether_it_falls():
     assert falls.kind == "power law" and falls.describe() == "falls as t^-0.5"
     rises = residual_trend(T, 1e-6 * T**0.5, 1e-4)
     assert rises.kind == "power law" and rises.rate == pytest.approx(0.5) and rises.describe() == "does not fall"
+    decays = residual_trend(T, 0.1 * np.exp(-T / 500.0), 1e-6)
+    assert decays.describe() == "falls as exp(-t / 500 s)"
+    below = residual_trend(T, 1e-5 * T**-0.5, 1e-4)  # below tol already: the time is the last check's
+    assert below.kind == "power law" and below.eta == pytest.approx(T[-1], rel=1e-12)
     grows = residual_trend(T, 1e-6 * np.exp(T / 300.0), 1e-4)
     assert grows.kind == "exponential" and grows.describe() == "does not fall" and math.isinf(grows.eta)
     assert residual_trend(T[:2], np.array([1e-3, 5e-4]), 1e-4).describe() == "too few checks to fit"
@@ -344,6 +353,8 @@ def test_a_crater_cycle_is_timed_by_its_last_two_gaps():
     periodic = classify_regime(*_series(r), tol=1e-6, t_end=2e4, reopened=list(t0 + np.array([10, 100, 150, 340, 540])))
     assert periodic is not None and periodic.name == "periodic"
     assert "reopens every 200 s" in periodic.detail
+    last_three = ", ".join(f"{x:g}" for x in t0 + np.array([150, 340, 540]))
+    assert f"avalanches at t = {last_three} s" in periodic.detail
     irregular = classify_regime(*_series(r), tol=1e-6, t_end=2e4, reopened=[t0 + 10, t0 + 210, t0 + 410, t0 + 500])
     assert irregular is not None and irregular.name == "intermittent"
 
