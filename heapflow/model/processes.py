@@ -918,10 +918,11 @@ def _wall_at(p, h, g_flow, s_last, s_before, dx):  # pragma: no cover - compiled
 
 @jit
 def _open_at(p, h, g_flow, s_last, s_before, dx):  # pragma: no cover - compiled
-    """``(s_N, q_N)`` over an open edge, ``g_flow`` g on face N as the flow sees it."""
+    """``(s_N, q_N)`` over an open edge, ``g_flow`` g on face N as the flow sees it: the flow law's face flux
+    (``p`` holds its parameters under the same names) at the slope down to the floor beyond the edge."""
     n = h.size
     s = 2.0 * h[n - 1] / dx
-    return s, p.mobility * _ramp(s - g_flow / p.jump_length, p.smoothing) * _step(h[n - 1], p.floor_layer)
+    return s, flow_flux_at(p, h[n - 1], g_flow, s)
 
 
 @jit
