@@ -393,6 +393,20 @@ def _tracker(tol=1e-6, confirm=3, nx=40, boundary="walls"):
     return model, SteadyTranslationTracker(model, INTERVAL, tol, confirm=confirm, t_end=1e5)
 
 
+def _watched(**kwargs):
+    """A tracker (:func:`_tracker`'s keywords) that has seen a bare floor at t = 0, with its grid: ``(tracker,
+    n cells, the closed cell's speed c = W_side / L in m/s, the cells' places x in [0, 1))``."""
+    model, tracker = _tracker(**kwargs)
+    n = model.domain.n
+    tracker.observe(0.0, np.zeros(n))
+    return tracker, n, model.source_flux / model.domain.length, np.arange(n) / n
+
+
+def _uneven_rise(c, x):
+    """One check interval's rise at W/width, uneven by 1e-3 of it across the cells: never steady."""
+    return c * INTERVAL * (1.0 + 1e-3 * np.cos(2 * np.pi * x))
+
+
 def test_the_tracker_is_steady_after_confirm_uniform_checks_from_the_first_of_them():
     """``observe``: dh/dt uniform to ``tol`` at ``confirm`` checks in a row is steady, and ``steady_time`` is
     the check before the first of them (where the uniform rise began); one uneven check starts the count anew."""
@@ -413,12 +427,9 @@ def test_the_tracker_is_steady_after_confirm_uniform_checks_from_the_first_of_th
 def test_the_trackers_progress_is_the_spreads_log_fall_then_the_confirmations():
     """``fraction``: ``SPREAD_SHARE`` of the way is the spread's fall, on a log scale, from the largest seen
     to ``tol``; the rest the steady checks in a row."""
-    model, tracker = _tracker(tol=1e-6)
-    c = model.source_flux / model.domain.length
-    x = np.arange(model.domain.n) / model.domain.n
+    tracker, n, c, x = _watched(tol=1e-6)
     bump = np.cos(2 * np.pi * x)
-    h = np.zeros(model.domain.n)
-    tracker.observe(0.0, h)
+    h = np.zeros(n)
     for k, spread in enumerate((1e-2, 1e-4)):  # the spread of the rise over each interval, in W/width
         amp = spread * c * INTERVAL  # a cosine over whole periods: mean 0, max |rate - mean| = amp / INTERVAL
         h = h + c * INTERVAL + amp * bump
@@ -442,12 +453,8 @@ def test_the_trackers_progress_is_the_spreads_log_fall_then_the_confirmations():
 def test_a_reopening_needs_a_tenth_of_the_cells_and_three_at_least():
     """``_classify``: cells falling idle between two checks count as a reopening when they are a tenth of
     the cells or more and at least ``REOPEN_CELLS``; after the first ``MIN_WINDOW`` checks only."""
-    model, tracker = _tracker(nx=100)  # 50 computed cells: a tenth is 5, above REOPEN_CELLS
-    n = model.domain.n
-    c = model.source_flux / model.domain.length
-    h = np.zeros(n)
-    t = 0.0
-    tracker.observe(t, h)
+    tracker, n, c, _ = _watched(nx=100)  # 50 computed cells: a tenth is 5, above REOPEN_CELLS
+    h, t = np.zeros(n), 0.0
 
     def rise(idle):
         nonlocal h, t
@@ -465,10 +472,8 @@ def test_a_reopening_needs_a_tenth_of_the_cells_and_three_at_least():
     rise(5)
     assert tracker.reopened == [t]
     # on a coarse grid a tenth is under REOPEN_CELLS: 2 cells of 20 are no reopening, 3 are
-    model, tracker = _tracker(nx=40)
-    n = model.domain.n
+    tracker, n, c, _ = _watched(nx=40)
     h, t = np.zeros(n), 0.0
-    tracker.observe(t, h)
     for _ in range(MIN_WINDOW + 1):
         rise(0)
     rise(2)
@@ -481,19 +486,15 @@ def test_a_reopening_needs_a_tenth_of_the_cells_and_three_at_least():
 def test_the_state_is_named_anew_once_the_crater_is_covered():
     """``_classify`` names the state at once (not at its every-fifth check) when the last idle cell rises:
     a filling that is over is not shown as filling while the checks after it gather."""
-    model, tracker = _tracker()
-    n = model.domain.n
-    c = model.source_flux / model.domain.length
-    x = np.arange(n) / n
+    tracker, n, c, x = _watched()
     h = np.zeros(n)
-    tracker.observe(0.0, h)
     for k in range(1, MIN_WINDOW + 7):
-        step = np.full(n, c * INTERVAL) + 1e-3 * c * INTERVAL * np.cos(2 * np.pi * x)  # uneven: not steady
+        step = _uneven_rise(c, x)
         step[:1] = 0.0  # one idle cell (the last of a crater)
         h = h + step
         tracker.observe(k * INTERVAL, h)
     assert tracker.regime is not None and tracker.regime.name == "filling"
-    h = h + np.full(n, c * INTERVAL) + 1e-3 * c * INTERVAL * np.cos(2 * np.pi * x)  # every cell rises
+    h = h + _uneven_rise(c, x)  # every cell rises
     tracker.observe((MIN_WINDOW + 7) * INTERVAL, h)
     assert tracker.regime is None  # too few checks since the covering to name a state yet
 
@@ -532,14 +533,10 @@ def test_the_state_is_named_at_every_fifth_check_between_events(monkeypatch):
         return regime
 
     monkeypatch.setattr(trackers, "classify_regime", counting)
-    model, tracker = _tracker()
-    n = model.domain.n
-    c = model.source_flux / model.domain.length
-    x = np.arange(n) / n
+    tracker, n, c, x = _watched()
     h = np.zeros(n)
-    tracker.observe(0.0, h)
     for k in range(1, 3 * MIN_WINDOW):
-        h = h + c * INTERVAL * (1.0 + 1e-3 * np.cos(2 * np.pi * x))  # uneven, every cell rising: a floor
+        h = h + _uneven_rise(c, x)  # every cell rising: a floor
         tracker.observe(k * INTERVAL, h)
     assert tracker.regime is not None and tracker.regime.name == "at a floor"
     first = next(i for i, (_, found) in enumerate(calls) if found)
@@ -550,15 +547,11 @@ def test_the_state_is_named_at_every_fifth_check_between_events(monkeypatch):
 def test_a_reopening_names_the_state_at_once():
     """The third reopening makes a cycle (periodic or intermittent): the tracker names it at that check,
     not at its next every-fifth one."""
-    model, tracker = _tracker(nx=100)
-    n = model.domain.n
-    c = model.source_flux / model.domain.length
-    x = np.arange(n) / n
+    tracker, n, c, x = _watched(nx=100)
     h, t = np.zeros(n), 0.0
-    tracker.observe(t, h)
     idle_at = {MIN_WINDOW + 2, 2 * MIN_WINDOW + 5, 3 * MIN_WINDOW + 9}  # avalanches: 10 of 50 cells stop
     for k in range(1, 3 * MIN_WINDOW + 10):
-        step = c * INTERVAL * (1.0 + 1e-3 * np.cos(2 * np.pi * x))
+        step = _uneven_rise(c, x)
         if k in idle_at:
             step[:10] = 0.0
         h, t = h + step, t + INTERVAL
